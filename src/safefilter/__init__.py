@@ -1,0 +1,32 @@
+"""safefilter: backup-set (implicit) safety filters for nonlinear control systems.
+
+Implements "A Scalable Safety Critical Control Framework for Nonlinear Systems"
+(Gurriet et al.): explicit/relaxed CBF-QP filters (10)-(11), the implicit
+filter on the safe backward image (21), SBI evaluation (14)-(17) and the
+Theorem 1 tightening. Filter math runs in JAX float64 (see _config.py for the
+float64 and XLA CPU settings and how they are applied).
+"""
+
+from ._config import _apply_xla_tuning
+
+_apply_xla_tuning()  # before anything initialises a JAX backend; speed only, opt out: SAFEFILTER_XLA_TUNING=0
+
+from ._config import ensure_x64, xla_tuning_status  # noqa: E402
+from .analysis import Margins, SBIValues, grid_2d, safe_backward_image, theorem1_margins  # noqa: E402
+from .backup import (LinearBackup, LyapunovReport, SaturatedBackup, lyapunov_backup_set,  # noqa: E402
+                     saturate, smooth_saturation)
+from .filters import (ExplicitCBFFilter, FilterInfo, FilterStatus, ImplicitFilter,  # noqa: E402
+                      RelaxedCBFFilter)
+from .sets import Box, Ellipsoid, FunctionSet, Intersection, Set, as_set  # noqa: E402
+from .sim import SimResult, simulate, simulate_batch  # noqa: E402
+from .systems import ControlAffine  # noqa: E402
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "ControlAffine", "Set", "Box", "Ellipsoid", "FunctionSet", "Intersection", "as_set",
+    "LinearBackup", "SaturatedBackup", "saturate", "smooth_saturation", "lyapunov_backup_set", "LyapunovReport",
+    "ExplicitCBFFilter", "RelaxedCBFFilter", "ImplicitFilter", "FilterInfo", "FilterStatus",
+    "safe_backward_image", "SBIValues", "grid_2d", "theorem1_margins", "Margins",
+    "simulate", "simulate_batch", "SimResult", "ensure_x64", "xla_tuning_status",
+]

@@ -1,0 +1,92 @@
+"""Process-level numerics settings: float64 and the XLA CPU loop option.
+
+Two settings matter for this library and both are global to a process, so they
+are handled deliberately here rather than silently:
+
+* **float64.** Filter math (sensitivities, tightening margins of order 1e-3) is
+  done in float64. Importing ``safefilter`` does *not* change JAX's config;
+  constructing a filter, flow or analysis object calls :func:`ensure_x64`,
+  which turns ``jax_enable_x64`` on (and says so in the docs). Pass
+  ``SAFEFILTER_X64=error`` in the environment to get an error instead.
+* **XLA CPU small while loops.** XLA CPU runs small ``while`` loops (our RK4
+  ``lax.scan``) op by op unless ``xla_cpu_small_while_loop_byte_threshold`` is
+  raised; raising it compiles the whole rollout into one kernel (3-5x faster
+  here, see BENCHMARKS.md). The option is only read from ``XLA_FLAGS`` when
+  the XLA backend initialises and is not accepted as a per-compilation option
+  (measured on JAX 0.10.2). So, at import, *if no JAX backend is initialised
+  yet*, ``safefilter`` appends it to ``XLA_FLAGS``. It changes speed only, not
+  results. Opt out with ``SAFEFILTER_XLA_TUNING=0``. If JAX was already
+  initialised, :func:`xla_tuning_status` reports it and filters warn once.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+
+_XLA_OPTION = "xla_cpu_small_while_loop_byte_threshold"
+_XLA_VALUE = "1000000"
+_state = {"applied_by_us": False, "warned": False}
+
+
+def _backends_initialized() -> bool:
+    try:
+        from jax._src import xla_bridge
+
+        return bool(xla_bridge.backends_are_initialized())
+    except Exception:  # pragma: no cover - private API moved
+        return True
+
+
+def _apply_xla_tuning() -> None:
+    """Append the loop option to XLA_FLAGS if JAX has not initialised yet."""
+    if os.environ.get("SAFEFILTER_XLA_TUNING", "1") == "0":
+        return
+    flags = os.environ.get("XLA_FLAGS", "")
+    if _XLA_OPTION in flags or _backends_initialized():
+        return
+    opt = f"{_XLA_OPTION}={_XLA_VALUE}"
+    key = "--xla_backend_extra_options="
+    if key in flags:  # merge into an existing comma-separated list
+        flags = flags.replace(key, key + opt + ",", 1)
+    else:
+        flags = (flags + " " + key + opt).strip()
+    os.environ["XLA_FLAGS"] = flags
+    _state["applied_by_us"] = True
+
+
+def xla_tuning_status() -> str:
+    """'on' if the XLA loop option is in XLA_FLAGS, else 'off' (with why)."""
+    if _XLA_OPTION in os.environ.get("XLA_FLAGS", ""):
+        return "on"
+    if os.environ.get("SAFEFILTER_XLA_TUNING", "1") == "0":
+        return "off (SAFEFILTER_XLA_TUNING=0)"
+    return "off (JAX was initialised before safefilter was imported)"
+
+
+def warn_if_untuned() -> None:
+    """Warn once per process when the XLA loop option could not be applied."""
+    status = xla_tuning_status()
+    if status.startswith("off (JAX") and not _state["warned"]:
+        _state["warned"] = True
+        warnings.warn(
+            "safefilter: XLA CPU loop tuning is off because JAX was initialised "
+            "before safefilter was imported; filter calls may be 3-5x slower on CPU. "
+            "Import safefilter first, or set XLA_FLAGS=--xla_backend_extra_options="
+            f"{_XLA_OPTION}={_XLA_VALUE} before starting Python.",
+            stacklevel=3,
+        )
+
+
+def ensure_x64() -> None:
+    """Enable float64 in JAX (or raise if SAFEFILTER_X64=error and it is off)."""
+    import jax
+
+    if jax.config.jax_enable_x64:
+        return
+    if os.environ.get("SAFEFILTER_X64", "enable") == "error":
+        raise RuntimeError(
+            "safefilter needs float64: call jax.config.update('jax_enable_x64', True) "
+            "before building filters (SAFEFILTER_X64=error forbids enabling it for you)."
+        )
+    jax.config.update("jax_enable_x64", True)

@@ -1,0 +1,168 @@
+"""Set-level analysis: the safe backward image on grids (eqs. (14), (17)) and
+the Theorem 1 tightening margins from Lipschitz bounds."""
+
+from __future__ import annotations
+
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._config import ensure_x64
+from .flow import integrate
+from .sets import Set, as_set
+from .systems import ControlAffine
+
+Array = jax.Array
+
+#: Factor applied to sampled suprema (speed, gradient norms). Sampling a
+#: continuous function on a compact set under-estimates its supremum; on the
+#: low-dimensional sets used here 20000 samples come within a few percent,
+#: and the factor covers that gap. It is an engineering margin, not a proof.
+SAMPLED_SUP_FACTOR = 1.2
+
+
+def _sampling_box(safety: Set, domain) -> tuple[np.ndarray, np.ndarray]:
+    lo, hi = safety.bounds() if domain is None else (np.asarray(domain[0], float), np.asarray(domain[1], float))
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+        raise ValueError(
+            "the safety set is unbounded in some direction, so it cannot be sampled: pass "
+            "domain=(lower, upper), a box containing the states of interest"
+        )
+    return lo, hi
+
+
+def sample_set(safety: Set, count: int, *, domain=None, seed: int = 0) -> np.ndarray:
+    """Uniform samples of the set (rejection from its bounding box) plus its box corners' projections."""
+    lo, hi = _sampling_box(safety, domain)
+    rng = np.random.default_rng(seed)
+    X = lo + (hi - lo) * rng.random((count, lo.shape[0]))
+    inside = np.asarray(jax.vmap(lambda x: jnp.min(safety.h(x)) >= 0)(jnp.asarray(X)))
+    if not inside.any():
+        raise ValueError("no sample of the sampling box lies in the set: is the set empty?")
+    return X[inside]
+
+
+class Margins(NamedTuple):
+    """Theorem 1: eps_i = L_{h_i} L_phi eta / 2."""
+
+    eps: np.ndarray  # (N_s,) tightening per safety function
+    L_h: np.ndarray  # (N_s,) Lipschitz constants of h_i
+    L_phi: float  # max backup speed over the safety set, eq. (22)
+    eta: float  # spacing of the constraint times
+    lipschitz_exact: bool  # True if L_h is exact (e.g. a Box), False if sampled
+    samples: int
+
+    def __str__(self):
+        kind = "exact" if self.lipschitz_exact else f"sampled x{SAMPLED_SUP_FACTOR}"
+        return (f"Theorem 1 margins: eps = {np.round(self.eps, 6).tolist()} "
+                f"(L_h {kind} = {np.round(self.L_h, 4).tolist()}, L_phi = {self.L_phi:.4f} "
+                f"sampled x{SAMPLED_SUP_FACTOR} on {self.samples} states, eta = {self.eta:g})")
+
+
+def max_backup_speed(system: ControlAffine, backup: Callable, safety: Set, *, samples: int = 20000,
+                     domain=None, seed: int = 0) -> tuple[float, int]:
+    """L_phi = sup over the safety set of |f(x) + g(x) u_b(x)|_2, eq. (22), by sampling x factor."""
+    X = sample_set(safety, samples, domain=domain, seed=seed)
+    f_cl = system.closed_loop(backup)
+    speeds = jax.vmap(lambda x: jnp.linalg.norm(f_cl(x)))(jnp.asarray(X))
+    return float(SAMPLED_SUP_FACTOR * jnp.max(speeds)), X.shape[0]
+
+
+def lipschitz_constants(safety: Set, *, samples: int = 20000, domain=None, seed: int = 0) -> tuple[np.ndarray, bool]:
+    """Per-component Lipschitz constants of h_i: exact if the set knows them, else sampled |grad h_i| x factor."""
+    exact = safety.lipschitz()
+    if exact is not None:
+        return np.asarray(exact, float), True
+    X = sample_set(safety, samples, domain=domain, seed=seed + 1)
+    norms = jax.vmap(lambda x: jnp.linalg.norm(jax.jacfwd(safety.h)(x), axis=1))(jnp.asarray(X))
+    return SAMPLED_SUP_FACTOR * np.asarray(jnp.max(norms, axis=0)), False
+
+
+def theorem1_margins(system: ControlAffine, safety: Set, backup: Callable, eta: float, *,
+                     samples: int = 20000, domain=None, seed: int = 0) -> Margins:
+    """The smallest tightening eps_i >= L_{h_i} L_phi eta / 2 that Theorem 1 allows."""
+    ensure_x64()
+    safety = as_set(safety, system.n)
+    L_h, exact = lipschitz_constants(safety, samples=samples, domain=domain, seed=seed)
+    L_phi, count = max_backup_speed(system, backup, safety, samples=samples, domain=domain, seed=seed)
+    return Margins(L_h * L_phi * eta / 2.0, L_h, L_phi, float(eta), exact, count)
+
+
+class SBIValues(NamedTuple):
+    """Safe backward image on a batch of states."""
+
+    h_trajectory: Array  # h_{S_T}(x) = min_{t,i} h_i(phi_t(x)), eq. (17)
+    h_backup_end: Array  # h_b(phi_T(x)), reachability (14)
+
+    @property
+    def value(self) -> Array:
+        """min of both: >= 0 exactly on the (sampled) SBI S_T."""
+        return jnp.minimum(self.h_trajectory, self.h_backup_end)
+
+    @property
+    def inside(self) -> Array:
+        return self.value >= 0
+
+
+def _steps(horizon: float, dt: float) -> int:
+    if not (np.isfinite(horizon) and horizon > 0):
+        raise ValueError(f"horizon must be positive and finite, got {horizon}")
+    if not (np.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt must be positive and finite, got {dt}")
+    if dt > horizon:
+        raise ValueError(f"dt = {dt} is larger than the horizon {horizon}")
+    steps = int(round(horizon / dt))
+    if abs(steps * dt - horizon) > 1e-9 * max(1.0, horizon):
+        raise ValueError(f"horizon {horizon} is not a whole number of steps dt = {dt}")
+    return steps
+
+
+def safe_backward_image(system: ControlAffine, safety: Set | Callable, backup: Callable, backup_set: Set | Callable,
+                        horizon: float, dt: float, grid, *, method: str = "rk4", chunk: int = 65536,
+                        progress: bool = False) -> SBIValues:
+    """Evaluate the SBI S_T = R_T cap Omega_T (Def. 3) at every state of ``grid`` (shape (..., n)).
+
+    Returns h_{S_T} (17) and h_b o phi_T (14), each shaped grid.shape[:-1];
+    a state is in the SBI where both are >= 0. The rollout uses ``method``
+    with step ``dt``; h is evaluated at every step (vmap over states, in
+    chunks of ``chunk`` states to bound memory).
+    """
+    ensure_x64()
+    safety = as_set(safety, system.n)
+    backup_set = as_set(backup_set, system.n)
+    steps = _steps(horizon, dt)
+    grid = jnp.asarray(grid, dtype=jnp.float64)
+    if grid.shape[-1] != system.n:
+        raise ValueError(f"grid must have last axis of size n = {system.n}, got shape {grid.shape}")
+    f_cl = system.closed_loop(backup)
+
+    @jax.jit
+    def values(X):
+        def one(x):
+            xs = integrate(f_cl, x, dt, steps, method)
+            hs = jax.vmap(safety.h)(xs)
+            return jnp.min(hs), jnp.min(backup_set.h(xs[-1]))
+
+        return jax.vmap(one)(X)
+
+    X = grid.reshape(-1, system.n)
+    chunks = range(0, X.shape[0], chunk)
+    if progress:
+        from tqdm import tqdm
+
+        chunks = tqdm(chunks, desc="SBI", unit="chunk")
+    out = [values(X[i:i + chunk]) for i in chunks]
+    h_traj = jnp.concatenate([o[0] for o in out]).reshape(grid.shape[:-1])
+    h_end = jnp.concatenate([o[1] for o in out]).reshape(grid.shape[:-1])
+    return SBIValues(h_traj, h_end)
+
+
+def grid_2d(lower, upper, num: int | tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(X, Y, states) for a num x num grid over the box [lower, upper] in 2-D."""
+    nx, ny = (num, num) if np.isscalar(num) else num
+    xs = np.linspace(lower[0], upper[0], nx)
+    ys = np.linspace(lower[1], upper[1], ny)
+    X, Y = np.meshgrid(xs, ys)
+    return X, Y, np.stack([X, Y], -1)

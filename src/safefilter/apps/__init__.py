@@ -1,0 +1,1 @@
+"""Worked applications from the paper. Apps import the library, never the reverse."""

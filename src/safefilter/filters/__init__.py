@@ -1,0 +1,7 @@
+"""Safety filters. All share the call contract ``u, info = filt(x, u_des)``."""
+
+from .base import FilterInfo, FilterStatus, QPFilter
+from .explicit import ExplicitCBFFilter, RelaxedCBFFilter
+from .implicit import ImplicitFilter
+
+__all__ = ["FilterInfo", "FilterStatus", "QPFilter", "ExplicitCBFFilter", "RelaxedCBFFilter", "ImplicitFilter"]

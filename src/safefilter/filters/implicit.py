@@ -1,0 +1,168 @@
+"""The implicit (backup-set) safety filter, paper Sec. III-B, constraints (21)."""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..analysis import Margins, _steps, sample_set, theorem1_margins
+from ..flow import INTEGRATORS, rollout_observe
+from ..qp import interval_relaxed_solve
+from ..sets import Set, as_set
+from ..systems import ControlAffine
+from .base import Assembly, QPFilter, class_k
+
+
+def _check_backup_law(system: ControlAffine, backup, safety: Set, domain) -> None:
+    if not callable(backup):
+        raise TypeError("backup must be a callable x -> u (e.g. LinearBackup(K).saturated(system))")
+    try:
+        shape = jax.eval_shape(backup, jax.ShapeDtypeStruct((system.n,), jnp.float64)).shape
+    except Exception as e:
+        raise ValueError(f"backup law failed on a state of shape ({system.n},): {e}") from e
+    if shape != (system.m,):
+        raise ValueError(f"backup law must return shape ({system.m},), got {shape}")
+    X = sample_set(safety, 2000, domain=domain, seed=7)
+    U = np.asarray(jax.vmap(backup)(jnp.asarray(X)))
+    if not np.all(np.isfinite(U)):
+        raise ValueError("backup law returned NaN/inf on states of the safety set")
+    if np.any(U < system.u_min - 1e-9) or np.any(U > system.u_max + 1e-9):
+        raise ValueError(
+            "backup law leaves the input box U on states of the safety set; the implicit filter "
+            "needs a smooth law into U (Assumption 2): wrap it with safefilter.saturate(law, system) "
+            "or use LinearBackup(...).saturated(system)"
+        )
+
+
+def _check_backup_set(backup_set: Set, safety: Set, n: int) -> None:
+    """Error if no sampled point lies in both sets (S_b must sit inside the safety set)."""
+    lo, hi = backup_set.bounds()
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+        lo, hi = safety.bounds()
+    pts = [0.5 * (lo + hi)]
+    if np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)):
+        rng = np.random.default_rng(3)
+        pts.append(lo + (hi - lo) * rng.random((4096, n)))
+    X = jnp.asarray(np.vstack([np.atleast_2d(p) for p in pts]))
+    both = jax.vmap(lambda x: (jnp.min(backup_set.h(x)) >= 0) & (jnp.min(safety.h(x)) >= 0))(X)
+    if not bool(jnp.any(both)):
+        raise ValueError(
+            "the backup set does not intersect the safety set (no sampled state lies in both); "
+            "the backup set must be a subset of the safety set"
+        )
+
+
+class ImplicitFilter(QPFilter):
+    """Implicit safety filter: QP (10) over the sub-regulation map of the SBI S_T.
+
+    At each call the backup law is rolled out from x0 for ``horizon`` seconds
+    (``integrator`` steps of ``dt``), with the sensitivities Q(t_k) [f(x0), g(x0)]
+    (19). With f0(u) = f(x0) + g(x0) u, the constraints are
+
+        grad h_b(x_T) Q(T) f0(u) + alpha_b(h_b(x_T)) >= 0                (21a)
+        grad h_i(x_k) Q(t_k) f0(u) + alpha(h_i(x_k) - eps_i) >= 0       (21b)
+
+    at the constraint times t_k = k * stride * dt, k = 0..N_b, plus u in U.
+    ``epsilon='theorem1'`` computes eps_i = L_{h_i} L_phi eta / 2 (Theorem 1,
+    eta = stride * dt); a number or array sets it directly.
+
+    Infeasible QP: the backup law u_b(x0) (``info.status`` FALLBACK_INFEASIBLE),
+    or with ``relax=M`` the slack-relaxed QP min |u - u_des|^2 + M s^2 with s
+    added to every (21) row, used when s <= ``max_slack`` (status RELAXED).
+    """
+
+    def __init__(self, system: ControlAffine, safety: Set | Callable, backup: Callable, backup_set: Set | Callable,
+                 horizon: float, dt: float, *, alpha=1.0, alpha_b=None, epsilon="theorem1",
+                 integrator: str = "rk4", stride: int = 1, qp="auto", relax: float | None = None,
+                 max_slack: float = np.inf, domain=None):
+        self.system = system
+        self.safety = as_set(safety, system.n)
+        self.backup_set = as_set(backup_set, system.n)
+        self.backup = backup
+        self.steps = _steps(horizon, dt)
+        self.horizon, self.dt = float(horizon), float(dt)
+        if integrator not in INTEGRATORS:
+            raise ValueError(f"unknown integrator {integrator!r}; choose one of {INTEGRATORS}")
+        self.integrator = integrator
+        stride = int(stride)
+        if stride < 1 or self.steps % stride:
+            raise ValueError(f"stride must be a positive divisor of the {self.steps} rollout steps, got {stride}")
+        self.stride = stride
+        self.alpha = class_k(alpha)
+        self.alpha_b = class_k(alpha if alpha_b is None else alpha_b)
+        if relax is not None and not (np.isfinite(relax) and relax > 0):
+            raise ValueError(f"relax must be a positive weight M or None, got {relax}")
+        self.relax, self.max_slack = relax, float(max_slack)
+        _check_backup_law(system, backup, self.safety, domain)
+        _check_backup_set(self.backup_set, self.safety, system.n)
+        n_s = self.safety.num_constraints
+        eta = stride * self.dt
+        if isinstance(epsilon, str):
+            if epsilon != "theorem1":
+                raise ValueError(f"epsilon must be 'theorem1', a number or an array, got {epsilon!r}")
+            self.margins = theorem1_margins(system, self.safety, backup, eta, domain=domain)
+        else:
+            eps = np.broadcast_to(np.asarray(epsilon, dtype=np.float64), (n_s,)).copy()
+            if np.any(eps < 0) or not np.all(np.isfinite(eps)):
+                raise ValueError(f"epsilon must be finite and >= 0, got {epsilon}")
+            self.margins = Margins(eps, np.full(n_s, np.nan), float("nan"), eta, False, 0)
+        self.epsilon = self.margins.eps
+        self._f_cl = system.closed_loop(backup)
+        self._init_qp(qp, system.m)
+
+    @property
+    def num_constraint_rows(self) -> int:
+        """Rows of (21): N_s (N_b + 1) + N_hb, input bounds not counted."""
+        return self.safety.num_constraints * (self.steps // self.stride + 1) + self.backup_set.num_constraints
+
+    def _assemble(self, x0, u_des):
+        s = self.system
+        f0, g0 = s.f(x0), s.g(x0)
+        D = jnp.concatenate([f0[:, None], g0], 1)  # (n, 1 + m): directions [f(x0), g(x0)]
+        h_fn, J_fn = self.safety.h, jax.jacfwd(self.safety.h)
+
+        def observe(x, V):  # one constraint time t_k: rows of (21b)
+            h = h_fn(x)
+            dh = jnp.sum(J_fn(x)[:, :, None] * V[None, :, :], axis=1)  # (N_s, 1 + m) = grad h Q [f0 g0]
+            return h, dh[:, 1:], dh[:, 0] + self.alpha(h - self.epsilon)
+
+        (h, a, free), (xT, VT) = rollout_observe(
+            self._f_cl, x0, D, self.dt, self.steps, observe, self.stride, self.integrator)
+        hb = self.backup_set.h(xT)
+        dhb = jnp.sum(jax.jacfwd(self.backup_set.h)(xT)[:, :, None] * VT[None, :, :], axis=1)  # (N_b, 1 + m)
+        A = jnp.concatenate([a.reshape(-1, s.m), dhb[:, 1:]], 0)
+        l = -jnp.concatenate([free.reshape(-1), dhb[:, 0] + self.alpha_b(hb)])
+        return Assembly(
+            H=jnp.eye(s.m), c=-u_des, A=A, l=l, lb=jnp.asarray(s.u_min), ub=jnp.asarray(s.u_max),
+            u_fallback=s.clip(self.backup(x0)), h_min=jnp.min(h), h_backup_end=jnp.min(hb),
+        )
+
+    def _relaxed(self, asm):
+        if self.relax is None:
+            return None
+        if self.system.m == 1:
+            z, slack = interval_relaxed_solve(asm.A[:, 0], asm.l, asm.lb, asm.ub, -asm.c, self.relax)
+        else:
+            sol = self.qp.solve(*self._relaxed_qp(jnp, asm))
+            z, slack = sol.u[:-1], sol.u[-1]
+            slack = jnp.where(sol.status == 0, slack, jnp.inf)
+        return z, slack, slack <= self.max_slack
+
+    def _host_relaxed(self, asm):
+        if self.relax is None:
+            return None
+        sol = self.qp.solve(*self._relaxed_qp(np, asm))
+        slack = sol.u[-1] if sol.status == 0 else np.inf
+        return np.asarray(sol.u[:-1]), slack, slack <= self.max_slack
+
+    def _relaxed_qp(self, xp, asm):
+        """min |u - u_des|^2 + M s^2 s.t. A u + s >= l, u in U, s >= 0 (all of (21) softened)."""
+        m = self.system.m
+        H = xp.diag(xp.concatenate([xp.ones(m), xp.full(1, self.relax)]))
+        A = xp.concatenate([asm.A, xp.ones((asm.A.shape[0], 1))], 1)
+        big = xp.full(1, 1e9)
+        return (H, xp.concatenate([asm.c, xp.zeros(1)]), A, asm.l,
+                xp.concatenate([asm.lb, xp.zeros(1)]), xp.concatenate([asm.ub, big]))

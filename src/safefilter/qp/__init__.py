@@ -1,0 +1,32 @@
+"""QP backends for the filters, behind one interface with a status result.
+
+Every filter QP is
+
+    minimize 1/2 u^T H u + c^T u   s.t.   A u >= l,   lb <= u <= ub
+
+tiny and dense (m = 1..12 variables, 10..1000 rows). Backends:
+
+* ``interval`` - exact closed form for one decision variable (the feasible
+  set is an interval; the answer is a clip). In JAX: jit/vmap-able, no
+  iterations. The default whenever m == 1.
+* ``daqp`` - DAQP dual active-set solver, called from the host; the measured
+  single-state latency leader for m > 1 (BENCHMARKS.md). The default for m > 1.
+* ``qpax`` - qpax primal-dual interior point in JAX: jit/vmap/GPU for batches.
+* ``quadprog`` - Goldfarb-Idnani, host; the independent test oracle.
+
+Every result is checked by the filter against the constraints (residual
+test), so "max iterations" or "inaccurate" is never taken as success.
+"""
+
+from .base import QPResult, QPStatus, QPBackend, get_backend, BACKENDS
+from .interval import interval_solve, interval_relaxed_solve
+
+__all__ = [
+    "QPResult",
+    "QPStatus",
+    "QPBackend",
+    "get_backend",
+    "BACKENDS",
+    "interval_solve",
+    "interval_relaxed_solve",
+]

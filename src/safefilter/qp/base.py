@@ -1,0 +1,158 @@
+"""The QP backend interface and the host/in-JAX solvers."""
+
+from __future__ import annotations
+
+import enum
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+Array = jax.Array
+
+_INF = 1e30  # stands for +inf in host solver bounds
+
+
+class QPStatus(enum.IntEnum):
+    SOLVED = 0
+    INFEASIBLE = 1
+    FAILED = 2  # max iterations, numerical trouble, solver error
+
+
+class QPResult(NamedTuple):
+    u: Array  # (m,)
+    status: Array  # int, a QPStatus
+    iterations: Array  # int
+
+
+class QPBackend:
+    """A QP solver. ``in_jax`` backends are traceable (jit/vmap); others run on the host."""
+
+    name: str = "?"
+    in_jax: bool = False
+
+    def solve(self, H, c, A, l, lb, ub) -> QPResult:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def __repr__(self):
+        return f"<QP backend {self.name}>"
+
+
+class DaqpBackend(QPBackend):
+    """DAQP (dual active set), host call. Needs writable contiguous float64 arrays."""
+
+    name = "daqp"
+
+    def __init__(self, iter_limit: int = 1000, primal_tol: float = 1e-9):
+        try:
+            import daqp  # noqa: F401
+        except ImportError as e:  # pragma: no cover - daqp is a core dependency
+            raise ImportError("the 'daqp' QP backend needs the daqp package: pip install daqp") from e
+        self._daqp = daqp
+        self.settings = dict(iter_limit=iter_limit, primal_tol=primal_tol)
+
+    def solve(self, H, c, A, l, lb, ub) -> QPResult:
+        H = np.array(H, dtype=np.float64, order="C")
+        c = np.array(c, dtype=np.float64)
+        A = np.array(A, dtype=np.float64, order="C")
+        l = np.array(l, dtype=np.float64)
+        bu = np.concatenate([np.array(ub, dtype=np.float64), np.full(l.shape[0], _INF)])
+        bl = np.concatenate([np.array(lb, dtype=np.float64), l])
+        sense = np.zeros(bu.shape[0], dtype=np.int32)
+        try:
+            x, _, flag, info = self._daqp.solve(H, c, A, bu, bl, sense, **self.settings)
+        except Exception:
+            return QPResult(np.zeros(c.shape[0]), QPStatus.FAILED, 0)
+        status = QPStatus.SOLVED if flag in (1, 2) else QPStatus.INFEASIBLE if flag == -1 else QPStatus.FAILED
+        return QPResult(np.asarray(x, dtype=np.float64), int(status), int(info.get("iterations", 0)))
+
+
+class QuadprogBackend(QPBackend):
+    """quadprog (Goldfarb-Idnani dual method), host call; the test oracle."""
+
+    name = "quadprog"
+
+    def __init__(self):
+        try:
+            import quadprog
+        except ImportError as e:
+            raise ImportError("the 'quadprog' backend needs: pip install quadprog") from e
+        self._qp = quadprog
+
+    def solve(self, H, c, A, l, lb, ub) -> QPResult:
+        H = np.array(H, dtype=np.float64)
+        m = H.shape[0]
+        C = np.vstack([np.asarray(A, dtype=np.float64), np.eye(m), -np.eye(m)]).T.copy()
+        b = np.concatenate([np.asarray(l, dtype=np.float64), np.asarray(lb, float), -np.asarray(ub, float)])
+        try:
+            x, _, _, iters, _, _ = self._qp.solve_qp(H, -np.asarray(c, dtype=np.float64), C, b, 0)
+        except ValueError as e:
+            status = QPStatus.INFEASIBLE if "inconsistent" in str(e) else QPStatus.FAILED
+            return QPResult(np.zeros(m), int(status), 0)
+        return QPResult(np.asarray(x), int(QPStatus.SOLVED), int(np.sum(iters)))
+
+
+class QpaxBackend(QPBackend):
+    """qpax primal-dual interior point, in JAX (jit/vmap/GPU).
+
+    Status SOLVED only if qpax reports convergence; the filter's residual
+    check then decides feasibility (an interior point method does not certify
+    infeasibility, it fails to converge: reported as FAILED).
+    """
+
+    name = "qpax"
+    in_jax = True
+
+    def __init__(self, tol: float = 1e-10, max_iter: int = 50):
+        try:
+            import qpax
+        except ImportError as e:
+            raise ImportError("the 'qpax' QP backend needs the qpax package: pip install qpax") from e
+        self._qpax = qpax
+        self.tol, self.max_iter = tol, max_iter
+
+    def solve(self, H, c, A, l, lb, ub) -> QPResult:
+        m = H.shape[0]
+        eye = jnp.eye(m)
+        G = jnp.concatenate([-A, eye, -eye], 0)
+        h = jnp.concatenate([-l, ub, -lb])
+        # Rows with |A_i| = 0 and l_i <= 0 are always satisfied; scale rows for conditioning.
+        scale = jnp.maximum(jnp.linalg.norm(G, axis=1), 1e-12)
+        x, _, _, _, conv, iters = self._qpax.solve_qp(
+            H, c, jnp.zeros((0, m)), jnp.zeros(0), G / scale[:, None], h / scale,
+            solver_tol=self.tol, max_iter=self.max_iter,
+        )
+        status = jnp.where(conv, QPStatus.SOLVED, QPStatus.FAILED)
+        return QPResult(x, status.astype(jnp.int32), iters.astype(jnp.int32))
+
+
+class IntervalBackend(QPBackend):
+    """Exact solve for one variable (H a positive 1x1); see interval.py."""
+
+    name = "interval"
+    in_jax = True
+
+    def solve(self, H, c, A, l, lb, ub) -> QPResult:
+        from .interval import interval_solve
+
+        if H.shape != (1, 1):
+            raise ValueError("the 'interval' backend solves one-variable QPs only (m == 1)")
+        return interval_solve(A[:, 0], l, lb, ub, -c / H[0, 0])
+
+
+BACKENDS = {"interval": IntervalBackend, "daqp": DaqpBackend, "qpax": QpaxBackend, "quadprog": QuadprogBackend}
+
+
+def get_backend(qp, m: int) -> QPBackend:
+    """Resolve a backend name ('auto' picks interval for m == 1, daqp otherwise) or instance."""
+    if isinstance(qp, QPBackend):
+        backend = qp
+    else:
+        name = ("interval" if m == 1 else "daqp") if qp == "auto" else qp
+        if name not in BACKENDS:
+            raise ValueError(f"unknown QP backend {qp!r}; choose 'auto' or one of {sorted(BACKENDS)}")
+        backend = BACKENDS[name]()
+    if backend.name == "interval" and m != 1:
+        raise ValueError(f"the 'interval' QP backend needs one decision variable, this QP has {m}")
+    return backend

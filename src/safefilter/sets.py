@@ -1,0 +1,194 @@
+"""Sets as super-level sets {x : h(x) >= 0} of a vector function h, eq. (4).
+
+Every set maps a state of shape (n,) to a vector h(x) of shape (N,); the set is
+where all components are non-negative. Sets know a bounding box (for sampling,
+e.g. Lipschitz estimates and backup-set checks) and, where it is exact, the
+Lipschitz constant of each component.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+Array = jax.Array
+
+
+class Set:
+    """Base class: ``h(x) -> (N,)``; the set is {x : h(x) >= 0 componentwise}."""
+
+    n: int
+
+    def h(self, x: Array) -> Array:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def __call__(self, x: Array) -> Array:
+        return self.h(x)
+
+    @property
+    def num_constraints(self) -> int:
+        """N, the number of functions h_i."""
+        return int(jax.eval_shape(self.h, jax.ShapeDtypeStruct((self.n,), jnp.float64)).shape[0])
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """A box (lo, hi) containing the set (entries may be infinite)."""
+        return np.full(self.n, -np.inf), np.full(self.n, np.inf)
+
+    def lipschitz(self) -> np.ndarray | None:
+        """Exact global Lipschitz constant of each h_i, or None if unknown."""
+        return None
+
+    def value(self, x: Array) -> Array:
+        """min_i h_i(x): >= 0 exactly on the set."""
+        return jnp.min(self.h(x))
+
+    def contains(self, x: Array) -> Array:
+        return self.value(x) >= 0
+
+    def __and__(self, other: "Set") -> "Intersection":
+        return Intersection(self, other)
+
+
+class Box(Set):
+    """lower <= x <= upper; infinite bounds are dropped (no constraint).
+
+    h = [x_j - lower_j (finite lower), upper_j - x_j (finite upper)], each 1-Lipschitz.
+    """
+
+    def __init__(self, lower: Sequence[float], upper: Sequence[float]):
+        lo = np.atleast_1d(np.asarray(lower, dtype=np.float64))
+        hi = np.atleast_1d(np.asarray(upper, dtype=np.float64))
+        if lo.shape != hi.shape or lo.ndim != 1:
+            raise ValueError(f"Box: lower and upper must be 1-D of equal length, got {lo.shape}, {hi.shape}")
+        if np.any(np.isnan(lo)) or np.any(np.isnan(hi)):
+            raise ValueError("Box: bounds contain NaN")
+        if np.any(lo > hi):
+            i = int(np.nonzero(lo > hi)[0][0])
+            raise ValueError(f"Box: lower > upper in dimension {i}: {lo[i]} > {hi[i]}")
+        self.n = lo.shape[0]
+        self.lower, self.upper = lo, hi
+        self._ilo = np.nonzero(np.isfinite(lo))[0]
+        self._ihi = np.nonzero(np.isfinite(hi))[0]
+        if self._ilo.size + self._ihi.size == 0:
+            raise ValueError("Box: all bounds are infinite, the box constrains nothing")
+        eye = np.eye(self.n)
+        # h(x) = C x + d: a dense affine map compiles to fewer XLA ops than gathers.
+        self._C = np.vstack([eye[self._ilo], -eye[self._ihi]])
+        self._d = np.concatenate([-lo[self._ilo], hi[self._ihi]])
+
+    def h(self, x):
+        return jnp.sum(self._C * x, axis=1) + self._d
+
+    def bounds(self):
+        return self.lower.copy(), self.upper.copy()
+
+    def lipschitz(self):
+        return np.ones(self._ilo.size + self._ihi.size)
+
+    def __repr__(self):
+        return f"Box(lower={self.lower.tolist()}, upper={self.upper.tolist()})"
+
+
+class Ellipsoid(Set):
+    """(x - c)^T P (x - c) <= level, as h(x) = level - (x - c)^T P (x - c) (one function)."""
+
+    def __init__(self, P, level: float = 1.0, center=None):
+        P = np.asarray(P, dtype=np.float64)
+        if P.ndim != 2 or P.shape[0] != P.shape[1]:
+            raise ValueError(f"Ellipsoid: P must be square, got shape {P.shape}")
+        if not np.allclose(P, P.T, atol=1e-10 * max(1.0, np.abs(P).max())):
+            raise ValueError("Ellipsoid: P must be symmetric")
+        eig = np.linalg.eigvalsh(P)
+        if eig.min() <= 0:
+            raise ValueError(f"Ellipsoid: P must be positive definite (smallest eigenvalue {eig.min():.3g})")
+        if not np.isfinite(level) or level <= 0:
+            raise ValueError(f"Ellipsoid: level must be positive and finite, got {level}")
+        self.n = P.shape[0]
+        self.P, self.level = P, float(level)
+        self.center = np.zeros(self.n) if center is None else np.asarray(center, dtype=np.float64)
+        if self.center.shape != (self.n,):
+            raise ValueError(f"Ellipsoid: center must have shape ({self.n},), got {self.center.shape}")
+
+    def h(self, x):
+        d = x - self.center
+        return jnp.reshape(self.level - jnp.sum(self.P * d[:, None] * d[None, :]), (1,))
+
+    def bounds(self):
+        r = np.sqrt(self.level * np.diag(np.linalg.inv(self.P)))
+        return self.center - r, self.center + r
+
+    def area(self) -> float:
+        """Volume (area for n = 2) of the ellipsoid."""
+        from math import gamma, pi
+
+        unit = pi ** (self.n / 2) / gamma(self.n / 2 + 1)
+        return float(unit * self.level ** (self.n / 2) / np.sqrt(np.linalg.det(self.P)))
+
+    def __repr__(self):
+        return f"Ellipsoid(P={self.P.tolist()}, level={self.level:.6g}, center={self.center.tolist()})"
+
+
+class FunctionSet(Set):
+    """Any smooth callable h: (n,) -> scalar or (N,) as a set {h >= 0}."""
+
+    def __init__(self, h: Callable[[Array], Array], n: int, *, bounds=None, lipschitz=None):
+        if not callable(h):
+            raise TypeError("FunctionSet: h must be callable")
+        self.n = int(n)
+        self._h = h
+        try:
+            shape = jax.eval_shape(self.h, jax.ShapeDtypeStruct((self.n,), jnp.float64)).shape
+        except Exception as e:
+            raise ValueError(f"FunctionSet: h failed on a state of shape ({self.n},): {e}") from e
+        if len(shape) != 1:
+            raise ValueError(f"FunctionSet: h must return a scalar or a 1-D array, got shape {shape}")
+        self._bounds = None if bounds is None else tuple(np.asarray(b, dtype=np.float64) for b in bounds)
+        self._lip = None if lipschitz is None else np.broadcast_to(np.asarray(lipschitz, float), shape).copy()
+
+    def h(self, x):
+        return jnp.atleast_1d(self._h(x))
+
+    def bounds(self):
+        return super().bounds() if self._bounds is None else (self._bounds[0].copy(), self._bounds[1].copy())
+
+    def lipschitz(self):
+        return self._lip
+
+
+class Intersection(Set):
+    """Intersection of sets: h is the concatenation of their h."""
+
+    def __init__(self, *sets: Set):
+        sets = tuple(s for st in sets for s in (st.sets if isinstance(st, Intersection) else (st,)))
+        if not sets:
+            raise ValueError("Intersection needs at least one set")
+        ns = {s.n for s in sets}
+        if len(ns) != 1:
+            raise ValueError(f"Intersection: sets have different state dimensions {sorted(ns)}")
+        self.n = ns.pop()
+        self.sets = sets
+
+    def h(self, x):
+        return jnp.concatenate([s.h(x) for s in self.sets])
+
+    def bounds(self):
+        los, his = zip(*(s.bounds() for s in self.sets))
+        return np.max(los, axis=0), np.min(his, axis=0)
+
+    def lipschitz(self):
+        lips = [s.lipschitz() for s in self.sets]
+        return None if any(l is None for l in lips) else np.concatenate(lips)
+
+
+def as_set(obj, n: int) -> Set:
+    """A Set unchanged (dimension checked), or a callable wrapped as FunctionSet."""
+    if isinstance(obj, Set):
+        if obj.n != n:
+            raise ValueError(f"set has state dimension {obj.n}, the system has {n}")
+        return obj
+    if callable(obj):
+        return FunctionSet(obj, n)
+    raise TypeError(f"expected a safefilter Set or a callable h(x), got {type(obj).__name__}")
