@@ -1,0 +1,26 @@
+# Quick start: `make demo` (pendulum figures + summary) and `make test`.
+# Both create a local virtual environment (.venv) on first use.
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.install-stamp
+
+.PHONY: demo test bench clean
+
+$(STAMP): pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q -e '.[dev]'
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/safefilter demo pendulum --out out/demo
+
+test: $(STAMP)
+	$(BIN)/python -m pytest tests
+
+bench: $(STAMP)
+	taskset -c 0 $(BIN)/python benchmarks/run.py --out BENCHMARKS.md
+
+clean:
+	rm -rf $(VENV) out

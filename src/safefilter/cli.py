@@ -1,0 +1,147 @@
+"""`safefilter` command line: demos and the paper's figures, written to a folder."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+
+def _parse_gains(text: str):
+    try:
+        return [tuple(float(v) for v in g.split(",")) for g in text.split(";") if g.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"gains must look like '1.5,1;3,3', got {text!r}") from None
+
+
+def _parse_floats(text: str):
+    try:
+        return [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+
+
+def _out(path: str) -> Path:
+    p = Path(path).resolve()
+    p.mkdir(parents=True, exist_ok=True)
+    return p
+
+
+def _pendulum_sbi(args, out: Path, lines: list[str]):
+    from .apps import pendulum as pd
+
+    if args.vary in ("gains", "both"):
+        cases = [(f"K={list(K)}", pd.make(K), args.horizon) for K in args.gains]
+        areas = pd.figure_sbi(cases, out / "fig3_sbi_gains.png", f"SBI for several gains, T = {args.horizon:g}",
+                              args.dt, args.grid)
+        lines.append(f"Fig. 3 (T = {args.horizon:g}, dt = {args.dt:g}, grid {args.grid}^2): {out / 'fig3_sbi_gains.png'}")
+        lines += [f"  SBI area {k}: {100 * v:.2f}% of the safety box" for k, v in areas.items()]
+    if args.vary in ("horizons", "both"):
+        p = pd.make(args.K)
+        cases = [(f"T={T:g}", p, T) for T in args.horizons]
+        areas = pd.figure_sbi(cases, out / "fig4_sbi_horizons.png", f"SBI for several horizons, K = {list(args.K)}",
+                              args.dt, args.grid)
+        lines.append(f"Fig. 4 (K = {list(args.K)}, dt = {args.dt:g}, grid {args.grid}^2): {out / 'fig4_sbi_horizons.png'}")
+        lines += [f"  SBI area {k}: {100 * v:.2f}% of the safety box" for k, v in areas.items()]
+
+
+def _pendulum_sim(args, out: Path, lines: list[str]):
+    import numpy as np
+
+    from .apps import pendulum as pd
+
+    p = pd.make(args.K)
+    runs = pd.figure_trajectories(p, out / "fig5_trajectories.png", args.horizon, args.dt, args.duration)
+    worst = min(float(np.min(np.concatenate([r.x - p.safety.lower, p.safety.upper - r.x], 1))) for r in runs)
+    counts: dict[str, int] = {}
+    for r in runs:
+        for k, v in r.status_counts().items():
+            counts[k] = counts.get(k, 0) + v
+    mean_u = float(np.mean([np.mean(np.abs(r.u)) for r in runs]))
+    lines.append(f"Fig. 5 (u_des = 0, T = {args.horizon:g}, K = {list(args.K)}, {len(runs)} runs of "
+                 f"{args.duration:g} s): {out / 'fig5_trajectories.png'}")
+    lines.append(f"  initial angles: {[round(float(r.x[0, 0]), 3) for r in runs]}")
+    lines.append(f"  min distance to the safety-box boundary over all runs: {worst:.4f} (>= 0 means safe)")
+    lines.append(f"  mean |u_act| = {mean_u:.3f}; filter status counts: {counts}")
+
+
+def _pendulum_header(lines: list[str], args):
+    from .apps import pendulum as pd
+
+    p = pd.make(args.K)
+    f = p.filter(args.horizon, args.dt)
+    lines.append(f"pendulum: theta'' = sin(theta) + u, |u| <= {pd.U_MAX}; safety box |theta|, |theta_dot| <= pi")
+    lines.append(f"backup: u_b = sat(-K x), K = {list(args.K)}; {p.report}")
+    lines.append(str(f.margins))
+
+
+def cmd_demo(args) -> int:
+    out = _out(args.out)
+    print(f"safefilter demo pendulum -> {out}", flush=True)
+    t0 = time.time()
+    lines: list[str] = []
+    _pendulum_header(lines, args)
+    args.vary = "both"
+    _pendulum_sbi(args, out, lines)
+    _pendulum_sim(args, out, lines)
+    lines.append(f"total time {time.time() - t0:.1f} s")
+    text = "\n".join(lines) + "\n"
+    (out / "summary.txt").write_text(text)
+    print(text)
+    print(f"figures and summary.txt written to {out}")
+    return 0
+
+
+def cmd_sbi(args) -> int:
+    out = _out(args.out)
+    lines: list[str] = []
+    _pendulum_sbi(args, out, lines)
+    print("\n".join(lines))
+    return 0
+
+
+def cmd_sim(args) -> int:
+    out = _out(args.out)
+    lines: list[str] = []
+    _pendulum_sim(args, out, lines)
+    print("\n".join(lines))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="safefilter", description="Backup-set safety filters: demos and figures.")
+    sub = ap.add_subparsers(dest="command", required=True)
+
+    def common(p, out_default):
+        p.add_argument("app", choices=["pendulum"], help="application")
+        p.add_argument("--out", default=out_default, help=f"output folder (default {out_default})")
+        p.add_argument("--K", type=lambda s: tuple(_parse_floats(s)), default=(3.0, 3.0), help="backup gain, e.g. 3,3")
+        p.add_argument("--horizon", type=float, default=5.0, help="backup horizon T [s] (default 5)")
+        p.add_argument("--dt", type=float, default=0.01, help="rollout step [s] (default 0.01)")
+        p.add_argument("--grid", type=int, default=200, help="SBI grid points per axis (default 200)")
+        p.add_argument("--gains", type=_parse_gains, default=[(1.5, 1.0), (2.0, 2.0), (3.0, 3.0), (8.0, 6.0)],
+                       help="gains for Fig. 3, e.g. '1.5,1;3,3'")
+        p.add_argument("--horizons", type=_parse_floats, default=[1.0, 2.0, 3.0, 5.0], help="horizons for Fig. 4")
+        p.add_argument("--duration", type=float, default=10.0, help="simulated time for Fig. 5 [s]")
+
+    p = sub.add_parser("demo", help="main demo: Figs. 3-5 and a summary")
+    common(p, "out/demo")
+    p.set_defaults(func=cmd_demo)
+    p = sub.add_parser("sbi", help="safe backward images (Fig. 3: --vary gains, Fig. 4: --vary horizons)")
+    common(p, "out/sbi")
+    p.add_argument("--vary", choices=["gains", "horizons", "both"], default="both")
+    p.set_defaults(func=cmd_sbi)
+    p = sub.add_parser("sim", help="closed-loop trajectories under the implicit filter (Fig. 5)")
+    common(p, "out/sim")
+    p.set_defaults(func=cmd_sim)
+    return ap
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
