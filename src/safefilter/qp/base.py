@@ -96,7 +96,9 @@ class QuadprogBackend(QPBackend):
 class QpaxBackend(QPBackend):
     """qpax primal-dual interior point, in JAX (jit/vmap/GPU).
 
-    Status SOLVED only if qpax reports convergence; the filter's residual
+    ``tol`` bounds qpax's KKT residual; with hundreds of rows it stalls near
+    1e-7, so the default is 1e-6 (measured on the pendulum filter: within
+    1e-4 of the exact solvers, feasible to 1e-7). Status SOLVED only if qpax reports convergence; the filter's residual
     check then decides feasibility (an interior point method does not certify
     infeasibility, it fails to converge: reported as FAILED).
     """
@@ -104,7 +106,7 @@ class QpaxBackend(QPBackend):
     name = "qpax"
     in_jax = True
 
-    def __init__(self, tol: float = 1e-10, max_iter: int = 50):
+    def __init__(self, tol: float = 1e-6, max_iter: int = 60):
         try:
             import qpax
         except ImportError as e:
@@ -117,10 +119,18 @@ class QpaxBackend(QPBackend):
         eye = jnp.eye(m)
         G = jnp.concatenate([-A, eye, -eye], 0)
         h = jnp.concatenate([-l, ub, -lb])
-        # Rows with |A_i| = 0 and l_i <= 0 are always satisfied; scale rows for conditioning.
-        scale = jnp.maximum(jnp.linalg.norm(G, axis=1), 1e-12)
+        # Unit-norm rows for conditioning; rows with G_i = 0 either always hold
+        # (h_i >= 0: replaced by 0 <= 1) or make the QP infeasible (kept).
+        norm = jnp.linalg.norm(G, axis=1)
+        zero = norm <= 1e-9
+        scale = jnp.where(zero, 1.0, norm)
+        h = jnp.where(zero & (h >= 0), 1.0, h / scale)
+        # Rows slack everywhere on the box are redundant; capping their h at a
+        # bound of |G_i u| over the box keeps them redundant and the IPM well scaled.
+        reach = jnp.sum(jnp.abs(G / scale[:, None]) * jnp.maximum(jnp.abs(lb), jnp.abs(ub)), axis=1) + 1.0
+        h = jnp.minimum(h, reach)
         x, _, _, _, conv, iters = self._qpax.solve_qp(
-            H, c, jnp.zeros((0, m)), jnp.zeros(0), G / scale[:, None], h / scale,
+            H, c, jnp.zeros((0, m)), jnp.zeros(0), G / scale[:, None], h,
             solver_tol=self.tol, max_iter=self.max_iter,
         )
         status = jnp.where(conv, QPStatus.SOLVED, QPStatus.FAILED)
