@@ -178,8 +178,7 @@ def test_backends_agree_on_the_pendulum(pend, filt, qp):
         u2, i2 = other(x, ud)
         if i1.status == sf.FilterStatus.OK and i2.status == sf.FilterStatus.OK:
             n_ok += 1
-            # daqp is exact to its tolerance; qpax stops at a KKT residual of 1e-6 (see QpaxBackend)
-            assert abs(u1[0] - u2[0]) < (1e-6 if qp == "daqp" else 1e-3)
+            assert abs(u1[0] - u2[0]) < 1e-6
         elif qp == "daqp":  # an active-set solver certifies infeasibility like the exact solve
             assert i1.status == i2.status
     assert n_ok > 10

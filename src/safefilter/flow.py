@@ -118,10 +118,13 @@ def sensitivity(f_cl: Callable, x0: Array, dt: float, steps: int, method: str = 
 
 
 def rollout_observe(f_cl: Callable, x0: Array, directions: Array, dt: float, steps: int, observe: Callable,
-                    stride: int = 1, method: str = "rk4"):
+                    stride: int = 1, method: str = "rk4", reduce: Callable | None = None):
     """Roll out the flow and sensitivities, applying ``observe(x, V)`` at t_k = k stride dt.
 
-    Returns (observations stacked over k = 0..steps/stride, (x_T, V_T)).
+    Returns (observations, (x_T, V_T)). Without ``reduce`` the observations
+    are stacked over k = 0..steps/stride; with ``reduce(acc, obs) -> acc`` they
+    are folded into a running accumulator instead (nothing is stored per step;
+    ``reduce(None, obs)`` starts the accumulator).
     Observing inside the scan keeps the whole rollout plus constraint build in
     one loop: on XLA CPU every op outside a loop costs about a microsecond.
     """
@@ -130,11 +133,23 @@ def rollout_observe(f_cl: Callable, x0: Array, directions: Array, dt: float, ste
     def inner(z, _):
         return rk_step(F, z, dt, method), None
 
-    def body(z, _):
-        z = jax.lax.scan(inner, z, None, length=stride)[0] if stride > 1 else rk_step(F, z, dt, method)
-        return z, observe(*z)
+    def advance(z):
+        return jax.lax.scan(inner, z, None, length=stride)[0] if stride > 1 else rk_step(F, z, dt, method)
 
     z0 = (x0, directions)
-    zT, obs = jax.lax.scan(body, z0, None, length=steps // stride)
     first = observe(*z0)
+    if reduce is not None:
+        def body_r(carry, _):
+            z, acc = carry
+            z = advance(z)
+            return (z, reduce(acc, observe(*z))), None
+
+        (zT, acc), _ = jax.lax.scan(body_r, (z0, reduce(None, first)), None, length=steps // stride)
+        return acc, zT
+
+    def body(z, _):
+        z = advance(z)
+        return z, observe(*z)
+
+    zT, obs = jax.lax.scan(body, z0, None, length=steps // stride)
     return jax.tree.map(lambda a, b: jnp.concatenate([a[None], b], 0), first, obs), zT

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numbers
 from typing import Callable
 
 import jax
@@ -55,6 +56,31 @@ def _check_backup_set(backup_set: Set, safety: Set, n: int) -> None:
         )
 
 
+def _interval_fold(acc, obs):
+    """Fold rows a u >= l (one input) into (min h, lo, hi, infeasible-row indicator).
+
+    The feasible set of a one-input QP is the interval [lo, hi]; rows with
+    a ~ 0 are either always satisfied (l <= 0) or make it empty. Accepts an
+    observation (h, a (N, 1), l (N,)) or an accumulator as ``acc`` (None: start from obs).
+    """
+    def as_acc(t):
+        if len(t) == 4:
+            return t
+        h, a, l = t
+        a = a[:, 0]
+        tiny = jnp.abs(a) <= 1e-12
+        ratio = l / jnp.where(tiny, 1.0, a)
+        lo = jnp.max(jnp.where((a > 0) & ~tiny, ratio, -jnp.inf))
+        hi = jnp.min(jnp.where((a < 0) & ~tiny, ratio, jnp.inf))
+        bad = jnp.max(jnp.where(tiny, jnp.maximum(l - 1e-12 * (1.0 + jnp.abs(l)), 0.0), 0.0))
+        return jnp.min(h), lo, hi, bad
+
+    if acc is None:
+        return as_acc(obs)
+    (h1, lo1, hi1, b1), (h2, lo2, hi2, b2) = as_acc(acc), as_acc(obs)
+    return jnp.minimum(h1, h2), jnp.maximum(lo1, lo2), jnp.minimum(hi1, hi2), jnp.maximum(b1, b2)
+
+
 class ImplicitFilter(QPFilter):
     """Implicit safety filter: QP (10) over the sub-regulation map of the SBI S_T.
 
@@ -87,6 +113,8 @@ class ImplicitFilter(QPFilter):
         if integrator not in INTEGRATORS:
             raise ValueError(f"unknown integrator {integrator!r}; choose one of {INTEGRATORS}")
         self.integrator = integrator
+        if isinstance(stride, bool) or not isinstance(stride, numbers.Integral):
+            raise ValueError(f"stride must be a positive integer, got {stride!r}")
         stride = int(stride)
         if stride < 1 or self.steps % stride:
             raise ValueError(f"stride must be a positive divisor of the {self.steps} rollout steps, got {stride}")
@@ -111,6 +139,8 @@ class ImplicitFilter(QPFilter):
             self.margins = Margins(eps, np.full(n_s, np.nan), float("nan"), eta, False, 0)
         self.epsilon = self.margins.eps
         self._f_cl = system.closed_loop(backup)
+        # One input, exact solve, no relaxation: fold the rows into the interval as they are produced.
+        self._fold = system.m == 1 and relax is None and qp in ("auto", "interval")
         self._init_qp(qp, system.m)
 
     @property
@@ -124,19 +154,29 @@ class ImplicitFilter(QPFilter):
         D = jnp.concatenate([f0[:, None], g0], 1)  # (n, 1 + m): directions [f(x0), g(x0)]
         h_fn, J_fn = self.safety.h, jax.jacfwd(self.safety.h)
 
-        def observe(x, V):  # one constraint time t_k: rows of (21b)
+        def observe(x, V):  # one constraint time t_k: rows a u >= l of (21b)
             h = h_fn(x)
             dh = jnp.sum(J_fn(x)[:, :, None] * V[None, :, :], axis=1)  # (N_s, 1 + m) = grad h Q [f0 g0]
-            return h, dh[:, 1:], dh[:, 0] + self.alpha(h - self.epsilon)
+            return h, dh[:, 1:], -(dh[:, 0] + self.alpha(h - self.epsilon))
 
-        (h, a, free), (xT, VT) = rollout_observe(
-            self._f_cl, x0, D, self.dt, self.steps, observe, self.stride, self.integrator)
+        reduce = _interval_fold if self._fold else None
+        obs, (xT, VT) = rollout_observe(
+            self._f_cl, x0, D, self.dt, self.steps, observe, self.stride, self.integrator, reduce)
         hb = self.backup_set.h(xT)
         dhb = jnp.sum(jax.jacfwd(self.backup_set.h)(xT)[:, :, None] * VT[None, :, :], axis=1)  # (N_b, 1 + m)
-        A = jnp.concatenate([a.reshape(-1, s.m), dhb[:, 1:]], 0)
-        l = -jnp.concatenate([free.reshape(-1), dhb[:, 0] + self.alpha_b(hb)])
+        term = (hb, dhb[:, 1:], -(dhb[:, 0] + self.alpha_b(hb)))  # rows of (21a)
+        lb, ub = jnp.asarray(s.u_min), jnp.asarray(s.u_max)
+        if self._fold:
+            _, lo, hi, bad = _interval_fold(obs, term)
+            # the whole of (21) as the equivalent rows u >= lo, -u >= -hi, 0 u >= (infeasible ? bad : -1)
+            h, A = obs[0], jnp.array([[1.0], [-1.0], [0.0]])
+            l = jnp.stack([jnp.maximum(lo, lb[0]), -jnp.minimum(hi, ub[0]), jnp.where(bad > 0, bad, -1.0)])
+        else:
+            h, a, l = obs
+            A = jnp.concatenate([a.reshape(-1, s.m), term[1]], 0)
+            l = jnp.concatenate([l.reshape(-1), term[2]])
         return Assembly(
-            H=jnp.eye(s.m), c=-u_des, A=A, l=l, lb=jnp.asarray(s.u_min), ub=jnp.asarray(s.u_max),
+            H=jnp.eye(s.m), c=-u_des, A=A, l=l, lb=lb, ub=ub,
             u_fallback=s.clip(self.backup(x0)), h_min=jnp.min(h), h_backup_end=jnp.min(hb),
         )
 

@@ -94,47 +94,66 @@ class QuadprogBackend(QPBackend):
 
 
 class QpaxBackend(QPBackend):
-    """qpax primal-dual interior point, in JAX (jit/vmap/GPU).
+    """qpax primal-dual interior point, in JAX (jit/vmap/GPU), plus an active-set polish.
 
-    ``tol`` bounds qpax's KKT residual; with hundreds of rows it stalls near
-    1e-7, so the default is 1e-6 (measured on the pendulum filter: within
-    1e-4 of the exact solvers, feasible to 1e-7). Status SOLVED only if qpax reports convergence; the filter's residual
-    check then decides feasibility (an interior point method does not certify
-    infeasibility, it fails to converge: reported as FAILED).
+    qpax alone stops at a KKT residual near 1e-6 (it floors slacks and
+    multipliers at sqrt(eps)), so its answers are ~1e-6 off and it can report
+    non-convergence on easy problems. We therefore *polish*: take the rows
+    qpax finds active (z > s), solve the equality-constrained QP on them with
+    a few method-of-multipliers steps (m x m solves), and accept the result if
+    it is primal feasible and its multipliers are >= 0. That is a KKT
+    certificate, so the status is SOLVED when the polish is accepted or qpax
+    converged; FAILED otherwise (an interior point method does not certify
+    infeasibility).
     """
 
     name = "qpax"
     in_jax = True
 
-    def __init__(self, tol: float = 1e-6, max_iter: int = 60):
+    def __init__(self, tol: float = 1e-8, max_iter: int = 40, polish_rho: float = 1e8, polish_iters: int = 4):
         try:
             import qpax
         except ImportError as e:
             raise ImportError("the 'qpax' QP backend needs the qpax package: pip install qpax") from e
         self._qpax = qpax
         self.tol, self.max_iter = tol, max_iter
+        self.rho, self.polish_iters = polish_rho, polish_iters
 
     def solve(self, H, c, A, l, lb, ub) -> QPResult:
         m = H.shape[0]
         eye = jnp.eye(m)
-        G = jnp.concatenate([-A, eye, -eye], 0)
+        G = jnp.concatenate([-A, eye, -eye], 0)  # G x <= h
         h = jnp.concatenate([-l, ub, -lb])
         # Unit-norm rows for conditioning; rows with G_i = 0 either always hold
         # (h_i >= 0: replaced by 0 <= 1) or make the QP infeasible (kept).
         norm = jnp.linalg.norm(G, axis=1)
         zero = norm <= 1e-9
         scale = jnp.where(zero, 1.0, norm)
+        G = G / scale[:, None]
         h = jnp.where(zero & (h >= 0), 1.0, h / scale)
         # Rows slack everywhere on the box are redundant; capping their h at a
         # bound of |G_i u| over the box keeps them redundant and the IPM well scaled.
-        reach = jnp.sum(jnp.abs(G / scale[:, None]) * jnp.maximum(jnp.abs(lb), jnp.abs(ub)), axis=1) + 1.0
+        reach = jnp.sum(jnp.abs(G) * jnp.maximum(jnp.abs(lb), jnp.abs(ub)), axis=1) + 1.0
         h = jnp.minimum(h, reach)
-        x, _, _, _, conv, iters = self._qpax.solve_qp(
-            H, c, jnp.zeros((0, m)), jnp.zeros(0), G / scale[:, None], h,
-            solver_tol=self.tol, max_iter=self.max_iter,
-        )
-        status = jnp.where(conv, QPStatus.SOLVED, QPStatus.FAILED)
+        x, s, z, _, conv, iters = self._qpax.solve_qp(
+            H, c, jnp.zeros((0, m)), jnp.zeros(0), G, h, solver_tol=self.tol, max_iter=self.max_iter)
+        xp, ok = self._polish(H, c, G, h, x, s, z)
+        x = jnp.where(ok, xp, x)
+        status = jnp.where(ok | (conv == 1), QPStatus.SOLVED, QPStatus.FAILED)
         return QPResult(x, status.astype(jnp.int32), iters.astype(jnp.int32))
+
+    def _polish(self, H, c, G, h, x, s, z):
+        """Method of multipliers on the rows with z > s: min 1/2 x'Hx + c'x s.t. G_a x = h_a."""
+        w = (z > s).astype(H.dtype)
+        rho = self.rho
+        M = H + rho * (G.T * w) @ G
+        lam = z * w
+        for _ in range(self.polish_iters):
+            xk = jnp.linalg.solve(M, -c - G.T @ (w * (lam - rho * h)))
+            lam = w * (lam + rho * (G @ xk - h))
+        feas = jnp.max(G @ xk - h) <= 1e-9
+        dual = jnp.min(jnp.where(w > 0, lam, 0.0)) >= -1e-9
+        return xk, feas & dual & jnp.all(jnp.isfinite(xk))
 
 
 class IntervalBackend(QPBackend):

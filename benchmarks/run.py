@@ -1,0 +1,232 @@
+"""Benchmark suite: single-state filter latency vs a NumPy/SciPy baseline, QP
+backends, XLA tuning on/off, and the batched SBI. Writes BENCHMARKS.md.
+
+    taskset -c 0 .venv/bin/python benchmarks/run.py --out BENCHMARKS.md    (= make bench)
+
+Speed is reported as medians and p99 over many calls after warm-up, and as
+ratios against baselines measured in the same run (the machine is shared).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import safefilter as sf  # first: applies the XLA CPU option before JAX initialises
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).parent))
+from baseline_numpy import BaselineImplicitFilter  # noqa: E402
+
+from safefilter.apps import pendulum  # noqa: E402
+
+
+def timeit(fn, n: int, warmup: int = 50):
+    for _ in range(warmup):
+        fn()
+    ts = np.empty(n)
+    for i in range(n):
+        t0 = time.perf_counter()
+        fn()
+        ts[i] = time.perf_counter() - t0
+    return float(np.median(ts)), float(np.percentile(ts, 99))
+
+
+def states(n, seed=0):
+    """Random states in the safety box and commands (each call gets a different one)."""
+    rng = np.random.default_rng(seed)
+    return rng.uniform(-3.0, 3.0, (n, 2)), rng.uniform(-1.5, 1.5, (n, 1))
+
+
+def bench_filter(filt, n):
+    X, U = states(n)
+    it = iter(range(10**9))
+
+    def call():
+        i = next(it) % n
+        u, _ = filt(X[i], U[i])
+        return u
+
+    t0 = time.perf_counter()
+    filt(X[0], U[0])
+    first = time.perf_counter() - t0  # includes compilation (fresh filter)
+    med, p99 = timeit(call, n)
+    return {"median_us": med * 1e6, "p99_us": p99 * 1e6, "kHz": 1e-3 / med, "first_call_s": first}
+
+
+def bench_baseline(p, T, dt, eps, n):
+    b = BaselineImplicitFilter(p.backup_set.P, p.backup_set.level, T, dt, eps=eps, K=p.K)
+    X, U = states(n)
+    it = iter(range(10**9))
+
+    def call():
+        i = next(it) % n
+        return b(X[i], U[i][0])
+
+    med, p99 = timeit(call, n, warmup=3)
+    return {"median_us": med * 1e6, "p99_us": p99 * 1e6, "kHz": 1e-3 / med}, b
+
+
+def agreement(filt, base, n=200):
+    """Max |u_jax - u_baseline| over random states where both report OK."""
+    X, U = states(n, seed=5)
+    diffs, both = [], 0
+    for x, ud in zip(X, U):
+        u1, info = filt(x, ud)
+        u2, st = base(x, ud[0])
+        if info.status == 0 and st == "ok":
+            both += 1
+            diffs.append(abs(u1[0] - float(np.ravel(u2)[0])))
+    return (max(diffs) if diffs else float("nan")), both
+
+
+def bench_sbi(p, T, dt, num=200, reps=5):
+    _, _, G = sf.grid_2d(p.safety.lower, p.safety.upper, num)
+    G = jnp.asarray(G.reshape(-1, 2))
+    t0 = time.perf_counter()
+    sf.safe_backward_image(p.system, p.safety, p.backup, p.backup_set, T, dt, G).value.block_until_ready()
+    first = time.perf_counter() - t0
+    ts = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        sf.safe_backward_image(p.system, p.safety, p.backup, p.backup_set, T, dt, G).value.block_until_ready()
+        ts.append(time.perf_counter() - t0)
+    med = float(np.median(ts))
+    # baseline: a Python loop over states with the same compiled single-state function (1000 states)
+    f_cl = p.system.closed_loop(p.backup)
+    steps = int(round(T / dt))
+    one = jax.jit(lambda x: jnp.min(jax.vmap(p.safety.h)(sf.flow.integrate(f_cl, x, dt, steps))))
+    one(G[0]).block_until_ready()
+    k = 1000
+    t0 = time.perf_counter()
+    for i in range(k):
+        one(G[i]).block_until_ready()
+    loop_per_state = (time.perf_counter() - t0) / k
+    return {"grid": f"{num}x{num}", "T": T, "dt": dt, "median_s": med, "states_per_s": G.shape[0] / med,
+            "first_call_s": first, "python_loop_states_per_s": 1.0 / loop_per_state,
+            "batch_over_loop": (G.shape[0] / med) * loop_per_state}
+
+
+def untuned_subprocess(T, dt, n):
+    """The same filter in a process without the XLA loop option (it is read at JAX start-up)."""
+    code = (
+        "import sys, json; sys.path.insert(0, 'benchmarks'); import run; "
+        f"from safefilter.apps import pendulum; p = pendulum.make(); "
+        f"print(json.dumps(run.bench_filter(p.filter({T}, {dt}), {n})))"
+    )
+    env = dict(os.environ, SAFEFILTER_XLA_TUNING="0")
+    env.pop("XLA_FLAGS", None)
+    out = subprocess.run([sys.executable, "-W", "ignore", "-c", code], env=env, capture_output=True, text=True,
+                         cwd=Path(__file__).parent.parent, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def versions():
+    import scipy
+    import daqp  # noqa: F401
+    from importlib.metadata import version
+
+    v = {"python": platform.python_version(), "jax": jax.__version__, "numpy": np.__version__,
+         "scipy": scipy.__version__, "daqp": version("daqp"), "quadprog": version("quadprog")}
+    try:
+        v["qpax"] = version("qpax")
+    except Exception:
+        pass
+    return v
+
+
+def machine():
+    cpu = "unknown"
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    aff = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+    return f"{cpu}, {os.cpu_count()} cores, process pinned to cores {aff}, {platform.system()} {platform.machine()}"
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default=None, help="write a Markdown report here (e.g. BENCHMARKS.md)")
+    ap.add_argument("--calls", type=int, default=5000, help="timed calls per filter configuration")
+    ap.add_argument("--baseline-calls", type=int, default=200)
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+    res = {"machine": machine(), "versions": versions(), "xla_tuning": sf.xla_tuning_status(), "cases": {}}
+    p = pendulum.make((3.0, 3.0))
+    dt = 0.01
+    for T in (1.0, 5.0):
+        print(f"pendulum T = {T}: filter ...", flush=True)
+        filt = p.filter(T, dt)
+        r = bench_filter(filt, args.calls)
+        print(f"  {r['median_us']:.1f} us median", flush=True)
+        print("  NumPy/SciPy baseline ...", flush=True)
+        b, base = bench_baseline(p, T, dt, float(filt.epsilon[0]), args.baseline_calls)
+        diff, both = agreement(filt, base)
+        r |= {"baseline": b, "speedup_vs_baseline": b["median_us"] / r["median_us"],
+              "max_abs_diff_vs_baseline": diff, "agreement_states": both, "rows": filt.num_constraint_rows}
+        for qp in ("daqp", "qpax"):
+            print(f"  backend {qp} ...", flush=True)
+            r[f"qp_{qp}"] = bench_filter(p.filter(T, dt, qp=qp), max(500, args.calls // 5))
+        print("  without the XLA loop option (subprocess) ...", flush=True)
+        r["untuned"] = untuned_subprocess(T, dt, max(500, args.calls // 5))
+        res["cases"][f"pendulum_T{T:g}"] = r
+    print("SBI 200x200, T = 5 ...", flush=True)
+    res["sbi"] = bench_sbi(p, 5.0, dt)
+    res["peak_rss_MiB"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    if args.json:
+        Path(args.json).write_text(json.dumps(res, indent=2))
+    md = report(res)
+    print(md)
+    if args.out:
+        Path(args.out).write_text(md)
+
+
+def report(res) -> str:
+    L = ["# Benchmarks", "",
+         "Command: `make bench` = `taskset -c 0 .venv/bin/python benchmarks/run.py --out BENCHMARKS.md`",
+         "(one core of the machine; each filter call gets a different random state in the safety box",
+         "and a random command; medians and p99 over the timed calls after 50 warm-up calls).", "",
+         f"Machine: {res['machine']}  ", f"Versions: {res['versions']}  ",
+         f"XLA CPU loop option: {res['xla_tuning']}  ", f"Peak RSS of the run: {res['peak_rss_MiB']:.0f} MiB", "",
+         "## Pendulum implicit filter, single state (RK4, dt = 0.01, all rollout points kept)", "",
+         "| case | rows | median us | p99 us | kHz | first call (compile) s | NumPy/SciPy baseline median us | speed-up | max abs diff vs baseline |",
+         "|---|---|---|---|---|---|---|---|---|"]
+    for name, r in res["cases"].items():
+        L.append(f"| {name} | {r['rows']} | {r['median_us']:.1f} | {r['p99_us']:.1f} | {r['kHz']:.1f} | "
+                 f"{r['first_call_s']:.2f} | {r['baseline']['median_us']:.0f} | {r['speedup_vs_baseline']:.0f}x | "
+                 f"{r['max_abs_diff_vs_baseline']:.1e} ({r['agreement_states']} states) |")
+    L += ["", "Baseline: `benchmarks/baseline_numpy.py`, solve_ivp (RK45, rtol 1e-8) for rollout + full sensitivity,",
+          "quadprog for the QP, same constraints (21a)/(21b) and the same epsilon. The diff column compares the",
+          "two filters' outputs on 200 random states where both report success (RK4 vs RK45 rollouts).", "",
+          "## QP backends and XLA option (same filter, same run)", "",
+          "| case | interval (default, in-jit) median us | daqp (host) median us | qpax (in-JAX IPM) median us | no XLA loop option median us | XLA option speed-up |",
+          "|---|---|---|---|---|---|"]
+    for name, r in res["cases"].items():
+        L.append(f"| {name} | {r['median_us']:.1f} | {r['qp_daqp']['median_us']:.1f} | {r['qp_qpax']['median_us']:.1f} | "
+                 f"{r['untuned']['median_us']:.1f} | {r['untuned']['median_us'] / r['median_us']:.1f}x |")
+    s = res["sbi"]
+    L += ["", "## Batched safe backward image", "",
+          f"`safe_backward_image` on a {s['grid']} pendulum grid, T = {s['T']:g}, RK4 step {s['dt']:g} "
+          f"({int(round(s['T'] / s['dt']))} steps): median {s['median_s']:.3f} s = {s['states_per_s']:.3g} states/s "
+          f"(first call incl. compile {s['first_call_s']:.2f} s). A Python loop over states calling the same compiled "
+          f"single-state rollout: {s['python_loop_states_per_s']:.3g} states/s, so the batch path is "
+          f"{s['batch_over_loop']:.0f}x faster.", ""]
+    return "\n".join(L) + "\n"
+
+
+if __name__ == "__main__":
+    main()
