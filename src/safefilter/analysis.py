@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._config import ensure_x64
-from .flow import integrate
+from .flow import rk_step
 from .sets import Set, as_set
 from .systems import ControlAffine
 
@@ -120,7 +120,7 @@ def _steps(horizon: float, dt: float) -> int:
 
 
 def safe_backward_image(system: ControlAffine, safety: Set | Callable, backup: Callable, backup_set: Set | Callable,
-                        horizon: float, dt: float, grid, *, method: str = "rk4", chunk: int = 65536,
+                        horizon: float, dt: float, grid, *, method: str = "rk4", chunk: int = 4096,
                         progress: bool = False) -> SBIValues:
     """Evaluate the SBI S_T = R_T cap Omega_T (Def. 3) at every state of ``grid`` (shape (..., n)).
 
@@ -140,10 +140,14 @@ def safe_backward_image(system: ControlAffine, safety: Set | Callable, backup: C
 
     @jax.jit
     def values(X):
-        def one(x):
-            xs = integrate(f_cl, x, dt, steps, method)
-            hs = jax.vmap(safety.h)(xs)
-            return jnp.min(hs), jnp.min(backup_set.h(xs[-1]))
+        def one(x):  # running min of h along the rollout: nothing stored per step
+            def body(carry, _):
+                z, hmin = carry
+                z = rk_step(f_cl, z, dt, method)
+                return (z, jnp.minimum(hmin, jnp.min(safety.h(z)))), None
+
+            (xT, hmin), _ = jax.lax.scan(body, (x, jnp.min(safety.h(x))), None, length=steps)
+            return hmin, jnp.min(backup_set.h(xT))
 
         return jax.vmap(one)(X)
 

@@ -13,6 +13,9 @@ from dataclasses import dataclass
 import jax.numpy as jnp
 import numpy as np
 
+from ..backup import LinearBackup, LyapunovReport, lyapunov_backup_set
+from ..filters import ImplicitFilter
+from ..sets import Box, Ellipsoid
 from ..systems import ControlAffine
 
 U_MAX = 20.0
@@ -90,3 +93,331 @@ def system(P: Params | None = None, u_max: float = U_MAX) -> ControlAffine:
     P = Params() if P is None else P
     return ControlAffine(f=lambda x: drift(x, P), g=lambda x: input_matrix(x, P),
                          u_min=[-u_max], u_max=[u_max], n=4, name="segway")
+
+
+# ----------------------------------------------------------------------------- equilibrium, LQR
+
+def equilibrium_pitch(P: Params | None = None) -> float:
+    """psi_eq: f(x) = 0 at u = 0, v = psi_dot = 0 (brentq on f4 around the upright frame)."""
+    import scipy.optimize
+
+    P = Params() if P is None else P
+    f4 = lambda psi: float(drift(jnp.array([0.0, 0.0, psi, 0.0]), P)[3])  # noqa: E731
+    return float(scipy.optimize.brentq(f4, -1.0, 1.0, xtol=1e-15, rtol=4 * np.finfo(float).eps))
+
+
+def equilibrium(P: Params | None = None) -> np.ndarray:
+    """x_eq = [0, 0, psi_eq, 0]."""
+    return np.array([0.0, 0.0, equilibrium_pitch(P), 0.0])
+
+
+def lqr(sys: ControlAffine, x_eq, Q, R) -> tuple[np.ndarray, np.ndarray]:
+    """LQR about (x_eq, u = 0) from the autodiff linearisation: (K (m, n), P) with u = -K (x - x_eq)."""
+    import scipy.linalg
+
+    A, B = sys.linearize(np.asarray(x_eq, float), np.zeros(sys.m))
+    Q = np.atleast_2d(np.asarray(Q, float))
+    R = np.atleast_2d(np.asarray(R, float))
+    P = scipy.linalg.solve_continuous_are(A, B, Q, R)
+    K = np.linalg.solve(R, B.T @ P)
+    return K, 0.5 * (P + P.T)
+
+
+# ----------------------------------------------------------------------------- safety set, backup
+
+#: The published backup gain of the authors' simulator: u = K_b (x - x_eq).
+PUBLISHED_K = (44.7214, 44.6528, 150.1612, 37.6492)
+#: LQR weights of the library-computed backup law (see make()).
+Q_BACKUP = (1.0, 10.0, 100.0, 10.0)
+R_BACKUP = 0.1
+P_MAX = 1.0  # |p| <= 1 m
+PSI_MAX = np.pi / 6  # |psi| <= pi/6, psi measured from the upright frame (model coordinates)
+V_MAX = 3.0  # |v| <= 3 m/s: sampling domain only (not a constraint)
+W_MAX = 5.0  # |psi_dot| <= 5 rad/s: sampling domain only
+
+
+def safety_set(p_max: float = P_MAX, psi_max: float = PSI_MAX) -> Box:
+    """|p| <= p_max, |psi| <= psi_max, velocities free.
+
+    psi is the model's pitch, measured from the upright *frame* (the paper's
+    "relative to upright"), not from the equilibrium pitch psi_eq ~= 0.138:
+    the set is asymmetric about the balance point (0.385 rad of margin
+    forward, 0.662 rad backward).
+    """
+    inf = np.inf
+    return Box([-p_max, -inf, -psi_max, -inf], [p_max, inf, psi_max, inf])
+
+
+def sampling_domain(safety: Box, v_max: float = V_MAX, w_max: float = W_MAX) -> tuple[np.ndarray, np.ndarray]:
+    """The safety box with finite velocity bounds, for the filter's sampled checks (Theorem 1 margin, u_b in U)."""
+    lo, hi = safety.bounds()
+    lo, hi = lo.copy(), hi.copy()
+    lo[1], hi[1], lo[3], hi[3] = -v_max, v_max, -w_max, w_max
+    return lo, hi
+
+
+def exact_inside_level(P: np.ndarray, center: np.ndarray, box: Box) -> float:
+    """Largest c with {(x-c0)^T P (x-c0) <= c} inside the box, exactly (support function of the ellipsoid)."""
+    Pi = np.linalg.inv(P)
+    out = np.inf
+    for j in range(box.n):
+        for b, sgn in ((box.lower[j], -1.0), (box.upper[j], 1.0)):
+            if np.isfinite(b):
+                d = sgn * (b - center[j])
+                out = min(out, max(d, 0.0) ** 2 / Pi[j, j])
+    return float(out)
+
+
+@dataclass(frozen=True)
+class Segway:
+    """Everything the Segway example needs, built consistently (see make())."""
+
+    system: ControlAffine
+    params: Params
+    x_eq: np.ndarray
+    safety: Box
+    domain: tuple
+    backup: object  # saturated linear law
+    K: np.ndarray  # backup gain, u_b = sat(-K (x - x_eq))
+    backup_set: Ellipsoid
+    report: LyapunovReport
+    lyapunov_Q: np.ndarray
+    level_clipped: bool  # True if the sampled level exceeded the exact box bound and was reduced
+
+    @property
+    def psi_eq(self) -> float:
+        return float(self.x_eq[2])
+
+    def filter(self, horizon: float = 1.0, dt: float = 0.01, **kw) -> ImplicitFilter:
+        kw.setdefault("domain", self.domain)
+        return ImplicitFilter(self.system, self.safety, self.backup, self.backup_set, horizon, dt, **kw)
+
+
+def make(backup: str = "lqr", Q=Q_BACKUP, R: float = R_BACKUP, *, P: Params | None = None,
+         p_max: float = P_MAX, psi_max: float = PSI_MAX, v_max: float = V_MAX, w_max: float = W_MAX,
+         lyapunov_Q=None, samples: int = 2048, seed: int = 0) -> Segway:
+    """Segway with a saturated LQR backup law and a Lyapunov backup set.
+
+    backup="lqr": K from the ARE of the autodiff linearisation at x_eq with
+    weights Q = diag(Q), R (default Q = diag(1, 10, 100, 10), R = 0.1:
+    closed-loop poles -12.6, -3.24, -1.06, -0.33, all real).
+    backup="published": the authors' gain, u = K_b (x - x_eq), i.e. K = -K_b.
+
+    The backup set is safefilter.lyapunov_backup_set with the Lyapunov
+    equation's right-hand side ``lyapunov_Q``; default Q + K^T R K, for which
+    P is the ARE solution (the LQR cost-to-go; with the published gain the
+    same expression with the default Q, R is used). Its level sets are far
+    larger than those of Q = I here (level p-extent at rest ~0.85 m vs ~0.15 m).
+    """
+    P = Params() if P is None else P
+    sys = system(P)
+    x_eq = equilibrium(P)
+    safety = safety_set(p_max, psi_max)
+    Qm = np.diag(np.asarray(Q, float)) if np.ndim(Q) == 1 else np.asarray(Q, float)
+    Rm = np.atleast_2d(float(R))
+    if backup == "lqr":
+        K, _ = lqr(sys, x_eq, Qm, Rm)
+    elif backup == "published":
+        K = -np.asarray(PUBLISHED_K, float)[None, :]
+    else:
+        raise ValueError(f"backup must be 'lqr' or 'published', got {backup!r}")
+    law = LinearBackup(K, x_ref=x_eq).saturated(sys)
+    LQ = Qm + K.T @ Rm @ K if lyapunov_Q is None else np.asarray(lyapunov_Q, float)
+    bset, rep = lyapunov_backup_set(sys, law, safety, x_eq, Q=LQ, samples=samples, seed=seed)
+    # The library finds the safety-limited level by sampling the boundary (2048 points on S^3
+    # here), which can miss the extreme points by ~1%; for a box it is known exactly.
+    c_box = exact_inside_level(bset.P, x_eq, safety)
+    clipped = bset.level > 0.999 * c_box
+    if clipped:
+        bset = Ellipsoid(bset.P, 0.999 * c_box, x_eq)
+    return Segway(sys, P, x_eq, safety, sampling_domain(safety, v_max, w_max), law, K, bset, rep, LQ, clipped)
+
+
+# ----------------------------------------------------------------------------- Fig. 13 scenario
+
+#: Commanded positions (t_start s, p_ref m): inside (0.5), outside (1.5), inside (-0.5), then outside and
+#: aggressive (-3: a 2.5 m step saturates the nominal LQR long enough that, unfiltered, the Segway falls).
+SCHEDULE = ((0.0, 0.0), (2.0, 0.5), (7.0, 1.5), (13.0, -0.5), (19.0, -3.0))
+DURATION = 26.0
+FELL = np.pi / 2  # |psi - psi_eq| beyond this: fallen over
+
+
+@dataclass(frozen=True)
+class Tracker:
+    """Nominal LQR tracking a piecewise-constant position: u_des = clip(-K (x - [p_ref(t), 0, psi_eq, 0]))."""
+
+    K: np.ndarray  # (1, 4)
+    x_eq: np.ndarray
+    schedule: tuple  # ((t_start, p_ref), ...), t_start increasing, first 0
+    u_max: float = U_MAX
+
+    def p_ref(self, t):
+        ts = np.array([s[0] for s in self.schedule])
+        ps = np.array([s[1] for s in self.schedule])
+        return ps[np.clip(np.searchsorted(ts, np.asarray(t) + 1e-9, side="right") - 1, 0, None)]
+
+    def __call__(self, t, x):
+        ref = self.x_eq.copy()
+        ref[0] = self.p_ref(t)
+        u = -self.K @ (np.asarray(x) - ref)
+        return np.clip(u, -self.u_max, self.u_max)
+
+
+def nominal(seg: Segway, schedule=SCHEDULE, K=None) -> Tracker:
+    """The nominal controller: default gain the published K_b (more aggressive than the backup law)."""
+    K = -np.asarray(PUBLISHED_K, float)[None, :] if K is None else np.atleast_2d(np.asarray(K, float))
+    return Tracker(K, seg.x_eq, tuple((float(t), float(p)) for t, p in schedule), float(seg.system.u_max[0]))
+
+
+def random_schedule(seed: int, duration: float, hold=(1.0, 4.0), p_range=(-2.5, 2.5)) -> tuple:
+    """A random piecewise-constant command (hold times and positions uniform)."""
+    rng = np.random.default_rng(seed)
+    t, out = 0.0, []
+    while t < duration:
+        out.append((t, float(rng.uniform(*p_range))))
+        t += float(rng.uniform(*hold))
+    return tuple(out)
+
+
+def fall_index(seg: Segway, x: np.ndarray) -> int | None:
+    """First sample with |psi - psi_eq| > pi/2, or None."""
+    bad = np.nonzero(np.abs(x[:, 2] - seg.psi_eq) > FELL)[0]
+    return int(bad[0]) if bad.size else None
+
+
+def run(seg: Segway, filt=None, schedule=SCHEDULE, duration: float = DURATION, dt: float = 0.01,
+        substeps: int = 4, x0=None, K_nom=None):
+    """Simulate the tracking scenario; filt = None: the nominal LQR alone (clipped to |u| <= 20)."""
+    from ..sim import simulate
+
+    tr = nominal(seg, schedule, K_nom)
+    x0 = seg.x_eq if x0 is None else np.asarray(x0, float)
+    return simulate(seg.system, filt, x0, duration, dt, nominal=tr, substeps=substeps), tr
+
+
+def summarize_run(seg: Segway, res, tr: Tracker, settle: float = 3.0) -> dict:
+    """Extremes, safety violation, fall and tracking error of one run (statistics up to a fall)."""
+    x, t = res.x, res.t
+    k_fall = fall_index(seg, x)
+    end = len(t) if k_fall is None else k_fall + 1
+    xs = x[:end]
+    lo, hi = seg.safety.lower, seg.safety.upper
+    viol = max(float(np.max(lo[0] - xs[:, 0])), float(np.max(xs[:, 0] - hi[0])),
+               float(np.max(lo[2] - xs[:, 2])), float(np.max(xs[:, 2] - hi[2])))
+    # tracking error where the command is inside the safety set, `settle` s after each command change
+    ts = np.array([s[0] for s in tr.schedule])
+    pr = tr.p_ref(t[:end])
+    since = t[:end] - ts[np.searchsorted(ts, t[:end] + 1e-9, side="right") - 1]
+    sel = (np.abs(pr) <= hi[0]) & (since >= settle)
+    err = np.abs(xs[:, 0] - pr)[sel]
+    d = {
+        "p_min": float(xs[:, 0].min()), "p_max": float(xs[:, 0].max()),
+        "psi_min": float(xs[:, 2].min()), "psi_max": float(xs[:, 2].max()),
+        "max_violation": viol, "left_safety_set": bool(viol > 1e-6),
+        "fell": k_fall is not None, "fall_time": None if k_fall is None else float(t[k_fall]),
+        "tracking_err_inside_rms": float(np.sqrt(np.mean(err ** 2))) if err.size else float("nan"),
+        "tracking_err_inside_max": float(err.max()) if err.size else float("nan"),
+        "u_abs_max": float(np.abs(res.u[:max(end - 1, 1)]).max()),
+    }
+    if res.info is not None:
+        d["status_counts"] = res.status_counts()
+        d["h_min_min"] = float(np.min(res.info.h_min))
+    return d
+
+
+def scenario(seg: Segway | None = None, horizon: float = 1.0, dt: float = 0.01, schedule=SCHEDULE,
+             duration: float = DURATION, substeps: int = 4, **filter_kw):
+    """Both runs of Fig. 13: returns (seg, filt, (res_nominal, res_filtered), tracker)."""
+    seg = make() if seg is None else seg
+    filt = seg.filter(horizon, dt, **filter_kw)
+    r0, tr = run(seg, None, schedule, duration, dt, substeps)
+    r1, _ = run(seg, filt, schedule, duration, dt, substeps)
+    return seg, filt, (r0, r1), tr
+
+
+def figure13(out_dir, seg: Segway | None = None, schedule=SCHEDULE, duration: float = DURATION,
+             horizon: float = 1.0, dt: float = 0.01, substeps: int = 4) -> dict:
+    """Fig. 13: position, pitch and input vs time with and without the filter; writes fig13_segway.png."""
+    import time
+    from pathlib import Path
+
+    from .. import plot
+
+    seg = make() if seg is None else seg
+    filt = seg.filter(horizon, dt)
+    r0, tr = run(seg, None, schedule, duration, dt, substeps)
+    t0 = time.perf_counter()
+    r1, _ = run(seg, filt, schedule, duration, dt, substeps)
+    wall = time.perf_counter() - t0
+    d = {"without_filter": summarize_run(seg, r0, tr), "with_filter": summarize_run(seg, r1, tr)}
+    d["setup"] = {
+        "psi_eq": seg.psi_eq, "backup_K": (-seg.K[0]).tolist(), "nominal_K": (-tr.K[0]).tolist(),
+        "backup_set_level": float(seg.backup_set.level), "backup_set_verified": bool(seg.report.verified),
+        "epsilon": np.asarray(filt.epsilon).tolist(), "horizon": horizon, "dt": dt, "substeps": substeps,
+        "schedule": [list(s) for s in schedule], "duration": duration,
+        "filtered_run_wall_s": wall, "filtered_run_us_per_step": 1e6 * wall / (len(r1.t) - 1),
+    }
+
+    fig, axs = plot.figure(nrows=3, sharex=True, figsize=(8.0, 8.0))
+    k0 = fall_index(seg, r0.x)
+    e0 = len(r0.t) if k0 is None else k0 + 1
+    lbl0 = "without filter" + ("" if k0 is None else f" (falls at t = {r0.t[k0]:.2f} s)")
+    c0, c1 = "tab:red", "tab:blue"
+    ax = axs[0]
+    ax.step(r1.t, tr.p_ref(r1.t), where="post", color="0.5", lw=1.2, label="commanded $p_{ref}$")
+    ax.plot(r0.t[:e0], r0.x[:e0, 0], color=c0, label=lbl0)
+    ax.plot(r1.t, r1.x[:, 0], color=c1, label="with implicit filter")
+    for b in (seg.safety.lower[0], seg.safety.upper[0]):
+        ax.axhline(b, color="k", ls="--", lw=1.0)
+    ax.set_ylabel("position p [m]")
+    ax.legend(loc="lower left", fontsize=8)
+    ax = axs[1]
+    ax.plot(r0.t[:e0], r0.x[:e0, 2], color=c0)
+    ax.plot(r1.t, r1.x[:, 2], color=c1)
+    for b in (seg.safety.lower[2], seg.safety.upper[2]):
+        ax.axhline(b, color="k", ls="--", lw=1.0, label=None)
+    ax.axhline(seg.psi_eq, color="0.5", ls=":", lw=1.0, label=r"$\psi_{eq}$")
+    ax.set_ylim(-1.2, 1.2)
+    ax.set_ylabel(r"pitch $\psi$ [rad]")
+    ax.legend(loc="lower left", fontsize=8)
+    ax = axs[2]
+    ax.plot(r0.t[:e0 - 1], r0.u[:e0 - 1, 0], color=c0, lw=0.8)
+    ax.plot(r1.t[:-1], r1.u_des[:, 0], color=c1, lw=0.6, alpha=0.35, label="$u_{des}$ (with filter)")
+    ax.plot(r1.t[:-1], r1.u[:, 0], color=c1, lw=0.8, label="$u_{act}$ (with filter)")
+    for b in (seg.system.u_min[0], seg.system.u_max[0]):
+        ax.axhline(b, color="k", ls="--", lw=1.0)
+    ax.set_ylabel("input u [A]")
+    ax.set_xlabel("t [s]")
+    ax.legend(loc="lower left", fontsize=8)
+    if k0 is not None:
+        for ax in axs:
+            ax.axvline(r0.t[k0], color=c0, ls=":", lw=1.0)
+    axs[0].set_title(f"Segway, implicit filter T = {horizon:g} s, dt = {dt:g} s (dashed: safety set / input bounds)")
+    path = plot.save(fig, Path(out_dir) / "fig13_segway.png")
+    d["figure"] = str(path)
+    return d
+
+
+def summary_text(d: dict) -> str:
+    """Human-readable summary of figure13()'s dict."""
+    s = d["setup"]
+    lines = [
+        "Segway (paper Sec. VII-A, Fig. 13)",
+        f"  psi_eq = {s['psi_eq']:.6f} rad; backup u_b = sat(K_b (x - x_eq)), K_b = "
+        f"{np.round(s['backup_K'], 4).tolist()}; nominal gain {np.round(s['nominal_K'], 4).tolist()}",
+        f"  backup set level {s['backup_set_level']:.4g} (verified={s['backup_set_verified']}); "
+        f"Theorem 1 eps = {np.round(s['epsilon'], 4).tolist()}; T = {s['horizon']:g} s, dt = {s['dt']:g} s",
+        f"  command schedule (t, p_ref): {s['schedule']} over {s['duration']:g} s",
+    ]
+    for key in ("without_filter", "with_filter"):
+        r = d[key]
+        lines.append(
+            f"  {key.replace('_', ' ')}: p in [{r['p_min']:.3f}, {r['p_max']:.3f}], psi in "
+            f"[{r['psi_min']:.3f}, {r['psi_max']:.3f}], left safety set: {r['left_safety_set']} "
+            f"(max violation {r['max_violation']:.3g}), fell: {r['fell']}"
+            + ("" if r["fall_time"] is None else f" at t = {r['fall_time']:.2f} s")
+            + f", tracking error (command inside, settled) rms {r['tracking_err_inside_rms']:.3g} m "
+            f"max {r['tracking_err_inside_max']:.3g} m"
+            + (f", status {r['status_counts']}" if "status_counts" in r else ""))
+    lines.append(f"  filtered run: {s['filtered_run_us_per_step']:.0f} us per control step (filter + plant)")
+    return "\n".join(lines)

@@ -38,7 +38,7 @@ class FilterInfo(NamedTuple):
     slack: Array  # relaxation used (0 unless RELAXED)
     h_min: Array  # min over the backup rollout of h_i (eq. 17); explicit filters: min_i h_i(x)
     h_backup_end: Array  # h_b(x_T) at the end of the rollout (eq. 14); +inf for explicit filters
-    n_active: Array  # constraint rows active (within tolerance) at the returned u
+    n_active: Array  # constraints active at the returned u: QP rows and input bounds
     qp_iterations: Array  # solver iterations (0 for the closed-form interval solve)
     u_backup: Array  # u_b(x), the fallback input
 
@@ -109,7 +109,8 @@ def _finish(xp, asm, z, qp_status, m, relaxed=None):
     lo, hi = asm.lb[:m], asm.ub[:m]
     u = xp.clip(xp.where(xp.isfinite(u), u, 0.5 * (lo + hi)), lo, hi)
     z_out = xp.concatenate([u, z[m:]])
-    n_active = xp.sum(xp.abs((l - xp.sum(A * z_out, axis=1)) / scale) <= 1e-6)
+    n_active = (xp.sum(xp.abs((l - xp.sum(A * z_out, axis=1)) / scale) <= 1e-6)
+                + xp.sum(xp.abs(u - lo) <= 1e-9) + xp.sum(xp.abs(u - hi) <= 1e-9))
     return u, status, slack, n_active, z_out
 
 

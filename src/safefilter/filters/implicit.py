@@ -14,7 +14,7 @@ from ..flow import INTEGRATORS, rollout_observe
 from ..qp import interval_relaxed_solve
 from ..sets import Set, as_set
 from ..systems import ControlAffine
-from .base import Assembly, QPFilter, class_k
+from .base import Assembly, FilterStatus, QPFilter, class_k
 
 
 def _check_backup_law(system: ControlAffine, backup, safety: Set, domain) -> None:
@@ -179,6 +179,23 @@ class ImplicitFilter(QPFilter):
             H=jnp.eye(s.m), c=-u_des, A=A, l=l, lb=lb, ub=ub,
             u_fallback=s.clip(self.backup(x0)), h_min=jnp.min(h), h_backup_end=jnp.min(hb),
         )
+
+    def _step(self, x0, u_des):
+        if not self._fold:
+            return super()._step(x0, u_des)
+        # One input, folded rows: the exact QP answer is clip(u_des, lo, hi); a
+        # dedicated finish keeps the compiled call to a handful of ops.
+        asm = self._assemble(x0, u_des)
+        lo, hi, bad = asm.l[0], -asm.l[1], asm.l[2]
+        finite = jnp.isfinite(lo) & jnp.isfinite(hi) & jnp.isfinite(bad)
+        feasible = finite & (bad < 0) & (lo <= hi)
+        u_qp = jnp.clip(u_des, lo, hi)
+        u = jnp.where(feasible, u_qp, asm.u_fallback)
+        u = jnp.clip(jnp.where(jnp.isfinite(u), u, 0.5 * (asm.lb + asm.ub)), asm.lb, asm.ub)
+        status = jnp.where(feasible, FilterStatus.OK,
+                           jnp.where(finite, FilterStatus.FALLBACK_INFEASIBLE, FilterStatus.FALLBACK_NONFINITE))
+        n_active = jnp.where(feasible, (u_qp[0] == lo).astype(jnp.int32) + (u_qp[0] == hi), 0)
+        return u, self._info(jnp, asm, status, 0.0, n_active, 0)
 
     def _relaxed(self, asm):
         if self.relax is None:
