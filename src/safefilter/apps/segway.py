@@ -1,9 +1,29 @@
 """Planar Segway (two-wheeled inverted pendulum), paper Sec. VII-A and Fig. 13.
 
-Model: /work/shared/models/segway.md (identified parameters of the research
-Segway published with the authors' simulator). State x = [p, v, psi, psi_dot]
-(position m, velocity m/s, pitch rad, pitch rate rad/s), input the motor
-current u (A), |u| <= 20.
+Model: the identified planar Segway of the authors' public simulator (written
+out in plain math in the project's shared notes, segway.md). State
+x = [p, v, psi, psi_dot] (position m, velocity m/s, pitch rad, pitch rate
+rad/s), input the motor current u (A), |u| <= 20. f and g are jax.numpy, so
+every Jacobian (linearisation, filter sensitivities) comes from autodiff.
+
+Choices made here (see docs/segway.md for the numbers):
+
+* pitch psi is the model's, measured from the upright *frame*; the balance
+  point is psi_eq = atan2(-a2, c2) ~= 0.13832 (found with brentq on f4). The
+  safety set |p| <= 1, |psi| <= pi/6 uses that same psi ("relative to
+  upright", as in the paper), so it is asymmetric about psi_eq.
+* backup law: LQR about x_eq from the autodiff linearisation with
+  Q = diag(1, 10, 100, 10), R = 0.1 (poles -12.6, -3.24, -1.06, -0.33, all
+  real: no overshoot), smoothly saturated into |u| <= 20; or the published
+  gain (make(backup="published")).
+* backup set: safefilter.lyapunov_backup_set with P the ARE solution
+  (Lyapunov right-hand side Q + K^T R K), which gives a far larger level set
+  than Q = I; the level is capped by the exact box bound (support function).
+* the safety box is unbounded in v and psi_dot, so the filter's sampled
+  checks (Theorem 1 margin, u_b in U) run on a domain with |v| <= 3 m/s,
+  |psi_dot| <= 5 rad/s (``Segway.domain``).
+* Fig. 13 nominal controller: the published gain (stiffer than the backup
+  law), tracking a piecewise-constant position command.
 """
 
 from __future__ import annotations
@@ -193,7 +213,7 @@ class Segway:
         return ImplicitFilter(self.system, self.safety, self.backup, self.backup_set, horizon, dt, **kw)
 
 
-def make(backup: str = "lqr", Q=Q_BACKUP, R: float = R_BACKUP, *, P: Params | None = None,
+def make(backup: str = "lqr", Q=Q_BACKUP, R: float = R_BACKUP, *, model: Params | None = None,
          p_max: float = P_MAX, psi_max: float = PSI_MAX, v_max: float = V_MAX, w_max: float = W_MAX,
          lyapunov_Q=None, samples: int = 2048, seed: int = 0) -> Segway:
     """Segway with a saturated LQR backup law and a Lyapunov backup set.
@@ -208,8 +228,9 @@ def make(backup: str = "lqr", Q=Q_BACKUP, R: float = R_BACKUP, *, P: Params | No
     P is the ARE solution (the LQR cost-to-go; with the published gain the
     same expression with the default Q, R is used). Its level sets are far
     larger than those of Q = I here (level p-extent at rest ~0.85 m vs ~0.15 m).
+    ``model``: other parameters (e.g. params(mb=50.0)) for the filter's model.
     """
-    P = Params() if P is None else P
+    P = Params() if model is None else model
     sys = system(P)
     x_eq = equilibrium(P)
     safety = safety_set(p_max, psi_max)
@@ -295,7 +316,7 @@ def run(seg: Segway, filt=None, schedule=SCHEDULE, duration: float = DURATION, d
     return simulate(seg.system, filt, x0, duration, dt, nominal=tr, substeps=substeps), tr
 
 
-def summarize_run(seg: Segway, res, tr: Tracker, settle: float = 3.0) -> dict:
+def summarize_run(seg: Segway, res, tr: Tracker, settle: float = 4.0) -> dict:
     """Extremes, safety violation, fall and tracking error of one run (statistics up to a fall)."""
     x, t = res.x, res.t
     k_fall = fall_index(seg, x)
@@ -318,21 +339,14 @@ def summarize_run(seg: Segway, res, tr: Tracker, settle: float = 3.0) -> dict:
         "tracking_err_inside_rms": float(np.sqrt(np.mean(err ** 2))) if err.size else float("nan"),
         "tracking_err_inside_max": float(err.max()) if err.size else float("nan"),
         "u_abs_max": float(np.abs(res.u[:max(end - 1, 1)]).max()),
+        "v_abs_max": float(np.abs(xs[:, 1]).max()), "psi_dot_abs_max": float(np.abs(xs[:, 3]).max()),
+        # the Theorem 1 margin was sampled on seg.domain: did the run stay in it?
+        "inside_domain": bool(np.all((xs >= seg.domain[0] - 1e-9) & (xs <= seg.domain[1] + 1e-9))),
     }
     if res.info is not None:
         d["status_counts"] = res.status_counts()
         d["h_min_min"] = float(np.min(res.info.h_min))
     return d
-
-
-def scenario(seg: Segway | None = None, horizon: float = 1.0, dt: float = 0.01, schedule=SCHEDULE,
-             duration: float = DURATION, substeps: int = 4, **filter_kw):
-    """Both runs of Fig. 13: returns (seg, filt, (res_nominal, res_filtered), tracker)."""
-    seg = make() if seg is None else seg
-    filt = seg.filter(horizon, dt, **filter_kw)
-    r0, tr = run(seg, None, schedule, duration, dt, substeps)
-    r1, _ = run(seg, filt, schedule, duration, dt, substeps)
-    return seg, filt, (r0, r1), tr
 
 
 def figure13(out_dir, seg: Segway | None = None, schedule=SCHEDULE, duration: float = DURATION,
@@ -373,15 +387,17 @@ def figure13(out_dir, seg: Segway | None = None, schedule=SCHEDULE, duration: fl
     ax.legend(loc="lower left", fontsize=8)
     ax = axs[1]
     ax.plot(r0.t[:e0], r0.x[:e0, 2], color=c0)
+    if k0 is not None:
+        ax.plot(r0.t[k0], r0.x[k0, 2], "x", color=c0, ms=8, label=r"fallen: $|\psi - \psi_{eq}| > \pi/2$")
     ax.plot(r1.t, r1.x[:, 2], color=c1)
     for b in (seg.safety.lower[2], seg.safety.upper[2]):
         ax.axhline(b, color="k", ls="--", lw=1.0, label=None)
     ax.axhline(seg.psi_eq, color="0.5", ls=":", lw=1.0, label=r"$\psi_{eq}$")
-    ax.set_ylim(-1.2, 1.2)
+    ax.set_ylim(min(-1.0, seg.psi_eq - FELL - 0.2), 1.0)
     ax.set_ylabel(r"pitch $\psi$ [rad]")
     ax.legend(loc="lower left", fontsize=8)
     ax = axs[2]
-    ax.plot(r0.t[:e0 - 1], r0.u[:e0 - 1, 0], color=c0, lw=0.8)
+    ax.plot(r0.t[:e0 - 1], r0.u[:e0 - 1, 0], color=c0, lw=0.8, label="$u$ (without filter)")
     ax.plot(r1.t[:-1], r1.u_des[:, 0], color=c1, lw=0.6, alpha=0.35, label="$u_{des}$ (with filter)")
     ax.plot(r1.t[:-1], r1.u[:, 0], color=c1, lw=0.8, label="$u_{act}$ (with filter)")
     for b in (seg.system.u_min[0], seg.system.u_max[0]):
