@@ -12,11 +12,12 @@ from ._config import _apply_xla_tuning
 _apply_xla_tuning()  # before anything initialises a JAX backend; speed only, opt out: SAFEFILTER_XLA_TUNING=0
 
 from ._config import ensure_x64, xla_tuning_status  # noqa: E402
-from .analysis import Margins, SBIValues, grid_2d, safe_backward_image, theorem1_margins  # noqa: E402
+from .analysis import (Margins, SBIValues, SBRSValues, grid_2d, safe_backward_image,  # noqa: E402
+                       safe_backward_reachable_set, theorem1_margins)
 from .backup import (LinearBackup, LyapunovReport, SaturatedBackup, lyapunov_backup_set,  # noqa: E402
                      saturate, smooth_saturation)
-from .filters import (ExplicitCBFFilter, FilterInfo, FilterStatus, ImplicitFilter,  # noqa: E402
-                      RelaxedCBFFilter)
+from .filters import (ExplicitCBFFilter, FilterInfo, FilterStatus, FiniteTimeFilter, FiniteTimeInfo,  # noqa: E402
+                      ImplicitFilter, RelaxedCBFFilter)
 from .sets import Box, Ellipsoid, FunctionSet, Intersection, Set, as_set  # noqa: E402
 from .sim import SimResult, simulate, simulate_batch  # noqa: E402
 from .systems import ControlAffine  # noqa: E402
@@ -27,6 +28,7 @@ __all__ = [
     "ControlAffine", "Set", "Box", "Ellipsoid", "FunctionSet", "Intersection", "as_set",
     "LinearBackup", "SaturatedBackup", "saturate", "smooth_saturation", "lyapunov_backup_set", "LyapunovReport",
     "ExplicitCBFFilter", "RelaxedCBFFilter", "ImplicitFilter", "FilterInfo", "FilterStatus",
+    "FiniteTimeFilter", "FiniteTimeInfo", "safe_backward_reachable_set", "SBRSValues",
     "safe_backward_image", "SBIValues", "grid_2d", "theorem1_margins", "Margins",
     "simulate", "simulate_batch", "SimResult", "ensure_x64", "xla_tuning_status",
 ]

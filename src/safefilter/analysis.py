@@ -175,3 +175,64 @@ def grid_2d(lower, upper, num: int | tuple[int, int]) -> tuple[np.ndarray, np.nd
     ys = np.linspace(lower[1], upper[1], ny)
     X, Y = np.meshgrid(xs, ys)
     return X, Y, np.stack([X, Y], -1)
+
+
+class SBRSValues(NamedTuple):
+    """Safe backward reachable set (32) on a batch of states."""
+
+    time_to_safety: Array  # T_b(x) (28): 0 in S_b, inf if S_b is not reached within T
+    h_trajectory: Array  # min over [0, T] and i of h_i(phi_t(x)) (Omega_T, (13))
+    cos_transversality: Array  # cos~(x) (34) at the crossing (1 in S_b)
+    eps_b: float
+
+    @property
+    def inside(self) -> Array:
+        """In (32) (reached within T, safe, transversal), or already in S_b and safe."""
+        reach = jnp.isfinite(self.time_to_safety)
+        crossing_ok = (self.time_to_safety == 0) | (self.cos_transversality >= self.eps_b)
+        return reach & crossing_ok & (self.h_trajectory >= 0)
+
+
+def safe_backward_reachable_set(system: ControlAffine, safety, backup: Callable, backup_set, horizon: float,
+                                dt: float, grid, *, eps_b: float = 0.05, method: str = "rk4", chunk: int = 256,
+                                bisect_iters: int = 40, progress: bool = False) -> SBRSValues:
+    """Evaluate the safe backward reachable set (32) of Sec. IV at every state of ``grid`` (..., n)."""
+    from .filters.finite_time import time_to_safety
+
+    ensure_x64()
+    safety = as_set(safety, system.n)
+    backup_set = as_set(backup_set, system.n)
+    steps = _steps(horizon, dt)
+    grid = jnp.asarray(grid, dtype=jnp.float64)
+    f_cl = system.closed_loop(backup)
+    h_b = backup_set.h
+
+    def cos_at(y):
+        gh = jax.grad(lambda z: jnp.min(h_b(z)))(y)
+        fy = f_cl(y)
+        return jnp.sum(gh * fy) / (jnp.linalg.norm(gh) * jnp.linalg.norm(fy) + 1e-300)
+
+    @jax.jit
+    def values(X):
+        def one(x):
+            xs, _, hb, T_b, reached, x_bar, _, _ = time_to_safety(
+                f_cl, h_b, x, jnp.zeros((system.n, 1)), dt, steps, method, bisect_iters)
+            in_bs = hb[0] >= 0
+            T = jnp.where(in_bs, 0.0, jnp.where(reached, T_b, jnp.inf))
+            return T, jnp.min(jax.vmap(safety.h)(xs)), jnp.where(in_bs, 1.0, cos_at(x_bar))
+
+        return jax.vmap(one)(X)
+
+    X = grid.reshape(-1, system.n)
+    total = X.shape[0]
+    chunk = max(1, min(int(chunk), total))
+    pad = (-total) % chunk
+    X = jnp.concatenate([X, jnp.broadcast_to(X[:1], (pad, system.n))]) if pad else X
+    chunks = range(0, X.shape[0], chunk)
+    if progress:
+        from tqdm import tqdm
+
+        chunks = tqdm(chunks, desc="SBRS", unit="chunk")
+    out = [values(X[i:i + chunk]) for i in chunks]
+    T, hmin, cos = (jnp.concatenate([o[j] for o in out])[:total].reshape(grid.shape[:-1]) for j in range(3))
+    return SBRSValues(T, hmin, cos, float(eps_b))

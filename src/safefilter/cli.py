@@ -93,6 +93,45 @@ def cmd_demo(args) -> int:
     return 0
 
 
+def cmd_finite_time(args) -> int:
+    """Figs. 6 and 7 (Sec. IV-D): SBI vs safe backward reachable set; trajectories to both sides."""
+    import numpy as np
+
+    from .apps import pendulum as pd
+
+    out = _out(args.out)
+    p = pd.make_finite_time()
+    d = pd.figure6(p, out / "fig6_sbi_vs_sbrs.png", args.horizon, args.dt, args.grid)
+    runs = pd.figure7(p, out / "fig7_finite_time_trajectories.png", args.horizon, args.dt, args.duration)
+    lines = [f"Fig. 6 (T = {args.horizon:g}, grid {d['grid']} over {d['domain']}): {out / 'fig6_sbi_vs_sbrs.png'}",
+             f"  safe backward reachable set: {100 * d['sbrs_fraction']:.1f}% of the grid; "
+             f"SBI of Sec. III: {100 * d['sbi_fraction']:.2f}%",
+             f"Fig. 7: {out / 'fig7_finite_time_trajectories.png'}"]
+    for r in runs:
+        hb = 0.05**2 - (r.x[:, 0] - np.pi / 2) ** 2 >= 0
+        k = int(np.argmax(hb)) if hb.any() else len(hb)
+        before = r.x[:k + 1]
+        lines.append(f"  theta0 = {r.x[0, 0]:+.2f}: {'reached the hard stop at t = %.2f s' % r.t[k] if hb.any() else 'stayed'}"
+                     f"; min theta before = {before[:, 0].min():+.4f} (limit -pi/2 = {-np.pi / 2:+.4f}), "
+                     f"max |theta_dot| = {np.abs(before[:, 1]).max():.3f} (limit {np.pi / 3:.3f})")
+    text = "\n".join(lines) + "\n"
+    (out / "summary.txt").write_text(text)
+    print(text)
+    return 0
+
+
+def cmd_segway(args) -> int:
+    """Fig. 13 (Sec. VII-A): Segway tracking commanded positions, with and without the filter."""
+    from .apps import segway
+
+    out = _out(args.out)
+    d = segway.figure13(out)
+    text = segway.summary_text(d)
+    (out / "summary.txt").write_text(text + "\n")
+    print(text)
+    return 0
+
+
 def cmd_sbi(args) -> int:
     out = _out(args.out)
     lines: list[str] = []
@@ -135,6 +174,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("sim", help="closed-loop trajectories under the implicit filter (Fig. 5)")
     common(p, "out/sim")
     p.set_defaults(func=cmd_sim)
+    p = sub.add_parser("finite-time", help="finite-time safety (Sec. IV-D): Figs. 6 and 7")
+    common(p, "out/finite_time")
+    p.set_defaults(func=cmd_finite_time, horizon=11.0, duration=12.0)
+    p = sub.add_parser("segway", help="Segway (Sec. VII-A): Fig. 13 with and without the filter")
+    p.add_argument("--out", default="out/segway", help="output folder (default out/segway)")
+    p.set_defaults(func=cmd_segway)
     return ap
 
 

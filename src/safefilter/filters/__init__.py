@@ -2,6 +2,8 @@
 
 from .base import FilterInfo, FilterStatus, QPFilter
 from .explicit import ExplicitCBFFilter, RelaxedCBFFilter
+from .finite_time import FiniteTimeFilter, FiniteTimeInfo
 from .implicit import ImplicitFilter
 
-__all__ = ["FilterInfo", "FilterStatus", "QPFilter", "ExplicitCBFFilter", "RelaxedCBFFilter", "ImplicitFilter"]
+__all__ = ["FilterInfo", "FilterStatus", "QPFilter", "ExplicitCBFFilter", "RelaxedCBFFilter", "ImplicitFilter",
+           "FiniteTimeFilter", "FiniteTimeInfo"]

@@ -29,6 +29,8 @@ class FilterStatus(enum.IntEnum):
     FALLBACK_INFEASIBLE = 2  # QP infeasible: backup law u_b(x), clipped
     FALLBACK_SOLVER = 3  # solver failed / inaccurate / max iterations: backup law
     FALLBACK_NONFINITE = 4  # non-finite constraint data (e.g. rollout blew up): backup law
+    FALLBACK_NOT_REACHED = 5  # finite-time filter: backup set not reached within T: backup law
+    FALLBACK_TRANSVERSALITY = 6  # finite-time filter: transversality margin lost (cos~ < eps_b): backup law
 
 
 class FilterInfo(NamedTuple):
@@ -167,6 +169,8 @@ class QPFilter:
             self.step = None
             fn = lambda xu: self._assemble(*split(xu))  # noqa: E731
         self._packer = Packer(fn, xu)
+        self._fast_unpack = self.qp.in_jax and self._packer.treedef == jax.tree.structure(
+            (jnp.zeros(m), FilterInfo(*([0] * len(FilterInfo._fields)))))
         self._compiled = jax.jit(lambda xu: Packer.pack(fn(xu)))
 
     # -- pure JAX path ------------------------------------------------------
@@ -215,8 +219,10 @@ class QPFilter:
             self.system.check_input(u_des, "u_des")
             raise ValueError("x and u_des must be real-valued")  # pragma: no cover
         out = np.asarray(self._compiled(xu))
-        if self.qp.in_jax:
+        if self._fast_unpack:
             return _unpack_step(out, self._m)
+        if self.qp.in_jax:
+            return self._packer.unpack(out)
         return self._host_solve(self._packer.unpack(out))
 
 

@@ -38,15 +38,19 @@ def _check_backup_law(system: ControlAffine, backup, safety: Set, domain) -> Non
         )
 
 
-def _check_backup_set(backup_set: Set, safety: Set, n: int) -> None:
+def _check_backup_set(backup_set: Set, safety: Set, n: int, domain=None) -> None:
     """Error if no sampled point lies in both sets (S_b must sit inside the safety set)."""
-    lo, hi = backup_set.bounds()
-    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
-        lo, hi = safety.bounds()
-    pts = [0.5 * (lo + hi)]
-    if np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)):
-        rng = np.random.default_rng(3)
-        pts.append(lo + (hi - lo) * rng.random((4096, n)))
+    (blo, bhi), (slo, shi) = backup_set.bounds(), safety.bounds()
+    lo, hi = np.maximum(blo, slo), np.minimum(bhi, shi)
+    if domain is not None:
+        lo, hi = np.maximum(lo, domain[0]), np.minimum(hi, domain[1])
+    # unbounded directions: sample a window of +-10 around what is bounded
+    lo = np.where(np.isfinite(lo), lo, np.minimum(hi, 0.0) - 10.0)
+    hi = np.where(np.isfinite(hi), hi, np.maximum(lo, 0.0) + 10.0)
+    if np.any(lo > hi):
+        raise ValueError("the backup set does not intersect the safety set (their bounding boxes are disjoint)")
+    rng = np.random.default_rng(3)
+    pts = [0.5 * (lo + hi), lo + (hi - lo) * rng.random((4096, n))]
     X = jnp.asarray(np.vstack([np.atleast_2d(p) for p in pts]))
     both = jax.vmap(lambda x: (jnp.min(backup_set.h(x)) >= 0) & (jnp.min(safety.h(x)) >= 0))(X)
     if not bool(jnp.any(both)):
@@ -125,7 +129,7 @@ class ImplicitFilter(QPFilter):
             raise ValueError(f"relax must be a positive weight M or None, got {relax}")
         self.relax, self.max_slack = relax, float(max_slack)
         _check_backup_law(system, backup, self.safety, domain)
-        _check_backup_set(self.backup_set, self.safety, system.n)
+        _check_backup_set(self.backup_set, self.safety, system.n, domain)
         n_s = self.safety.num_constraints
         eta = stride * self.dt
         if isinstance(epsilon, str):

@@ -1,0 +1,200 @@
+"""Finite-time safety: the time-to-safety filter of paper Sec. IV, eqs. (28)-(35).
+
+The backup set S_b = {h_b >= 0} (one twice-differentiable function) need not
+be invariant under u_b: it only has to be *reached*. For x0 outside S_b:
+
+    T_b(x0)   first t with h_b(phi_t(x0)) = 0 (28), event refined by bisection
+              on an RK sub-step to dt / 2^bisect_iters;
+    x_bar     = phi_{T_b}(x0); Q_bar = D phi_{T_b}(x0) (directions [f0, g0]);
+    grad T_b . v = -grad h_b(x_bar) Q_bar v / (grad h_b(x_bar) . f_cl(x_bar))   (31);
+    cos~      = grad h_b . f_cl / (|grad h_b| |f_cl|) at x_bar                   (34),
+              differentiated through x_bar(x0) (total derivative Q_bar + f_cl grad T_b)
+              by forward-mode autodiff: this is where the Hessian of h_b enters;
+
+and the QP (10) is taken over the constraints (35):
+
+    grad h_i(x_k) Q(t_k) f0(u) + alpha(h_i(x_k) - eps_i) >= 0,   t_k <= T_b(x0)  (and at x_bar)
+    -grad T_b f0(u) + beta(T - T_b) >= 0
+    grad cos~ f0(u) + gamma(cos~ - eps_b) >= 0.
+
+In S_b (T_b = 0) only the current-state safety rows remain: u_des passes
+subject to staying in the safety set. Not reached within T, or cos~ < eps_b
+(outside C_T, (33)): the backup law, with status FALLBACK_NOT_REACHED /
+FALLBACK_TRANSVERSALITY. Theorem 2: from the safe backward reachable set
+(32) the state stays safe until it enters S_b, in finite time or never.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..analysis import Margins, _steps, theorem1_margins
+from ..flow import INTEGRATORS, rk_step, rollout, variational_field
+from ..qp import get_backend
+from ..sets import Set, as_set
+from ..systems import ControlAffine
+from .base import Assembly, FilterStatus, QPFilter, _finish, class_k
+from .implicit import _check_backup_law, _check_backup_set
+
+
+class FiniteTimeInfo(NamedTuple):
+    """FilterInfo's fields plus the time-to-safety diagnostics."""
+
+    status: jax.Array
+    slack: jax.Array
+    h_min: jax.Array  # min of h_i over the backup rollout up to T_b
+    h_backup_end: jax.Array  # h_b at x_bar (0 when reached) or at x_T
+    n_active: jax.Array
+    qp_iterations: jax.Array
+    u_backup: jax.Array
+    time_to_safety: jax.Array  # T_b(x0) (28); 0 in S_b; +inf if not reached within T
+    cos_transversality: jax.Array  # cos~(x0) (34); 1 in S_b
+    active_safety: jax.Array  # number of active (35a) rows
+    active_time: jax.Array  # (35b) active (bool)
+    active_transversality: jax.Array  # (35c) active (bool)
+    in_backup_set: jax.Array
+
+    @property
+    def status_name(self) -> str:
+        return FilterStatus(int(self.status)).name
+
+
+def time_to_safety(f_cl: Callable, h_b: Callable, x0, directions, dt: float, steps: int, method: str = "rk4",
+                   bisect_iters: int = 40):
+    """Rollout with sensitivities and the first crossing of h_b = 0 from below.
+
+    Returns (xs, Vs, hb_k, T_b, reached, x_bar, V_bar, k_star): ``k_star`` is the
+    first step index with h_b >= 0 (crossing in (t_{k*-1}, t_{k*}]).
+    """
+    xs, Vs = rollout(f_cl, x0, directions, dt, steps, method)
+    hb = jax.vmap(lambda x: jnp.min(h_b(x)))(xs)
+    after = hb[1:] >= 0
+    reached = jnp.any(after) & (hb[0] < 0)
+    k_star = jnp.argmax(after) + 1  # first index >= 1 with h_b >= 0
+    z_prev = (xs[k_star - 1], Vs[k_star - 1])
+    F = variational_field(f_cl)
+
+    def g(tau):
+        return jnp.min(h_b(rk_step(F, z_prev, tau, method)[0]))
+
+    def body(_, br):
+        lo, hi = br
+        mid = 0.5 * (lo + hi)
+        up = g(mid) >= 0
+        return jnp.where(up, lo, mid), jnp.where(up, mid, hi)
+
+    _, hi = jax.lax.fori_loop(0, bisect_iters, body, (0.0, dt))
+    x_bar, V_bar = rk_step(F, z_prev, hi, method)
+    T_b = (k_star - 1) * dt + hi
+    return xs, Vs, hb, T_b, reached, x_bar, V_bar, k_star
+
+
+class FiniteTimeFilter(QPFilter):
+    """Time-to-safety filter (Sec. IV): keep x in the safe backward reachable set (32).
+
+    Same call contract as the other filters; ``info`` is a FiniteTimeInfo.
+    Needs an in-JAX QP backend ('interval' for one input, 'qpax' otherwise).
+    """
+
+    def __init__(self, system: ControlAffine, safety: Set | Callable, backup: Callable, backup_set: Set | Callable,
+                 horizon: float, dt: float, *, alpha=1.0, beta=1.0, gamma=1.0, eps_b: float = 0.05,
+                 epsilon="theorem1", integrator: str = "rk4", qp="auto", bisect_iters: int = 40, domain=None):
+        self.system = system
+        self.safety = as_set(safety, system.n)
+        self.backup_set = as_set(backup_set, system.n)
+        if self.backup_set.num_constraints != 1:
+            raise ValueError("the finite-time filter needs a backup set given by ONE function h_b (Sec. IV-A)")
+        self.backup = backup
+        self.steps = _steps(horizon, dt)
+        self.horizon, self.dt = float(horizon), float(dt)
+        if integrator not in INTEGRATORS:
+            raise ValueError(f"unknown integrator {integrator!r}; choose one of {INTEGRATORS}")
+        self.integrator = integrator
+        self.alpha, self.beta, self.gamma = class_k(alpha), class_k(beta), class_k(gamma)
+        if not (0 < eps_b < 1):
+            raise ValueError(f"eps_b must be in (0, 1), got {eps_b}")
+        self.eps_b = float(eps_b)
+        self.bisect_iters = int(bisect_iters)
+        _check_backup_law(system, backup, self.safety, domain)
+        _check_backup_set(self.backup_set, self.safety, system.n, domain)
+        n_s = self.safety.num_constraints
+        if isinstance(epsilon, str):
+            if epsilon != "theorem1":
+                raise ValueError(f"epsilon must be 'theorem1', a number or an array, got {epsilon!r}")
+            self.margins = theorem1_margins(system, self.safety, backup, self.dt, domain=domain)
+        else:
+            eps = np.broadcast_to(np.asarray(epsilon, dtype=np.float64), (n_s,)).copy()
+            self.margins = Margins(eps, np.full(n_s, np.nan), float("nan"), self.dt, False, 0)
+        self.epsilon = self.margins.eps
+        self._f_cl = system.closed_loop(backup)
+        if not get_backend(qp, system.m).in_jax:
+            raise ValueError("FiniteTimeFilter needs an in-JAX QP backend: qp='interval' (m = 1) or 'qpax'")
+        self._init_qp(qp, system.m)
+
+    def _cos(self, y):
+        gh = jax.grad(lambda z: jnp.min(self.backup_set.h(z)))(y)
+        fy = self._f_cl(y)
+        return jnp.sum(gh * fy) / (jnp.linalg.norm(gh) * jnp.linalg.norm(fy) + 1e-300)
+
+    def _assemble(self, x0, u_des):
+        s = self.system
+        m = s.m
+        f0, g0 = s.f(x0), s.g(x0)
+        D = jnp.concatenate([f0[:, None], g0], 1)  # (n, 1 + m)
+        h_b = self.backup_set.h
+        xs, Vs, hb, T_b, reached, x_bar, V_bar, k_star = time_to_safety(
+            self._f_cl, h_b, x0, D, self.dt, self.steps, self.integrator, self.bisect_iters)
+        in_bs = hb[0] >= 0
+        # (35a): safety rows at the rollout steps before the event, and at x_bar
+        X = jnp.concatenate([xs, x_bar[None]])
+        V = jnp.concatenate([Vs, V_bar[None]])
+        k = jnp.arange(self.steps + 2)
+        use = jnp.where(in_bs, k == 0, (k < k_star) | (k == self.steps + 1))
+        h = jax.vmap(self.safety.h)(X)  # (K, N_s)
+        J = jax.vmap(jax.jacfwd(self.safety.h))(X)
+        dh = jnp.sum(J[:, :, :, None] * V[:, None, :, :], axis=2)  # (K, N_s, 1 + m)
+        a_s = jnp.where(use[:, None, None], dh[:, :, 1:], 0.0).reshape(-1, m)
+        l_s = jnp.where(use[:, None], -(dh[:, :, 0] + self.alpha(h - self.epsilon)), -1.0).reshape(-1)
+        # (35b): time to safety. grad T_b . [f0, g0] (31)
+        ghb = jax.grad(lambda z: jnp.min(h_b(z)))(x_bar)
+        f_bar = self._f_cl(x_bar)
+        tb = -(ghb @ V_bar) / jnp.sum(ghb * f_bar)  # (1 + m,)
+        # (35c): d cos~ along the total derivative of x_bar: Q_bar v + f_cl(x_bar) (grad T_b . v)
+        W = V_bar + f_bar[:, None] * tb[None, :]
+        cos_val, dcos = jax.vmap(lambda w: jax.jvp(self._cos, (x_bar,), (w,)), in_axes=1, out_axes=(None, 0))(W)
+        active_ft = ~in_bs & reached
+        a_t = jnp.where(active_ft, -tb[1:], 0.0)
+        l_t = jnp.where(active_ft, tb[0] - self.beta(self.horizon - T_b), -1.0)
+        a_c = jnp.where(active_ft, dcos[1:], 0.0)
+        l_c = jnp.where(active_ft, -(dcos[0] + self.gamma(cos_val - self.eps_b)), -1.0)
+        A = jnp.concatenate([a_s, a_t[None], a_c[None]], 0)
+        l = jnp.concatenate([l_s, l_t[None], l_c[None]])
+        h_min = jnp.min(jnp.where(use[:, None], h, jnp.inf))
+        hb_end = jnp.where(in_bs, hb[0], jnp.where(reached, jnp.min(h_b(x_bar)), hb[-1]))
+        extra = (jnp.where(in_bs, 0.0, jnp.where(reached, T_b, jnp.inf)), jnp.where(active_ft, cos_val, 1.0),
+                 in_bs, reached, hb_end)
+        return Assembly(H=jnp.eye(m), c=-u_des, A=A, l=l, lb=jnp.asarray(s.u_min), ub=jnp.asarray(s.u_max),
+                        u_fallback=s.clip(self.backup(x0)), h_min=h_min, h_backup_end=extra[4]), extra
+
+    def _step(self, x0, u_des):
+        asm, (T_b, cos_val, in_bs, reached, hb_end) = self._assemble(x0, u_des)
+        sol = self.qp.solve(asm.H, asm.c, asm.A, asm.l, asm.lb, asm.ub)
+        u, status, slack, n_active, _ = _finish(jnp, asm, sol.u, sol.status, self.system.m)
+        not_reached = ~in_bs & ~reached
+        lost = ~in_bs & reached & ~(cos_val >= self.eps_b)
+        status = jnp.where(not_reached, FilterStatus.FALLBACK_NOT_REACHED,
+                           jnp.where(lost, FilterStatus.FALLBACK_TRANSVERSALITY, status))
+        u = jnp.where(not_reached | lost, asm.u_fallback, u)
+        resid = jnp.abs(asm.l - jnp.sum(asm.A * u, axis=1)) <= 1e-6
+        n_rows = asm.A.shape[0] - 2
+        info = FiniteTimeInfo(
+            status=jnp.asarray(status, jnp.int32), slack=jnp.asarray(slack, jnp.float64), h_min=asm.h_min,
+            h_backup_end=hb_end, n_active=jnp.asarray(n_active, jnp.int32),
+            qp_iterations=jnp.asarray(sol.iterations, jnp.int32), u_backup=asm.u_fallback,
+            time_to_safety=T_b, cos_transversality=cos_val, active_safety=jnp.sum(resid[:n_rows]).astype(jnp.int32),
+            active_time=resid[n_rows], active_transversality=resid[n_rows + 1], in_backup_set=in_bs)
+        return u, info
