@@ -202,7 +202,7 @@ def test_implicit_non_integer_stride(pend):
     (dict(alpha=-1.0), r"class-K gain must be positive"),
     (dict(relax=-1.0), r"relax must be a positive weight"),
     (dict(epsilon=-0.1), r"epsilon must be finite and >= 0"),
-    (dict(epsilon="huge"), r"epsilon must be 'theorem1', a number or an array"),
+    (dict(epsilon="huge"), r"epsilon must be 'theorem1', 'theorem1-lipschitz', a number or an array"),
 ])
 def test_implicit_bad_gains(pend, kw, msg):
     with pytest.raises(ValueError, match=msg):

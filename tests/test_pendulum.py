@@ -186,12 +186,17 @@ def test_backends_agree_on_the_pendulum(pend, filt, qp):
 
 def test_theorem1_margin_bounds_fresh_samples(pend, filt):
     m = filt.margins
-    assert m.lipschitz_exact and np.allclose(m.L_h, 1.0)
-    assert np.allclose(m.eps, m.L_h * m.L_phi * DT / 2)
+    assert m.kind == "rate" and m.lipschitz_exact and np.allclose(m.L_h, 1.0)
+    assert np.allclose(m.eps, m.rate * DT / 2)
+    assert np.all(m.rate <= m.L_h * m.L_phi + 1e-12)
     f_cl = pend.system.closed_loop(pend.backup)
-    X = np.random.default_rng(9).uniform(-np.pi, np.pi, (50000, 2))
-    speeds = np.asarray(jax.vmap(lambda x: jnp.linalg.norm(f_cl(x)))(jnp.asarray(X)))
+    X = jnp.asarray(np.random.default_rng(9).uniform(-np.pi, np.pi, (50000, 2)))
+    speeds = np.asarray(jax.vmap(lambda x: jnp.linalg.norm(f_cl(x)))(X))
+    rates = np.asarray(jax.vmap(lambda x: jnp.abs(jax.jacfwd(pend.safety.h)(x) @ f_cl(x)))(X))
     assert speeds.max() <= m.L_phi
+    assert np.all(rates.max(axis=0) <= m.rate)
+    paper = pend.filter(T, DT, epsilon="theorem1-lipschitz").margins
+    assert np.allclose(paper.eps, paper.L_h * paper.L_phi * DT / 2) and np.all(paper.eps >= m.eps)
 
 
 def test_simulate_batch_matches_simulate(pend, filt):

@@ -45,7 +45,15 @@ def sample_set(safety: Set, count: int, *, domain=None, seed: int = 0) -> np.nda
 
 
 class Margins(NamedTuple):
-    """Theorem 1: eps_i = L_{h_i} L_phi eta / 2."""
+    """Theorem 1 tightening eps_i = R_i eta / 2 and the bounds behind it.
+
+    Lemma 1 bounds |h_i(phi_t) - h_i(phi_s)| by sup |d/dt h_i(phi_t)| |t - s|;
+    the paper bounds that rate by L_{h_i} L_phi. The rate itself,
+    R_i = sup over the safety set of |grad h_i . f_cl|, is a bound just as valid
+    (mean value theorem along the trajectory, which stays in the safety set)
+    and often much smaller (a box face only sees one coordinate's speed).
+    ``kind`` says which one eps uses: 'rate' (default) or 'lipschitz' (L_h L_phi).
+    """
 
     eps: np.ndarray  # (N_s,) tightening per safety function
     L_h: np.ndarray  # (N_s,) Lipschitz constants of h_i
@@ -53,12 +61,17 @@ class Margins(NamedTuple):
     eta: float  # spacing of the constraint times
     lipschitz_exact: bool  # True if L_h is exact (e.g. a Box), False if sampled
     samples: int
+    rate: np.ndarray | None = None  # (N_s,) R_i = sup |grad h_i . f_cl| (sampled x factor)
+    kind: str = "given"
 
     def __str__(self):
+        if self.kind == "given":
+            return f"tightening eps = {np.round(self.eps, 6).tolist()} (given)"
         kind = "exact" if self.lipschitz_exact else f"sampled x{SAMPLED_SUP_FACTOR}"
-        return (f"Theorem 1 margins: eps = {np.round(self.eps, 6).tolist()} "
-                f"(L_h {kind} = {np.round(self.L_h, 4).tolist()}, L_phi = {self.L_phi:.4f} "
-                f"sampled x{SAMPLED_SUP_FACTOR} on {self.samples} states, eta = {self.eta:g})")
+        return (f"Theorem 1 margins ({self.kind}): eps = {np.round(self.eps, 6).tolist()}; rate bound "
+                f"sup|grad h_i . f_cl| = {np.round(self.rate, 4).tolist()} (sampled x{SAMPLED_SUP_FACTOR}); "
+                f"paper's bound L_h L_phi with L_h {kind} = {np.round(self.L_h, 4).tolist()}, "
+                f"L_phi = {self.L_phi:.4f} (sampled x{SAMPLED_SUP_FACTOR}); {self.samples} states, eta = {self.eta:g}")
 
 
 def max_backup_speed(system: ControlAffine, backup: Callable, safety: Set, *, samples: int = 20000,
@@ -80,14 +93,22 @@ def lipschitz_constants(safety: Set, *, samples: int = 20000, domain=None, seed:
     return SAMPLED_SUP_FACTOR * np.asarray(jnp.max(norms, axis=0)), False
 
 
-def theorem1_margins(system: ControlAffine, safety: Set, backup: Callable, eta: float, *,
+def theorem1_margins(system: ControlAffine, safety: Set, backup: Callable, eta: float, *, kind: str = "rate",
                      samples: int = 20000, domain=None, seed: int = 0) -> Margins:
-    """The smallest tightening eps_i >= L_{h_i} L_phi eta / 2 that Theorem 1 allows."""
+    """The smallest tightening eps_i that Theorem 1 allows: R_i eta / 2 ('rate') or L_hi L_phi eta / 2 ('lipschitz')."""
     ensure_x64()
+    if kind not in ("rate", "lipschitz"):
+        raise ValueError(f"kind must be 'rate' or 'lipschitz', got {kind!r}")
     safety = as_set(safety, system.n)
     L_h, exact = lipschitz_constants(safety, samples=samples, domain=domain, seed=seed)
     L_phi, count = max_backup_speed(system, backup, safety, samples=samples, domain=domain, seed=seed)
-    return Margins(L_h * L_phi * eta / 2.0, L_h, L_phi, float(eta), exact, count)
+    X = jnp.asarray(sample_set(safety, samples, domain=domain, seed=seed))
+    f_cl = system.closed_loop(backup)
+    rates = jax.vmap(lambda x: jnp.abs(jax.jacfwd(safety.h)(x) @ f_cl(x)))(X)
+    rate = SAMPLED_SUP_FACTOR * np.asarray(jnp.max(rates, axis=0))
+    rate = np.minimum(rate, L_h * L_phi)  # never looser than the paper's bound
+    bound = rate if kind == "rate" else L_h * L_phi
+    return Margins(bound * eta / 2.0, L_h, L_phi, float(eta), exact, count, rate, kind)
 
 
 class SBIValues(NamedTuple):

@@ -116,6 +116,7 @@ def lyapunov_backup_set(
     x_eq,
     *,
     Q=None,
+    P=None,
     samples: int = 2048,
     shells: int = 8,
     shrink: float = 0.98,
@@ -126,9 +127,13 @@ def lyapunov_backup_set(
     """Largest level set {(x-x_eq)^T P (x-x_eq) <= c} usable as a backup set.
 
     Procedure (documented in docs/theory.md):
-    1. A = Df_cl(x_eq) by autodiff; it must be Hurwitz. P solves A^T P + P A = -Q.
-    2. c_safe: bisection for the largest c whose boundary samples all satisfy
-       the safety set (sampled boundary; ``samples`` points).
+    1. A = Df_cl(x_eq) by autodiff; it must be Hurwitz. P solves A^T P + P A = -Q
+       (default Q = I; for an LQR backup, Q + K^T R K makes V the cost-to-go and
+       usually a much larger set), unless ``P`` is given.
+    2. c_safe: the largest c with the ellipsoid inside the safety set: exact
+       for affine sets (Box): c_i = (C_i x_eq + d_i)^2 / (C_i P^-1 C_i^T);
+       otherwise bisection on sampled boundary points (``samples`` plus the
+       2n axis extremes).
     3. c_dec: bisection for the largest c <= c_safe with dV/dt < 0 under the
        *nonlinear, saturated* backup law on ``shells`` level-set boundaries
        between 0 and c (so every sub-level set up to c is invariant).
@@ -147,11 +152,17 @@ def lyapunov_backup_set(
     eig = np.linalg.eigvals(A)
     if np.max(eig.real) >= 0:
         raise ValueError(f"backup law does not stabilise x_eq: closed-loop eigenvalues {eig}")
-    Qm = np.eye(system.n) if Q is None else np.asarray(Q, dtype=np.float64)
-    P = scipy.linalg.solve_continuous_lyapunov(A.T, -Qm)
-    P = 0.5 * (P + P.T)
-    L = np.linalg.cholesky(np.linalg.inv(P))  # x = x_eq + sqrt(c) L z, |z| = 1  => V = c
-    Z = _unit_sphere(system.n, samples, seed) @ L.T
+    if P is None:
+        Qm = np.eye(system.n) if Q is None else np.asarray(Q, dtype=np.float64)
+        P = scipy.linalg.solve_continuous_lyapunov(A.T, -Qm)
+    P = 0.5 * (np.asarray(P, dtype=np.float64) + np.asarray(P, dtype=np.float64).T)
+    if np.min(np.linalg.eigvalsh(P)) <= 0:
+        raise ValueError("P must be positive definite")
+    Pinv = np.linalg.inv(P)
+    L = np.linalg.cholesky(Pinv)  # x = x_eq + sqrt(c) L z, |z| = 1  => V = c
+    # boundary samples: the sphere plus the extremes along each axis (where boxes bind)
+    ext = np.vstack([Pinv / np.sqrt(np.diag(Pinv))[:, None], -Pinv / np.sqrt(np.diag(Pinv))[:, None]])
+    Z = np.vstack([_unit_sphere(system.n, samples, seed) @ L.T, ext])
     Zj = jnp.asarray(Z)
 
     h_s = jax.jit(jax.vmap(lambda x: jnp.min(safety.h(x))))
@@ -169,10 +180,16 @@ def lyapunov_backup_set(
             lo, hi = (mid, hi) if ok(mid) else (lo, mid)
         return lo
 
-    c_hi = 1.0
-    while bool(np.all(np.asarray(h_s(boundary(c_hi))) >= 0)) and c_hi < 1e12:
-        c_hi *= 2.0
-    c_safe = bisect(lambda c: bool(np.all(np.asarray(h_s(boundary(c))) >= 0)), c_hi)
+    aff = safety.affine()
+    if aff is not None:
+        C, d = aff
+        margin = C @ np.asarray(x_eq) + d
+        c_safe = float(np.min(np.where(margin > 0, margin**2 / np.einsum("ij,jk,ik->i", C, Pinv, C), 0.0)))
+    else:
+        c_hi = 1.0
+        while bool(np.all(np.asarray(h_s(boundary(c_hi))) >= 0)) and c_hi < 1e12:
+            c_hi *= 2.0
+        c_safe = bisect(lambda c: bool(np.all(np.asarray(h_s(boundary(c))) >= 0)), c_hi)
     if c_safe <= 0:
         raise ValueError("x_eq is on or outside the boundary of the safety set")
     fracs = np.linspace(1.0 / shells, 1.0, shells)
@@ -188,5 +205,5 @@ def lyapunov_backup_set(
     hb = level - jnp.einsum("bti,ij,btj->bt", d, P, d)
     min_hb = float(jnp.min(hb))
     verified = bool(max_vdot < 0 and min_hb >= -1e-9 * level)
-    rep = LyapunovReport(P, level, c_safe, c_dec, eig, samples, max_vdot, min_hb, verified)
+    rep = LyapunovReport(P, level, c_safe, c_dec, eig, Z.shape[0], max_vdot, min_hb, verified)
     return Ellipsoid(P, level, np.asarray(x_eq)), rep

@@ -41,6 +41,10 @@ class Set:
         """Exact global Lipschitz constant of each h_i, or None if unknown."""
         return None
 
+    def affine(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(C, d) if h(x) = C x + d exactly, else None (lets callers use exact formulas)."""
+        return None
+
     def value(self, x: Array) -> Array:
         """min_i h_i(x): >= 0 exactly on the set."""
         return jnp.min(self.h(x))
@@ -87,6 +91,9 @@ class Box(Set):
 
     def lipschitz(self):
         return np.ones(self._ilo.size + self._ihi.size)
+
+    def affine(self):
+        return self._C.copy(), self._d.copy()
 
     def __repr__(self):
         return f"Box(lower={self.lower.tolist()}, upper={self.upper.tolist()})"
@@ -181,6 +188,12 @@ class Intersection(Set):
     def lipschitz(self):
         lips = [s.lipschitz() for s in self.sets]
         return None if any(l is None for l in lips) else np.concatenate(lips)
+
+    def affine(self):
+        parts = [s.affine() for s in self.sets]
+        if any(p is None for p in parts):
+            return None
+        return np.vstack([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
 
 
 def as_set(obj, n: int) -> Set:

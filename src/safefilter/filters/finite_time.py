@@ -123,9 +123,11 @@ class FiniteTimeFilter(QPFilter):
         _check_backup_set(self.backup_set, self.safety, system.n, domain)
         n_s = self.safety.num_constraints
         if isinstance(epsilon, str):
-            if epsilon != "theorem1":
-                raise ValueError(f"epsilon must be 'theorem1', a number or an array, got {epsilon!r}")
-            self.margins = theorem1_margins(system, self.safety, backup, self.dt, domain=domain)
+            if epsilon not in ("theorem1", "theorem1-lipschitz"):
+                raise ValueError(
+                    f"epsilon must be 'theorem1', 'theorem1-lipschitz', a number or an array, got {epsilon!r}")
+            kind = "rate" if epsilon == "theorem1" else "lipschitz"
+            self.margins = theorem1_margins(system, self.safety, backup, self.dt, kind=kind, domain=domain)
         else:
             eps = np.broadcast_to(np.asarray(epsilon, dtype=np.float64), (n_s,)).copy()
             self.margins = Margins(eps, np.full(n_s, np.nan), float("nan"), self.dt, False, 0)

@@ -96,12 +96,16 @@ class ImplicitFilter(QPFilter):
         grad h_i(x_k) Q(t_k) f0(u) + alpha(h_i(x_k) - eps_i) >= 0       (21b)
 
     at the constraint times t_k = k * stride * dt, k = 0..N_b, plus u in U.
-    ``epsilon='theorem1'`` computes eps_i = L_{h_i} L_phi eta / 2 (Theorem 1,
-    eta = stride * dt); a number or array sets it directly.
+    ``epsilon='theorem1'`` computes eps_i = R_i eta / 2 with R_i the sampled
+    sup of |grad h_i . f_cl| over the safety set (Theorem 1 via Lemma 1's rate
+    bound, eta = stride * dt; see analysis.Margins); 'theorem1-lipschitz' uses
+    the paper's L_{h_i} L_phi instead; a number or array sets it directly.
 
     Infeasible QP: the backup law u_b(x0) (``info.status`` FALLBACK_INFEASIBLE),
     or with ``relax=M`` the slack-relaxed QP min |u - u_des|^2 + M s^2 with s
-    added to every (21) row, used when s <= ``max_slack`` (status RELAXED).
+    added to every (21) row (rows scaled to unit norm, so s is in input
+    units), used when s <= ``max_slack`` (status RELAXED). Relaxation gives up
+    the guarantee by s: it is reported, never hidden.
     """
 
     def __init__(self, system: ControlAffine, safety: Set | Callable, backup: Callable, backup_set: Set | Callable,
@@ -133,9 +137,11 @@ class ImplicitFilter(QPFilter):
         n_s = self.safety.num_constraints
         eta = stride * self.dt
         if isinstance(epsilon, str):
-            if epsilon != "theorem1":
-                raise ValueError(f"epsilon must be 'theorem1', a number or an array, got {epsilon!r}")
-            self.margins = theorem1_margins(system, self.safety, backup, eta, domain=domain)
+            if epsilon not in ("theorem1", "theorem1-lipschitz"):
+                raise ValueError(
+                    f"epsilon must be 'theorem1', 'theorem1-lipschitz', a number or an array, got {epsilon!r}")
+            kind = "rate" if epsilon == "theorem1" else "lipschitz"
+            self.margins = theorem1_margins(system, self.safety, backup, eta, kind=kind, domain=domain)
         else:
             eps = np.broadcast_to(np.asarray(epsilon, dtype=np.float64), (n_s,)).copy()
             if np.any(eps < 0) or not np.all(np.isfinite(eps)):
@@ -201,13 +207,21 @@ class ImplicitFilter(QPFilter):
         n_active = jnp.where(feasible, (u_qp[0] == lo).astype(jnp.int32) + (u_qp[0] == hi), 0)
         return u, self._info(jnp, asm, status, 0.0, n_active, 0)
 
+    @staticmethod
+    def _unit_rows(xp, A, l):
+        """Rows scaled to unit norm, so the slack is in input units (rows with A_i = 0 unscaled)."""
+        nrm = xp.sqrt(xp.sum(A * A, axis=1))
+        sc = xp.where(nrm > 1e-12, nrm, 1.0)
+        return A / sc[:, None], l / sc
+
     def _relaxed(self, asm):
         if self.relax is None:
             return None
+        A, l = self._unit_rows(jnp, asm.A, asm.l)
         if self.system.m == 1:
-            z, slack = interval_relaxed_solve(asm.A[:, 0], asm.l, asm.lb, asm.ub, -asm.c, self.relax)
+            z, slack = interval_relaxed_solve(A[:, 0], l, asm.lb, asm.ub, -asm.c, self.relax)
         else:
-            sol = self.qp.solve(*self._relaxed_qp(jnp, asm))
+            sol = self.qp.solve(*self._relaxed_qp(jnp, asm._replace(A=A, l=l)))
             z, slack = sol.u[:-1], sol.u[-1]
             slack = jnp.where(sol.status == 0, slack, jnp.inf)
         return z, slack, slack <= self.max_slack
@@ -215,12 +229,13 @@ class ImplicitFilter(QPFilter):
     def _host_relaxed(self, asm):
         if self.relax is None:
             return None
-        sol = self.qp.solve(*self._relaxed_qp(np, asm))
+        A, l = self._unit_rows(np, asm.A, asm.l)
+        sol = self.qp.solve(*self._relaxed_qp(np, asm._replace(A=A, l=l)))
         slack = sol.u[-1] if sol.status == 0 else np.inf
         return np.asarray(sol.u[:-1]), slack, slack <= self.max_slack
 
     def _relaxed_qp(self, xp, asm):
-        """min |u - u_des|^2 + M s^2 s.t. A u + s >= l, u in U, s >= 0 (all of (21) softened)."""
+        """min |u - u_des|^2 + M s^2 s.t. a_i u + s >= l_i (unit rows), u in U, s >= 0: all of (21) softened."""
         m = self.system.m
         H = xp.diag(xp.concatenate([xp.ones(m), xp.full(1, self.relax)]))
         A = xp.concatenate([asm.A, xp.ones((asm.A.shape[0], 1))], 1)
