@@ -117,6 +117,56 @@ def bench_sbi(p, T, dt, num=200, reps=5):
             "batch_over_loop": (G.shape[0] / med) * loop_per_state}
 
 
+def profile(filt, x, ud, n=3000):
+    """Where a call's time goes: the rollout with sensitivities alone, the whole compiled step, Python."""
+    from safefilter.flow import rollout
+
+    s = filt.system
+    xj = jnp.asarray(x)
+    D = jnp.concatenate([s.f(xj)[:, None], s.g(xj)], 1)
+    roll = jax.jit(lambda x0: rollout(filt._f_cl, x0, D, filt.dt, filt.steps, filt.integrator).Vs[-1])
+    xu = np.concatenate([x, ud])
+
+    def loop(fn):
+        fn()
+        t0 = time.perf_counter()
+        for _ in range(n):
+            fn()
+        return (time.perf_counter() - t0) / n * 1e6
+
+    r = loop(lambda: np.asarray(roll(xj)))
+    c = loop(lambda: np.asarray(filt._compiled(xu)))
+    f = loop(lambda: filt(x, ud))
+    return {"rollout_with_sensitivity_us": r, "compiled_step_us": c, "full_call_us": f}
+
+
+def bench_segway(calls):
+    from safefilter.apps import segway
+
+    seg = segway.make()
+    filt = seg.filter(1.0, 0.01)
+    rng = np.random.default_rng(0)
+    X = np.asarray(seg.x_eq) + rng.uniform([-0.8, -0.5, -0.3, -0.5], [0.8, 0.5, 0.3, 0.5], (calls, 4))
+    U = rng.uniform(-20, 20, (calls, 1))
+    it = iter(range(10**9))
+
+    def call():
+        i = next(it) % calls
+        return filt(X[i], U[i])
+
+    t0 = time.perf_counter()
+    filt(X[0], U[0])
+    first = time.perf_counter() - t0
+    med, p99 = timeit(call, calls)
+    out = {"median_us": med * 1e6, "p99_us": p99 * 1e6, "kHz": 1e-3 / med, "first_call_s": first,
+           "rows": filt.num_constraint_rows, "profile": profile(filt, X[0], U[0])}
+    daqp = seg.filter(1.0, 0.01, qp="daqp")
+    it2 = iter(range(10**9))
+    med2, p992 = timeit(lambda: daqp(X[next(it2) % calls], U[0]), max(500, calls // 5))
+    out["qp_daqp"] = {"median_us": med2 * 1e6, "p99_us": p992 * 1e6}
+    return out
+
+
 def untuned_subprocess(T, dt, n):
     """The same filter in a process without the XLA loop option (it is read at JAX start-up)."""
     code = (
@@ -183,7 +233,10 @@ def main():
             r[f"qp_{qp}"] = bench_filter(p.filter(T, dt, qp=qp), max(500, args.calls // 5))
         print("  without the XLA loop option (subprocess) ...", flush=True)
         r["untuned"] = untuned_subprocess(T, dt, max(500, args.calls // 5))
+        r["profile"] = profile(filt, np.array([0.5, 0.2]), np.array([1.0]))
         res["cases"][f"pendulum_T{T:g}"] = r
+    print("Segway T = 1 ...", flush=True)
+    res["segway"] = bench_segway(args.calls)
     print("SBI 200x200, T = 5 ...", flush=True)
     res["sbi"] = bench_sbi(p, 5.0, dt)
     res["peak_rss_MiB"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
@@ -218,6 +271,18 @@ def report(res) -> str:
     for name, r in res["cases"].items():
         L.append(f"| {name} | {r['median_us']:.1f} | {r['qp_daqp']['median_us']:.1f} | {r['qp_qpax']['median_us']:.1f} | "
                  f"{r['untuned']['median_us']:.1f} | {r['untuned']['median_us'] / r['median_us']:.1f}x |")
+    g = res["segway"]
+    L += ["", "## Segway implicit filter, single state (T = 1 s, RK4, dt = 0.01, all points kept)", "",
+          "| rows | median us | p99 us | kHz | first call s | daqp backend median us |", "|---|---|---|---|---|---|",
+          f"| {g['rows']} | {g['median_us']:.1f} | {g['p99_us']:.1f} | {g['kHz']:.1f} | {g['first_call_s']:.2f} | "
+          f"{g['qp_daqp']['median_us']:.1f} |", "",
+          "## Where the time goes (median us per call, same run)", "",
+          "| case | rollout + sensitivities alone (jit) | whole compiled step | full call incl. Python checks |",
+          "|---|---|---|---|"]
+    for name, r in list(res["cases"].items()) + [("segway_T1", g)]:
+        pr = r["profile"]
+        L.append(f"| {name} | {pr['rollout_with_sensitivity_us']:.1f} | {pr['compiled_step_us']:.1f} | "
+                 f"{pr['full_call_us']:.1f} |")
     s = res["sbi"]
     L += ["", "## Batched safe backward image", "",
           f"`safe_backward_image` on a {s['grid']} pendulum grid, T = {s['T']:g}, RK4 step {s['dt']:g} "
