@@ -69,9 +69,11 @@ def drift(x, P: Params = Params()):
     mb, mw, Jw, a2, c2, B2, r, grav = P.mb, P.mw, P.Jw, P.a2, P.c2, P.B2, P.r, P.grav
     v, psi, w = x[1], x[2], x[3]
     S = a2 ** 2 + c2 ** 2
-    F = P.mu_c * jnp.tanh((v - r * w) / P.eps_v) + P.mu_v * (v - r * w)
+    F = P.mu_v * (v - r * w)
+    if P.mu_c != 0:  # the identified model has mu_c = 0: skip a tanh per evaluation
+        F = F + P.mu_c * jnp.tanh((v - r * w) / P.eps_v)
     c, s = jnp.cos(psi), jnp.sin(psi)
-    c2p, s2p = jnp.cos(2 * psi), jnp.sin(2 * psi)
+    c2p, s2p = c * c - s * s, 2 * s * c  # double-angle identities: two transcendentals fewer
     D = (4 * B2 * Jw + 4 * S * Jw * mb + 2 * B2 * mb * r ** 2 + S * mb ** 2 * r ** 2 + 4 * B2 * mw * r ** 2
          + 4 * S * mb * mw * r ** 2 + (a2 ** 2 - c2 ** 2) * mb ** 2 * r ** 2 * c2p
          + 2 * a2 * c2 * mb ** 2 * r ** 2 * s2p)
@@ -96,7 +98,7 @@ def input_matrix(x, P: Params = Params()):
     psi = x[2]
     S = a2 ** 2 + c2 ** 2
     c, s = jnp.cos(psi), jnp.sin(psi)
-    c2p, s2p = jnp.cos(2 * psi), jnp.sin(2 * psi)
+    c2p, s2p = c * c - s * s, 2 * s * c
     D = (4 * B2 * Jw + 4 * S * Jw * mb + 2 * B2 * mb * r ** 2 + S * mb ** 2 * r ** 2 + 4 * B2 * mw * r ** 2
          + 4 * S * mb * mw * r ** 2 + (a2 ** 2 - c2 ** 2) * mb ** 2 * r ** 2 * c2p
          + 2 * a2 * c2 * mb ** 2 * r ** 2 * s2p)
