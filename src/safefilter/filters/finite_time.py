@@ -30,15 +30,13 @@ from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-from ..analysis import Margins, _steps, theorem1_margins
-from ..flow import INTEGRATORS, rk_step, rollout, variational_field
+from ..flow import rk_step, rollout, variational_field
 from ..qp import get_backend
-from ..sets import Set, as_set
+from ..sets import Set
 from ..systems import ControlAffine
 from .base import Assembly, FilterStatus, QPFilter, _finish, class_k
-from .implicit import _check_backup_law, _check_backup_set
+from .implicit import setup_backup_problem, tightening
 
 
 class FiniteTimeInfo(NamedTuple):
@@ -103,36 +101,16 @@ class FiniteTimeFilter(QPFilter):
     def __init__(self, system: ControlAffine, safety: Set | Callable, backup: Callable, backup_set: Set | Callable,
                  horizon: float, dt: float, *, alpha=1.0, beta=1.0, gamma=1.0, eps_b: float = 0.05,
                  epsilon="theorem1", integrator: str = "rk4", qp="auto", bisect_iters: int = 40, domain=None):
-        self.system = system
-        self.safety = as_set(safety, system.n)
-        self.backup_set = as_set(backup_set, system.n)
-        if self.backup_set.num_constraints != 1:
-            raise ValueError("the finite-time filter needs a backup set given by ONE function h_b (Sec. IV-A)")
-        self.backup = backup
-        self.steps = _steps(horizon, dt)
-        self.horizon, self.dt = float(horizon), float(dt)
-        if integrator not in INTEGRATORS:
-            raise ValueError(f"unknown integrator {integrator!r}; choose one of {INTEGRATORS}")
-        self.integrator = integrator
-        self.alpha, self.beta, self.gamma = class_k(alpha), class_k(beta), class_k(gamma)
         if not (0 < eps_b < 1):
             raise ValueError(f"eps_b must be in (0, 1), got {eps_b}")
+        self.alpha, self.beta, self.gamma = class_k(alpha), class_k(beta), class_k(gamma)
         self.eps_b = float(eps_b)
         self.bisect_iters = int(bisect_iters)
-        _check_backup_law(system, backup, self.safety, domain)
-        _check_backup_set(self.backup_set, self.safety, system.n, domain)
-        n_s = self.safety.num_constraints
-        if isinstance(epsilon, str):
-            if epsilon not in ("theorem1", "theorem1-lipschitz"):
-                raise ValueError(
-                    f"epsilon must be 'theorem1', 'theorem1-lipschitz', a number or an array, got {epsilon!r}")
-            kind = "rate" if epsilon == "theorem1" else "lipschitz"
-            self.margins = theorem1_margins(system, self.safety, backup, self.dt, kind=kind, domain=domain)
-        else:
-            eps = np.broadcast_to(np.asarray(epsilon, dtype=np.float64), (n_s,)).copy()
-            self.margins = Margins(eps, np.full(n_s, np.nan), float("nan"), self.dt, False, 0)
+        setup_backup_problem(self, system, safety, backup, backup_set, horizon, dt, integrator, domain)
+        if self.backup_set.num_constraints != 1:
+            raise ValueError("the finite-time filter needs a backup set given by ONE function h_b (Sec. IV-A)")
+        self.margins = tightening(system, self.safety, backup, epsilon, self.dt, domain)
         self.epsilon = self.margins.eps
-        self._f_cl = system.closed_loop(backup)
         if not get_backend(qp, system.m).in_jax:
             raise ValueError("FiniteTimeFilter needs an in-JAX QP backend: qp='interval' (m = 1) or 'qpax'")
         self._init_qp(qp, system.m)

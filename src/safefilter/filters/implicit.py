@@ -60,6 +60,38 @@ def _check_backup_set(backup_set: Set, safety: Set, n: int, domain=None) -> None
         )
 
 
+def setup_backup_problem(filt, system: ControlAffine, safety, backup, backup_set, horizon: float, dt: float,
+                         integrator: str, domain) -> None:
+    """Validate and store what every backup-rollout filter needs (implicit, finite-time, blending)."""
+    filt.system = system
+    filt.safety = as_set(safety, system.n)
+    filt.backup_set = as_set(backup_set, system.n)
+    filt.backup = backup
+    filt.steps = _steps(horizon, dt)
+    filt.horizon, filt.dt = float(horizon), float(dt)
+    if integrator not in INTEGRATORS:
+        raise ValueError(f"unknown integrator {integrator!r}; choose one of {INTEGRATORS}")
+    filt.integrator = integrator
+    _check_backup_law(system, backup, filt.safety, domain)
+    _check_backup_set(filt.backup_set, filt.safety, system.n, domain)
+    filt._f_cl = system.closed_loop(backup)
+
+
+def tightening(system: ControlAffine, safety: Set, backup, epsilon, eta: float, domain) -> Margins:
+    """epsilon = 'theorem1' (rate bound), 'theorem1-lipschitz' (paper's bound), or given numbers."""
+    n_s = safety.num_constraints
+    if isinstance(epsilon, str):
+        if epsilon not in ("theorem1", "theorem1-lipschitz"):
+            raise ValueError(
+                f"epsilon must be 'theorem1', 'theorem1-lipschitz', a number or an array, got {epsilon!r}")
+        kind = "rate" if epsilon == "theorem1" else "lipschitz"
+        return theorem1_margins(system, safety, backup, eta, kind=kind, domain=domain)
+    eps = np.broadcast_to(np.asarray(epsilon, dtype=np.float64), (n_s,)).copy()
+    if np.any(eps < 0) or not np.all(np.isfinite(eps)):
+        raise ValueError(f"epsilon must be finite and >= 0, got {epsilon}")
+    return Margins(eps, np.full(n_s, np.nan), float("nan"), eta, False, 0)
+
+
 def _interval_fold(acc, obs):
     """Fold rows a u >= l (one input) into (min h, lo, hi, infeasible-row indicator).
 
@@ -112,43 +144,20 @@ class ImplicitFilter(QPFilter):
                  horizon: float, dt: float, *, alpha=1.0, alpha_b=None, epsilon="theorem1",
                  integrator: str = "rk4", stride: int = 1, qp="auto", relax: float | None = None,
                  max_slack: float = np.inf, domain=None):
-        self.system = system
-        self.safety = as_set(safety, system.n)
-        self.backup_set = as_set(backup_set, system.n)
-        self.backup = backup
-        self.steps = _steps(horizon, dt)
-        self.horizon, self.dt = float(horizon), float(dt)
-        if integrator not in INTEGRATORS:
-            raise ValueError(f"unknown integrator {integrator!r}; choose one of {INTEGRATORS}")
-        self.integrator = integrator
         if isinstance(stride, bool) or not isinstance(stride, numbers.Integral):
             raise ValueError(f"stride must be a positive integer, got {stride!r}")
-        stride = int(stride)
-        if stride < 1 or self.steps % stride:
-            raise ValueError(f"stride must be a positive divisor of the {self.steps} rollout steps, got {stride}")
-        self.stride = stride
         self.alpha = class_k(alpha)
         self.alpha_b = class_k(alpha if alpha_b is None else alpha_b)
         if relax is not None and not (np.isfinite(relax) and relax > 0):
             raise ValueError(f"relax must be a positive weight M or None, got {relax}")
         self.relax, self.max_slack = relax, float(max_slack)
-        _check_backup_law(system, backup, self.safety, domain)
-        _check_backup_set(self.backup_set, self.safety, system.n, domain)
-        n_s = self.safety.num_constraints
-        eta = stride * self.dt
-        if isinstance(epsilon, str):
-            if epsilon not in ("theorem1", "theorem1-lipschitz"):
-                raise ValueError(
-                    f"epsilon must be 'theorem1', 'theorem1-lipschitz', a number or an array, got {epsilon!r}")
-            kind = "rate" if epsilon == "theorem1" else "lipschitz"
-            self.margins = theorem1_margins(system, self.safety, backup, eta, kind=kind, domain=domain)
-        else:
-            eps = np.broadcast_to(np.asarray(epsilon, dtype=np.float64), (n_s,)).copy()
-            if np.any(eps < 0) or not np.all(np.isfinite(eps)):
-                raise ValueError(f"epsilon must be finite and >= 0, got {epsilon}")
-            self.margins = Margins(eps, np.full(n_s, np.nan), float("nan"), eta, False, 0)
+        setup_backup_problem(self, system, safety, backup, backup_set, horizon, dt, integrator, domain)
+        stride = int(stride)
+        if stride < 1 or self.steps % stride:
+            raise ValueError(f"stride must be a positive divisor of the {self.steps} rollout steps, got {stride}")
+        self.stride = stride
+        self.margins = tightening(system, self.safety, backup, epsilon, stride * self.dt, domain)
         self.epsilon = self.margins.eps
-        self._f_cl = system.closed_loop(backup)
         # One input, exact solve, no relaxation: fold the rows into the interval as they are produced.
         self._fold = system.m == 1 and relax is None and qp in ("auto", "interval")
         self._init_qp(qp, system.m)
