@@ -21,6 +21,7 @@ from .filters import (ExplicitCBFFilter, FilterInfo, FilterStatus, FiniteTimeFil
 from .sets import Box, Ellipsoid, FunctionSet, Intersection, Set, as_set  # noqa: E402
 from .sim import SimResult, simulate, simulate_batch  # noqa: E402
 from .systems import ControlAffine  # noqa: E402
+from . import optimal  # noqa: E402,F401  (Sec. V; CasADi/equinox/optax/Ray imported only when used)
 
 __version__ = "0.1.0"
 
@@ -30,5 +31,5 @@ __all__ = [
     "ExplicitCBFFilter", "RelaxedCBFFilter", "ImplicitFilter", "FilterInfo", "FilterStatus",
     "FiniteTimeFilter", "FiniteTimeInfo", "safe_backward_reachable_set", "SBRSValues",
     "safe_backward_image", "SBIValues", "grid_2d", "theorem1_margins", "Margins",
-    "simulate", "simulate_batch", "SimResult", "ensure_x64", "xla_tuning_status",
+    "simulate", "simulate_batch", "SimResult", "ensure_x64", "xla_tuning_status", "optimal",
 ]

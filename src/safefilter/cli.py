@@ -132,6 +132,18 @@ def cmd_segway(args) -> int:
     return 0
 
 
+def cmd_optimal(args) -> int:
+    """Fig. 8 (Sec. V): the backup OCP (39) over a grid, the MLP backup law, SBIs of both."""
+    from .apps import pendulum_optimal as po
+
+    out = _out(args.out)
+    s = po.demo(out, grid=args.grid, full=args.full, backend=args.backend, workers=args.workers)
+    text = po.summary_text(s)
+    (out / "summary.txt").write_text(text + "\n")
+    print(text)
+    return 0
+
+
 def cmd_sbi(args) -> int:
     out = _out(args.out)
     lines: list[str] = []
@@ -180,6 +192,15 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("segway", help="Segway (Sec. VII-A): Fig. 13 with and without the filter")
     p.add_argument("--out", default="out/segway", help="output folder (default out/segway)")
     p.set_defaults(func=cmd_segway)
+    p = sub.add_parser("optimal", help="optimal backup laws (Sec. V): backup OCP on a grid, MLP backup, Fig. 8")
+    p.add_argument("app", choices=["pendulum"], help="application")
+    p.add_argument("--out", default="out/optimal", help="output folder (default out/optimal; OCP cache in OUT/ocp_cache)")
+    p.add_argument("--grid", type=int, default=30, help="OCP grid points per axis (default 30)")
+    p.add_argument("--full", action="store_true", help="the paper's 200 x 200 OCP grid (overrides --grid)")
+    p.add_argument("--backend", choices=["process", "ray", "serial"], default="process",
+                   help="where the OCPs run (default: a local process pool)")
+    p.add_argument("--workers", type=int, default=None, help="process-pool size (default: all cores)")
+    p.set_defaults(func=cmd_optimal)
     return ap
 
 
