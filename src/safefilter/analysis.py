@@ -140,6 +140,23 @@ def _steps(horizon: float, dt: float) -> int:
     return steps
 
 
+def sbi_value_fn(f_cl: Callable, safety: Set, backup_set: Set, dt: float, steps: int, method: str = "rk4"):
+    """x0 -> (h_{S_T}(x0) (17), h_b(phi_T(x0)) (14)) from one rollout carrying the running min of h.
+
+    Nothing is stored per step; used by ``safe_backward_image`` and the blending filter.
+    """
+    def values(x0):
+        def body(carry, _):
+            z, hmin = carry
+            z = rk_step(f_cl, z, dt, method)
+            return (z, jnp.minimum(hmin, jnp.min(safety.h(z)))), None
+
+        (xT, hmin), _ = jax.lax.scan(body, (x0, jnp.min(safety.h(x0))), None, length=steps)
+        return hmin, jnp.min(backup_set.h(xT))
+
+    return values
+
+
 def safe_backward_image(system: ControlAffine, safety: Set | Callable, backup: Callable, backup_set: Set | Callable,
                         horizon: float, dt: float, grid, *, method: str = "rk4", chunk: int = 256,
                         progress: bool = False) -> SBIValues:
@@ -158,20 +175,8 @@ def safe_backward_image(system: ControlAffine, safety: Set | Callable, backup: C
     grid = jnp.asarray(grid, dtype=jnp.float64)
     if grid.shape[-1] != system.n:
         raise ValueError(f"grid must have last axis of size n = {system.n}, got shape {grid.shape}")
-    f_cl = system.closed_loop(backup)
-
-    @jax.jit
-    def values(X):
-        def one(x):  # running min of h along the rollout: nothing stored per step
-            def body(carry, _):
-                z, hmin = carry
-                z = rk_step(f_cl, z, dt, method)
-                return (z, jnp.minimum(hmin, jnp.min(safety.h(z)))), None
-
-            (xT, hmin), _ = jax.lax.scan(body, (x, jnp.min(safety.h(x))), None, length=steps)
-            return hmin, jnp.min(backup_set.h(xT))
-
-        return jax.vmap(one)(X)
+    one = sbi_value_fn(system.closed_loop(backup), safety, backup_set, dt, steps, method)
+    values = jax.jit(jax.vmap(one))
 
     X = grid.reshape(-1, system.n)
     total = X.shape[0]

@@ -144,6 +144,20 @@ def cmd_optimal(args) -> int:
     return 0
 
 
+def cmd_blend(args) -> int:
+    """Figs. 9 and 10 (Sec. VI): the scalable blending filter with the ramp and damped switching."""
+    from .apps import pendulum_blending as pb
+
+    out = _out(args.out)
+    p9, s9 = pb.figure9(out, args.K, args.horizon, args.dt, args.duration)
+    p10, s10 = pb.figure10(out, args.K, args.horizon, args.dt, args.duration)
+    text = (f"Fig. 9 (ramp (46), scale = {pb.SCALE} rad, scale_b = {pb.SCALE_B_FRACTION} x backup level): {p9}\n"
+            f"  {s9}\nFig. 10 (ramp vs damped, zeta = {pb.ZETA} s): {p10}\n  {s10}\n")
+    (out / "summary.txt").write_text(text)
+    print(text)
+    return 0
+
+
 def cmd_sbi(args) -> int:
     out = _out(args.out)
     lines: list[str] = []
@@ -189,6 +203,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("finite-time", help="finite-time safety (Sec. IV-D): Figs. 6 and 7")
     common(p, "out/finite_time")
     p.set_defaults(func=cmd_finite_time, horizon=11.0, duration=12.0)
+    p = sub.add_parser("blend", help="scalable blending filter (Sec. VI): Figs. 9 and 10")
+    common(p, "out/blend")
+    p.set_defaults(func=cmd_blend)
     p = sub.add_parser("segway", help="Segway (Sec. VII-A): Fig. 13 with and without the filter")
     p.add_argument("--out", default="out/segway", help="output folder (default out/segway)")
     p.set_defaults(func=cmd_segway)

@@ -138,26 +138,33 @@ def trajectory_figure(system: ControlAffine, filt, x0s, duration: float, dt: flo
     return results
 
 
-def figure_trajectories(p: Pendulum, out_path, horizon=5.0, dt=0.01, duration=10.0, angles=None, progress=True,
-                        filt=None, title=None):
-    """Fig. 5 (or Figs. 9/10 with another ``filt``): u_des = 0 from rest at several angles."""
+def default_angles(p: Pendulum, horizon: float, dt: float = 0.01, count: int = 9) -> np.ndarray:
+    """Initial angles (at rest) spread over 95 % of the SBI's zero-velocity extent."""
+    a = zero_velocity_extent(p, horizon, dt)
+    return np.linspace(-0.95 * a, 0.95 * a, count)
+
+
+def draw_sbi_sets(ax, p: Pendulum, sbi, horizon: float):
+    """SBI contour (from ``sbi_grid``), safety box and backup ellipse, equal axes."""
     from .. import plot
 
+    X, Y, V, _ = sbi
+    plot.draw_level_zero(ax, X, Y, V, "tab:blue", f"SBI (T = {horizon:g})")
+    plot.draw_box(ax, p.safety.lower, p.safety.upper)
+    plot.draw_ellipse(ax, p.backup_set.P, p.backup_set.level)
+    ax.set_aspect("equal")
+
+
+def figure_trajectories(p: Pendulum, out_path, horizon=5.0, dt=0.01, duration=10.0, angles=None, progress=True,
+                        filt=None, title=None):
+    """Fig. 5 (or another filter's version with ``filt``): u_des = 0 from rest at several angles."""
     filt = p.filter(horizon, dt) if filt is None else filt
-    if angles is None:
-        a = zero_velocity_extent(p, horizon, dt)
-        angles = np.linspace(-0.95 * a, 0.95 * a, 9)
-    X, Y, V, _ = sbi_grid(p, horizon, dt, 200)
-
-    def draw(ax):
-        plot.draw_level_zero(ax, X, Y, V, "tab:blue", f"SBI (T = {horizon:g})")
-        plot.draw_box(ax, p.safety.lower, p.safety.upper)
-        plot.draw_ellipse(ax, p.backup_set.P, p.backup_set.level)
-        ax.set_aspect("equal")
-
+    angles = default_angles(p, horizon, dt) if angles is None else angles
+    sbi = sbi_grid(p, horizon, dt, 200)
     x0s = [np.array([a, 0.0]) for a in angles]
     return trajectory_figure(p.system, filt, x0s, duration, dt, out_path,
-                             title or f"u_des = 0, T = {horizon:g}, K = {list(p.K)}", draw, progress)
+                             title or f"u_des = 0, T = {horizon:g}, K = {list(p.K)}",
+                             lambda ax: draw_sbi_sets(ax, p, sbi, horizon), progress)
 
 
 # --------------------------------------------------------------------------- finite time (Sec. IV-D)

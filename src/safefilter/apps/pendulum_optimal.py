@@ -26,7 +26,6 @@ import json
 import time
 from pathlib import Path
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -166,7 +165,6 @@ def demo(out_dir="out/optimal", grid: int = 30, full: bool = False, *, backend: 
     t0 = time.time()
     p = pd.make((3.0, 3.0))
     X, Y, ds = solve_grid(p, num, cache_dir=cache_dir, backend=backend, workers=workers, progress=progress)
-    t_ocp = time.time() - t0
     law, rep = fit_backup(ds, p, steps=train_steps, progress=progress)
     weights = save_mlp_backup(out / "mlp_backup.eqx", law)
     law_set, set_desc = mlp_backup_set(p, law)

@@ -1,9 +1,10 @@
 """Safety filters. All share the call contract ``u, info = filt(x, u_des)``."""
 
-from .base import FilterInfo, FilterStatus, QPFilter
+from .base import CompiledFilter, FilterInfo, FilterStatus, QPFilter
+from .blending import BlendingFilter
 from .explicit import ExplicitCBFFilter, RelaxedCBFFilter
 from .finite_time import FiniteTimeFilter, FiniteTimeInfo
 from .implicit import ImplicitFilter
 
 __all__ = ["FilterInfo", "FilterStatus", "QPFilter", "ExplicitCBFFilter", "RelaxedCBFFilter", "ImplicitFilter",
-           "FiniteTimeFilter", "FiniteTimeInfo"]
+           "FiniteTimeFilter", "FiniteTimeInfo", "BlendingFilter", "CompiledFilter"]

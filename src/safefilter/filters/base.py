@@ -143,35 +143,58 @@ class Packer:
         return jax.tree.unflatten(self.treedef, leaves)
 
 
-class QPFilter:
-    """Base of the QP filters: subclasses define ``_assemble(x, u_des) -> Assembly``.
+class CompiledFilter:
+    """One compiled, packed entry point around a pure step, and the NumPy call contract.
 
-    ``step(x, u_des) -> (u, info)`` is the pure, traceable filter (in-JAX QP
-    backends only): compose it with your own jit/vmap/scan. Calling the filter
-    validates the input and runs one compiled function; with a host QP backend
-    (daqp, quadprog) the compiled part assembles the QP and the solve and
-    checks run in NumPy.
+    Subclasses define ``_step(x, u_des) -> (u, info)`` (pure JAX) and call
+    ``_compile()``; ``step`` is then that pure function, for your own
+    jit/vmap/scan. A subclass that cannot run fully in JAX passes
+    ``host_stage`` (the pure part) and implements ``_host_solve``.
     """
 
     system: ControlAffine
 
-    def _init_qp(self, qp, num_vars: int):
+    def _compile(self, host_stage=None):
         ensure_x64()
         warn_if_untuned()
-        self.qp = get_backend(qp, num_vars)
         n, m = self._n, self._m = self.system.n, self.system.m
         xu = jax.ShapeDtypeStruct((n + m,), jnp.float64)
-        split = lambda xu: (xu[:n], xu[n:])  # noqa: E731
-        if self.qp.in_jax:
-            self.step = self._step
-            fn = lambda xu: self._step(*split(xu))  # noqa: E731
-        else:
-            self.step = None
-            fn = lambda xu: self._assemble(*split(xu))  # noqa: E731
+        self._host = host_stage is not None
+        stage = self._step if host_stage is None else host_stage
+        self.step = None if self._host else self._step
+        fn = lambda xu: stage(xu[:n], xu[n:])  # noqa: E731
         self._packer = Packer(fn, xu)
-        self._fast_unpack = self.qp.in_jax and self._packer.treedef == jax.tree.structure(
+        self._fast_unpack = not self._host and self._packer.treedef == jax.tree.structure(
             (jnp.zeros(m), FilterInfo(*([0] * len(FilterInfo._fields)))))
         self._compiled = jax.jit(lambda xu: Packer.pack(fn(xu)))
+
+    def __call__(self, x, u_des):
+        """u, info = filt(x, u_des): NumPy in, NumPy out. ValueError on bad shapes or NaN/inf."""
+        xu = _fast_join(x, u_des, self._n, self._m)
+        if xu is None:  # wrong shape, dtype or non-finite: let the detailed checks say what
+            self.system.check_state(x, "x")
+            self.system.check_input(u_des, "u_des")
+            raise ValueError("x and u_des must be real-valued")  # pragma: no cover
+        out = np.asarray(self._compiled(xu))
+        if self._fast_unpack:
+            return _unpack_step(out, self._m)
+        if self._host:
+            return self._host_solve(self._packer.unpack(out))
+        return self._packer.unpack(out)
+
+
+class QPFilter(CompiledFilter):
+    """Base of the QP filters: subclasses define ``_assemble(x, u_des) -> Assembly``.
+
+    With an in-JAX QP backend the whole call (assembly, QP, checks, fallback)
+    is one compiled function and ``step`` its pure form; with a host backend
+    (daqp, quadprog) the compiled part assembles the QP and the solve and
+    checks run in NumPy (``step`` is None).
+    """
+
+    def _init_qp(self, qp, num_vars: int):
+        self.qp = get_backend(qp, num_vars)
+        self._compile(None if self.qp.in_jax else self._assemble)
 
     # -- pure JAX path ------------------------------------------------------
     def _relaxed(self, asm: Assembly):
@@ -211,19 +234,6 @@ class QPFilter:
         slack = np.asarray(self._slack(status, slack, z))
         return u, self._info(np, asm, status, slack, n_active, sol.iterations)
 
-    def __call__(self, x, u_des):
-        """u, info = filt(x, u_des): NumPy in, NumPy out. ValueError on bad shapes or NaN/inf."""
-        xu = _fast_join(x, u_des, self._n, self._m)
-        if xu is None:  # wrong shape, dtype or non-finite: let the detailed checks say what
-            self.system.check_state(x, "x")
-            self.system.check_input(u_des, "u_des")
-            raise ValueError("x and u_des must be real-valued")  # pragma: no cover
-        out = np.asarray(self._compiled(xu))
-        if self._fast_unpack:
-            return _unpack_step(out, self._m)
-        if self.qp.in_jax:
-            return self._packer.unpack(out)
-        return self._host_solve(self._packer.unpack(out))
 
 
 def _fast_join(x, u_des, n: int, m: int):

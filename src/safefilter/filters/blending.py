@@ -1,0 +1,182 @@
+"""The scalable (blending) implicit safety filter, paper Sec. VI, eqs. (44)-(49), (66)-(67).
+
+No QP and no sensitivities: the backup law is rolled out from x for the
+horizon (n states instead of the n + n^2 of the implicit filter's (19)), the
+SBI value h(x) is read off the rollout, and the output blends the backup
+input into the (clipped) desired input with a weight lambda(h) that reaches 1
+on the SBI boundary.
+"""
+
+from __future__ import annotations
+
+import numbers
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..analysis import sbi_value_fn
+from ..sets import Set
+from ..systems import ControlAffine
+from .base import CompiledFilter, FilterInfo, FilterStatus
+from .implicit import setup_backup_problem
+
+Array = jax.Array
+
+SWITCHINGS = ("ramp6", "damped", "exp")
+
+# A switching callable must give lambda(0, d) within this of 1 (eq. (45)) and
+# values in [-tol, 1 + tol]; the filter then forces lambda = 1 at h <= 0 exactly.
+_SWITCH_TOL = 1e-9
+_PROBE_RATES = (-100.0, -10.0, -1.0, -0.1, 0.0, 0.1, 1.0, 10.0, 100.0)
+
+
+def _positive(value, what: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not np.isfinite(value) or value <= 0:
+        raise ValueError(f"{what} must be a positive finite number, got {value!r}")
+    return float(value)
+
+
+def _check_switching(fn: Callable) -> None:
+    """Error unless fn(h, dhdt) is a traceable scalar map into [0, 1] with fn(0, .) = 1 (eq. (45))."""
+    try:
+        shape = jax.eval_shape(fn, jax.ShapeDtypeStruct((), jnp.float64), jax.ShapeDtypeStruct((), jnp.float64)).shape
+    except Exception as e:
+        raise ValueError(f"switching callable failed on scalar jax arrays (h, dhdt): {e}") from e
+    if shape not in ((), (1,)):
+        raise ValueError(f"switching callable must return a scalar lambda, got shape {shape}")
+    rates = jnp.asarray(_PROBE_RATES)
+    at_zero = np.asarray(jax.vmap(lambda d: jnp.reshape(fn(jnp.float64(0.0), d), ()))(rates))
+    bad = np.nonzero(~(np.abs(at_zero - 1.0) <= _SWITCH_TOL))[0]
+    if bad.size:
+        i = int(bad[0])
+        raise ValueError(
+            f"switching function violates (45): lambda(h=0, dhdt={_PROBE_RATES[i]:g}) = {at_zero[i]!r}, "
+            "must be 1 (the output must equal the backup input on the SBI boundary)")
+    H, D = np.meshgrid(np.linspace(0.0, 3.0, 31), np.asarray(_PROBE_RATES))
+    vals = np.asarray(jax.vmap(lambda h, d: jnp.reshape(fn(h, d), ()))(jnp.asarray(H.ravel()), jnp.asarray(D.ravel())))
+    out = ~((vals >= -_SWITCH_TOL) & (vals <= 1.0 + _SWITCH_TOL))
+    if out.any():
+        i = int(np.nonzero(out)[0][0])
+        raise ValueError(f"switching function must return values in [0, 1]; lambda(h={H.ravel()[i]:g}, "
+                         f"dhdt={D.ravel()[i]:g}) = {vals[i]!r}")
+
+
+class BlendingFilter(CompiledFilter):
+    """Scalable implicit safety filter (Sec. VI): blend u_b into u_des by the SBI value.
+
+    Each call rolls the backup law out from x for ``horizon`` seconds
+    (``integrator`` steps of ``dt``; the flow only, no sensitivity matrix) and
+    evaluates the normalised SBI value
+
+        h(x) = max(0, min(h_{S_T}(x) / scale, h_b(phi_T(x)) / scale_b))      (14), (17)
+
+    with h_{S_T}(x) = min over the rollout states (t_k = k dt, k = 0..N) and i
+    of h_i. ``scale`` puts the safety functions' units on a scale where h ~ 1
+    means "well inside" (the pendulum app uses 1 rad); h_b is usually in other
+    units (an ellipsoid's h_b = level - x'Px never exceeds ``level``), so it has
+    its own ``scale_b`` (default: ``scale``). The output is
+
+        u = clip_U( lambda u_b(x) + (1 - lambda) clip_U(u_des) )             (44)
+
+    with the weight lambda in [0, 1] on the backup input from ``switching``:
+
+    * ``"ramp6"`` (46): lambda = (1 - min(h, 1))^6 (exactly 0 once h >= 1).
+    * ``"damped"`` (47)-(49): lambda = sat_[0,1](lam + (1 - lam) lam_d), with
+      lam = (1 - min(h, 1))^6, lam_d = -``zeta`` dh/dt, dh/dt = grad h(x) .
+      (f(x) + g(x) clip_U(u_des)). The rate is one forward-mode ``jax.jvp`` of
+      the rollout-min in that single direction: the rollout carries 2n numbers
+      instead of n, still O(n) and not the O(n^2) of the full sensitivity. The
+      min is non-smooth; the jvp differentiates the active branch (JAX splits
+      ties evenly). As in the paper, lam_d acts also where h >= 1 (a fast
+      decrease of h brings the backup in early); ``zeta`` is in seconds.
+    * ``"exp"`` (66)-(67): weight on u_des 1 - exp(-3 h / ``delta``), i.e.
+      lambda = exp(-3 h / delta) (delta = Delta_s - Delta_h of the paper, in
+      units of the normalised h). Never exactly 0: u_des is always slightly
+      blended.
+    * a callable ``(h, dhdt) -> lambda`` in JAX (h normalised and >= 0, dhdt
+      its time derivative as above; computed only then, by the same jvp).
+      Checked at construction: lambda(0, d) = 1 for several d (eq. (45)) and
+      values in [0, 1] (ValueError otherwise); clipped into [0, 1] at run time.
+
+    Guarantee (Prop. 8): at h = 0 (the SBI boundary) and outside the SBI
+    (h <= 0) the output is exactly u_b(x) (the filter forces lambda = 1 there,
+    whatever the switching function returns), so inside the SBI the closed
+    loop is a continuous selection of the sub-regulation map and stays in the
+    SBI. The rollout is sampled at the integration steps without the Theorem 1
+    tightening, so between samples the continuous backup flow may dip below a
+    constraint by up to about L_h L_phi dt / 2. The filter is more conservative
+    than the QP-based ``ImplicitFilter``: on the boundary it forces u = u_b,
+    where the QP allows a set of inputs.
+
+    Call contract as the QP filters: ``u, info = filt(x, u_des)`` (NumPy,
+    ValueError on bad shapes or NaN/inf), ``filt.step`` the pure JAX function
+    (for jit/vmap/scan, ``safefilter.simulate_batch``). ``info`` fields:
+    status OK, or FALLBACK_NONFINITE when the rollout (or the rate) is
+    non-finite (then u = u_b(x) clipped into U); **slack carries lambda, the
+    weight on u_b** (1 under fallback); h_min = h_{S_T}(x) (17) and
+    h_backup_end = h_b(phi_T(x)) (14), both unnormalised; n_active = 0,
+    qp_iterations = 0; u_backup = u_b(x) clipped into U.
+    """
+
+    def __init__(self, system: ControlAffine, safety: Set | Callable, backup: Callable, backup_set: Set | Callable,
+                 horizon: float, dt: float, *, switching="ramp6", scale: float = 1.0, scale_b: float | None = None,
+                 zeta: float = 0.3, delta: float = 1.0, integrator: str = "rk4", domain=None):
+        self.scale = _positive(scale, "scale")
+        self.scale_b = self.scale if scale_b is None else _positive(scale_b, "scale_b")
+        if isinstance(zeta, bool) or not isinstance(zeta, numbers.Real) or not np.isfinite(zeta) or zeta < 0:
+            raise ValueError(f"zeta must be a finite number >= 0, got {zeta!r}")
+        self.zeta = float(zeta)
+        self.delta = _positive(delta, "delta")
+        self.switching = switching
+        self._lambda, self._uses_rate = self._switching_fn(switching)
+        setup_backup_problem(self, system, safety, backup, backup_set, horizon, dt, integrator, domain)
+        self.values = sbi_value_fn(self._f_cl, self.safety, self.backup_set, self.dt, self.steps, self.integrator)
+        self._compile()
+
+    def _switching_fn(self, switching):
+        """(lambda(h, dhdt), whether it needs dh/dt)."""
+        ramp = lambda h: (1.0 - jnp.minimum(h, 1.0)) ** 6  # noqa: E731  (46), (48)
+        if callable(switching):
+            _check_switching(switching)
+            return (lambda h, d: jnp.reshape(switching(h, d), ())), True
+        if switching == "ramp6":
+            return (lambda h, d: ramp(h)), False
+        if switching == "damped":
+            zeta = self.zeta
+
+            def damped(h, d):  # (47), (49)
+                lam = ramp(h)
+                return jnp.clip(lam + (1.0 - lam) * (-zeta * d), 0.0, 1.0)
+
+            return damped, True
+        if switching == "exp":
+            delta = self.delta
+            return (lambda h, d: jnp.exp(-3.0 * h / delta)), False  # (67): 1 - lambda_perf
+        raise ValueError(f"switching must be one of {SWITCHINGS} or a callable (h, dhdt) -> lambda, got {switching!r}")
+
+    def _h_scaled(self, x0):
+        hs, hb = self.values(x0)
+        return jnp.minimum(hs / self.scale, hb / self.scale_b), hs, hb
+
+    def _step(self, x, u_des):
+        s = self.system
+        ud = s.clip(u_des)
+        ub = s.clip(self.backup(x))
+        if self._uses_rate:  # one tangent direction f(x) + g(x) u_des through the rollout
+            (H, hs, hb), (dH, _, _) = jax.jvp(self._h_scaled, (x,), (s.dynamics(x, ud),))
+        else:
+            (H, hs, hb), dH = self._h_scaled(x), jnp.zeros(())
+        h = jnp.maximum(H, 0.0)
+        lam = jnp.clip(self._lambda(h, dH), 0.0, 1.0)
+        finite = jnp.isfinite(H) & jnp.isfinite(dH) & jnp.isfinite(lam)
+        lam = jnp.where(finite & (H > 0), lam, 1.0)  # (45) exactly; outside the SBI / on trouble: u_b
+        u = jnp.where(lam >= 1.0, ub, lam * ub + (1.0 - lam) * ud)
+        lo, hi = jnp.asarray(s.u_min), jnp.asarray(s.u_max)
+        u = jnp.clip(jnp.where(jnp.isfinite(u), u, 0.5 * (lo + hi)), lo, hi)
+        status = jnp.where(finite, FilterStatus.OK, FilterStatus.FALLBACK_NONFINITE)
+        return u, FilterInfo(
+            status=jnp.asarray(status, jnp.int32), slack=lam, h_min=hs, h_backup_end=hb,
+            n_active=jnp.int32(0), qp_iterations=jnp.int32(0), u_backup=ub,
+        )
