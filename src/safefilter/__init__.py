@@ -16,7 +16,7 @@ from .analysis import (Margins, SBIValues, SBRSValues, grid_2d, safe_backward_im
                        safe_backward_reachable_set, theorem1_margins)
 from .backup import (LinearBackup, LyapunovReport, SaturatedBackup, lyapunov_backup_set,  # noqa: E402
                      saturate, smooth_saturation)
-from .filters import (BlendingFilter, ExplicitCBFFilter, FilterInfo, FilterStatus, FiniteTimeFilter, FiniteTimeInfo,  # noqa: E402
+from .filters import (BlendingFilter, ExplicitCBFFilter, FaultTolerant, FilterInfo, FilterStatus, FiniteTimeFilter, FiniteTimeInfo,  # noqa: E402
                       ImplicitFilter, RelaxedCBFFilter)
 from .sets import Box, Ellipsoid, FunctionSet, Intersection, Set, as_set  # noqa: E402
 from .sim import SimResult, simulate, simulate_batch  # noqa: E402
@@ -29,7 +29,7 @@ __all__ = [
     "ControlAffine", "Set", "Box", "Ellipsoid", "FunctionSet", "Intersection", "as_set",
     "LinearBackup", "SaturatedBackup", "saturate", "smooth_saturation", "lyapunov_backup_set", "LyapunovReport",
     "ExplicitCBFFilter", "RelaxedCBFFilter", "ImplicitFilter", "FilterInfo", "FilterStatus",
-    "FiniteTimeFilter", "FiniteTimeInfo", "BlendingFilter", "safe_backward_reachable_set", "SBRSValues",
+    "FiniteTimeFilter", "FiniteTimeInfo", "BlendingFilter", "FaultTolerant", "safe_backward_reachable_set", "SBRSValues",
     "safe_backward_image", "SBIValues", "grid_2d", "theorem1_margins", "Margins",
     "simulate", "simulate_batch", "SimResult", "ensure_x64", "xla_tuning_status", "optimal",
 ]

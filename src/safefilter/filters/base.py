@@ -31,6 +31,7 @@ class FilterStatus(enum.IntEnum):
     FALLBACK_NONFINITE = 4  # non-finite constraint data (e.g. rollout blew up): backup law
     FALLBACK_NOT_REACHED = 5  # finite-time filter: backup set not reached within T: backup law
     FALLBACK_TRANSVERSALITY = 6  # finite-time filter: transversality margin lost (cos~ < eps_b): backup law
+    FAULT_INPUT = 7  # FaultTolerant wrapper: invalid x or u_des, backup law (at the last valid state)
 
 
 class FilterInfo(NamedTuple):
@@ -51,6 +52,7 @@ class FilterInfo(NamedTuple):
 
     @property
     def fell_back(self):
+        """True when the output is the backup law (any fallback or fault status)."""
         return self.status >= FilterStatus.FALLBACK_INFEASIBLE
 
 

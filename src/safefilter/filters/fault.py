@@ -1,0 +1,57 @@
+"""A non-raising wrapper for deployed control loops.
+
+In a running loop an exception is itself a failure mode. ``FaultTolerant(filt)``
+has the same call contract, but bad input never raises: a non-finite or
+malformed ``u_des`` gives the backup law at x; a non-finite or malformed
+``x`` gives the backup law at the last valid state (or the centre of U
+before any valid state), both with ``info.status == FAULT_INPUT``. The
+output is always finite and inside U.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .base import CompiledFilter, FilterStatus
+
+
+class FaultTolerant:
+    """Wrap a filter so that invalid input returns the backup law with status FAULT_INPUT."""
+
+    def __init__(self, filt: CompiledFilter):
+        if not isinstance(filt, CompiledFilter):
+            raise TypeError(f"FaultTolerant wraps a safefilter filter, got {type(filt).__name__}")
+        self.filt = filt
+        self.system = filt.system
+        self._last_x: np.ndarray | None = None
+
+    def __getattr__(self, name):  # step, margins, ... of the wrapped filter
+        return getattr(self.filt, name)
+
+    def _valid(self, v, shape) -> np.ndarray | None:
+        try:
+            a = np.asarray(v, dtype=np.float64)
+        except (TypeError, ValueError):
+            return None
+        if a.shape == () and shape == (1,):
+            a = a.reshape(1)
+        return a if a.shape == shape and np.isfinite(a).all() else None
+
+    def __call__(self, x, u_des):
+        s = self.system
+        xv, uv = self._valid(x, (s.n,)), self._valid(u_des, (s.m,))
+        if xv is not None and uv is not None:
+            self._last_x = xv
+            return self.filt(xv, uv)
+        if xv is None and self._last_x is None:  # nothing known: the centre of U
+            mid = 0.5 * (s.u_min + s.u_max)
+            _, info = self.filt(np.zeros(s.n), mid)
+            nan = float("nan")
+            return mid.copy(), info._replace(status=int(FilterStatus.FAULT_INPUT), h_min=nan, h_backup_end=nan,
+                                            u_backup=mid.copy())
+        x_use = xv if xv is not None else self._last_x
+        if xv is not None:
+            self._last_x = xv
+        _, info = self.filt(x_use, 0.5 * (s.u_min + s.u_max))
+        u = np.clip(np.asarray(info.u_backup, dtype=np.float64), s.u_min, s.u_max)
+        return u, info._replace(status=int(FilterStatus.FAULT_INPUT))
