@@ -21,6 +21,7 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	taskset -c 0 $(BIN)/python benchmarks/run.py --out BENCHMARKS.md
+	taskset -c 0 $(BIN)/python benchmarks/blending.py >> BENCHMARKS.md
 
 clean:
 	rm -rf $(VENV) out

@@ -94,7 +94,7 @@ def bench_sbi(p, T, dt, num=200, reps=5):
     _, _, G = sf.grid_2d(p.safety.lower, p.safety.upper, num)
     G = jnp.asarray(G.reshape(-1, 2))
     t0 = time.perf_counter()
-    sf.safe_backward_image(p.system, p.safety, p.backup, p.backup_set, T, dt, G).value.block_until_ready()
+    value = np.asarray(sf.safe_backward_image(p.system, p.safety, p.backup, p.backup_set, T, dt, G).value)
     first = time.perf_counter() - t0
     ts = []
     for _ in range(reps):
@@ -114,7 +114,7 @@ def bench_sbi(p, T, dt, num=200, reps=5):
     loop_per_state = (time.perf_counter() - t0) / k
     return {"grid": f"{num}x{num}", "T": T, "dt": dt, "median_s": med, "states_per_s": G.shape[0] / med,
             "first_call_s": first, "python_loop_states_per_s": 1.0 / loop_per_state,
-            "batch_over_loop": (G.shape[0] / med) * loop_per_state}
+            "batch_over_loop": (G.shape[0] / med) * loop_per_state, "value": value}
 
 
 def profile(filt, x, ud, n=3000):
@@ -239,6 +239,10 @@ def main():
     res["segway"] = bench_segway(args.calls)
     print("SBI 200x200, T = 5 ...", flush=True)
     res["sbi"] = bench_sbi(p, 5.0, dt)
+    res["sbi_coarse"] = bench_sbi(p, 5.0, 0.02)
+    v1, v2 = res["sbi"].pop("value"), res["sbi_coarse"].pop("value")
+    res["sbi_coarse"]["disagree"] = float(np.mean((v1 >= 0) != (v2 >= 0)))
+    res["sbi_coarse"]["max_value_diff"] = float(np.max(np.abs(v1 - v2)))
     res["peak_rss_MiB"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=2))
@@ -289,7 +293,11 @@ def report(res) -> str:
           f"({int(round(s['T'] / s['dt']))} steps): median {s['median_s']:.3f} s = {s['states_per_s']:.3g} states/s "
           f"(first call incl. compile {s['first_call_s']:.2f} s). A Python loop over states calling the same compiled "
           f"single-state rollout: {s['python_loop_states_per_s']:.3g} states/s, so the batch path is "
-          f"{s['batch_over_loop']:.0f}x faster.", ""]
+          f"{s['batch_over_loop']:.0f}x faster."]
+    c = res["sbi_coarse"]
+    L += ["", f"With RK4 step {c['dt']:g} ({int(round(c['T'] / c['dt']))} steps): median {c['median_s']:.3f} s = "
+          f"{c['states_per_s']:.3g} states/s; it classifies {100 * (1 - c['disagree']):.2f}% of the grid points as the "
+          f"0.01 step does (max |value difference| {c['max_value_diff']:.1e}).", ""]
     return "\n".join(L) + "\n"
 
 
