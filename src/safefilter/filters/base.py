@@ -89,13 +89,9 @@ def _finish(xp, asm, z, qp_status, m, relaxed=None):
     finite = xp.all(xp.isfinite(A)) & xp.all(xp.isfinite(l))
     scale = xp.maximum(1.0, xp.sqrt(xp.sum(A * A, axis=1)))
 
-    def check(zz):
-        viol = (l - xp.sum(A * zz, axis=1)) / scale
-        inside = xp.all(zz >= asm.lb - 1e-9) & xp.all(zz <= asm.ub + 1e-9)
-        return xp.all(viol <= FEASIBILITY_TOL) & inside & xp.all(xp.isfinite(zz)), viol
-
-    ok, viol = check(z)
-    ok = ok & finite & (qp_status == QPStatus.SOLVED)
+    viol = (l - xp.sum(A * z, axis=1)) / scale
+    inside = xp.all(z >= asm.lb - 1e-9) & xp.all(z <= asm.ub + 1e-9)
+    ok = xp.all(viol <= FEASIBILITY_TOL) & inside & xp.all(xp.isfinite(z)) & finite & (qp_status == QPStatus.SOLVED)
     fail_status = xp.where(
         ~finite,
         FilterStatus.FALLBACK_NONFINITE,
