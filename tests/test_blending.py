@@ -10,18 +10,12 @@ import numpy as np
 import pytest
 
 import safefilter as sf
-from safefilter.apps import pendulum
 from safefilter.apps import pendulum_blending as pb
 from safefilter.filters.base import FilterStatus
 from safefilter.filters.blending import BlendingFilter, _check_switching
 
 T, DT = 5.0, 0.01
 SWITCHINGS = ["ramp6", "damped", "exp"]
-
-
-@pytest.fixture(scope="module")
-def pend():
-    return pendulum.make((3.0, 3.0))
 
 
 @pytest.fixture(scope="module")

@@ -8,16 +8,10 @@ import pytest
 
 import safefilter
 from safefilter import Box, ControlAffine, Ellipsoid, ExplicitCBFFilter, ImplicitFilter, Intersection, RelaxedCBFFilter
-from safefilter.apps import pendulum
 from safefilter.filters import FilterStatus
 
 F2 = lambda x: jnp.array([x[1], jnp.sin(x[0])])  # noqa: E731
 G2 = lambda x: jnp.array([[0.0], [1.0]])  # noqa: E731
-
-
-@pytest.fixture(scope="module")
-def pend():
-    return pendulum.make()
 
 
 @pytest.fixture(scope="module")

@@ -5,12 +5,6 @@ import numpy as np
 import pytest
 
 import safefilter as sf
-from safefilter.apps import pendulum
-
-
-@pytest.fixture(scope="module")
-def pend():
-    return pendulum.make()
 
 
 @pytest.fixture(scope="module")

@@ -6,16 +6,10 @@ import numpy as np
 import pytest
 
 import safefilter as sf
-from safefilter.apps import pendulum
 from safefilter.flow import integrate
 from safefilter.qp import QPBackend, QPResult, QPStatus
 
 T, DT = 5.0, 0.01
-
-
-@pytest.fixture(scope="module")
-def pend():
-    return pendulum.make((3.0, 3.0))
 
 
 @pytest.fixture(scope="module")
