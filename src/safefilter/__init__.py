@@ -20,6 +20,8 @@ from .filters import (BlendingFilter, ExplicitCBFFilter, FaultTolerant, FilterIn
                       ImplicitFilter, RelaxedCBFFilter)
 from .sets import Box, Ellipsoid, FunctionSet, Intersection, Set, as_set  # noqa: E402
 from .sim import SimResult, simulate, simulate_batch  # noqa: E402
+from . import verify  # noqa: E402,F401
+from .verify import CampaignResult, replay, run_campaign  # noqa: E402
 from .systems import ControlAffine  # noqa: E402
 from . import optimal  # noqa: E402,F401  (Sec. V; CasADi/equinox/optax/Ray imported only when used)
 
@@ -32,4 +34,5 @@ __all__ = [
     "FiniteTimeFilter", "FiniteTimeInfo", "BlendingFilter", "FaultTolerant", "safe_backward_reachable_set", "SBRSValues",
     "safe_backward_image", "SBIValues", "grid_2d", "theorem1_margins", "Margins",
     "simulate", "simulate_batch", "SimResult", "ensure_x64", "xla_tuning_status", "optimal",
+    "verify", "run_campaign", "replay", "CampaignResult",
 ]

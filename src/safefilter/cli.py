@@ -218,6 +218,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="where the OCPs run (default: a local process pool)")
     p.add_argument("--workers", type=int, default=None, help="process-pool size (default: all cores)")
     p.set_defaults(func=cmd_optimal)
+    from .verify.cli import add_parser as add_verify_parser
+
+    add_verify_parser(sub)
     return ap
 
 

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._config import ensure_x64, warn_if_untuned
-from ..qp import QPStatus, get_backend
+from ..qp import QPResult, QPStatus, get_backend
 from ..systems import ControlAffine
 
 Array = jax.Array
@@ -225,10 +225,19 @@ class QPFilter(CompiledFilter):
         return None
 
     def _host_solve(self, asm: Assembly):
-        sol = self.qp.solve(asm.H, asm.c, asm.A, asm.l, asm.lb, asm.ub)
-        z = np.asarray(sol.u, dtype=np.float64)
+        # unit-norm rows: host solvers misjudge feasibility of rows like 1e-10 u >= 5e-11
+        nrm = np.sqrt(np.sum(asm.A * asm.A, axis=1))
+        sc = np.where(nrm > 1e-12, nrm, 1.0)
+        A, l = asm.A / sc[:, None], asm.l / sc
+        try:
+            sol = self.qp.solve(asm.H, asm.c, A, l, asm.lb, asm.ub)
+            z = np.asarray(sol.u, dtype=np.float64).reshape(asm.c.shape)
+        except Exception:  # a solver that raises is a failed solve: fall back, never propagate
+            sol = QPResult(np.zeros(asm.c.shape), QPStatus.FAILED, 0)
+            z = sol.u
         relaxed = None if sol.status == QPStatus.SOLVED else self._host_relaxed(asm)
-        u, status, slack, n_active, z = _finish(np, asm, z, sol.status, self.system.m, relaxed)
+        with np.errstate(invalid="ignore", over="ignore"):  # a garbage answer is judged, not warned about
+            u, status, slack, n_active, z = _finish(np, asm, z, sol.status, self.system.m, relaxed)
         slack = np.asarray(self._slack(status, slack, z))
         return u, self._info(np, asm, status, slack, n_active, sol.iterations)
 

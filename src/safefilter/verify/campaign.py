@@ -1,0 +1,572 @@
+"""Verification campaigns: many adversarial closed loops of a filter, as one batched JAX computation.
+
+A campaign samples initial states inside the safe backward image (SBI) and
+drives the filtered closed loop with adversarial nominal commands:
+
+* ``max`` / ``min``: u_des constant at the input bounds;
+* ``bangbang``: u_des switching between the bounds at random times;
+* ``cem``: a cross-entropy search over piecewise-constant command sequences
+  minimising min_t min_i h_i(x(t)) of the *filtered* closed loop.
+
+Every simulation is the scan of the filter's pure ``filt.step`` (zero-order
+hold, RK4 plant), vmapped over trials and processed in fixed-size chunks
+(one compiled shape, bounded memory). Optional stress: measurement noise (the
+filter sees x + w, the plant integrates the true x), a one-step actuation
+delay (the plant gets the previous step's filtered u) and plant/model
+mismatch (plant parameters scaled by 1 + mismatch * random sign).
+
+The worst trial is stored as an ``.npz`` with everything needed to re-run it
+(``replay(path)``), and a PNG shows the histogram of min h and the worst run.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..filters.base import FilterStatus
+from ..flow import rk_step
+from ..systems import ControlAffine
+
+ADVERSARIES = ("max", "min", "bangbang", "cem")
+N_STATUS = len(FilterStatus)
+
+
+# ----------------------------------------------------------------------------- setup
+
+
+@dataclass
+class CampaignSetup:
+    """What a campaign needs.
+
+    ``plant(x, u, theta) -> x'`` is the true dynamics with a parameter scaling
+    vector ``theta`` (ones = the filter's model); ``sample(rng, count)``
+    returns ``count`` initial states inside the SBI.
+    """
+
+    name: str
+    system: ControlAffine
+    filt: object
+    plant: Callable
+    n_params: int
+    sample: Callable
+    param_names: tuple = ()
+    meta: dict = field(default_factory=dict)
+
+
+def sbi_sampler(system, safety, backup, backup_set, horizon: float, dt: float, lower, upper,
+                margin: float = 1e-3, chunk: int = 1024):
+    """Uniform states in the box [lower, upper] accepted when both SBI values (17), (14) exceed ``margin``."""
+    from ..analysis import safe_backward_image
+
+    lower, upper = np.asarray(lower, float), np.asarray(upper, float)
+
+    def sample(rng: np.random.Generator, count: int) -> np.ndarray:
+        out, got, tries = [], 0, 0
+        while got < count:
+            X = lower + (upper - lower) * rng.random((chunk, lower.shape[0]))
+            v = safe_backward_image(system, safety, backup, backup_set, horizon, dt, X, chunk=256)
+            ok = (np.asarray(v.h_trajectory) > margin) & (np.asarray(v.h_backup_end) > margin)
+            out.append(X[ok])
+            got += int(ok.sum())
+            tries += 1
+            if tries > 200 and got == 0:
+                raise RuntimeError("no sampled state lies in the SBI (with the margin): is the SBI empty?")
+        return np.concatenate(out)[:count]
+
+    return sample
+
+
+def pendulum_setup(horizon: float = 5.0, dt: float = 0.01, margin: float = 1e-3, **filter_kw) -> CampaignSetup:
+    """Pendulum (Sec. III-C); plant parameters: gravity term a and input gain b in
+    theta'' = a sin(theta) + b u."""
+    from ..apps import pendulum
+
+    p = pendulum.make()
+    filt = p.filter(horizon, dt, **filter_kw)
+
+    def plant(x, u, theta):
+        return jnp.array([x[1], theta[0] * jnp.sin(x[0]) + theta[1] * u[0]])
+
+    sample = sbi_sampler(p.system, p.safety, p.backup, p.backup_set, horizon, dt, p.safety.lower, p.safety.upper,
+                         margin)
+    return CampaignSetup("pendulum", p.system, filt, plant, 2, sample, ("gravity", "input_gain"),
+                         {"horizon": horizon, "dt": dt, "safety": p.safety})
+
+
+SEGWAY_MISMATCH = ("mb", "Jw", "K", "mu_v")
+
+
+def segway_setup(horizon: float = 1.0, dt: float = 0.01, margin: float = 1e-3, v_max: float = 1.0,
+                 w_max: float = 1.0, **filter_kw) -> CampaignSetup:
+    """Segway (Sec. VII-A); plant parameters scaled under mismatch: body mass, wheel inertia, motor
+    gain, viscous friction (segway.params). Initial velocities sampled in |v| <= v_max, |psi_dot| <= w_max."""
+    from ..apps import segway
+
+    seg = segway.make()
+    filt = seg.filter(horizon, dt, **filter_kw)
+    base = seg.params
+
+    def plant(x, u, theta):
+        P = segway.params(**{k: getattr(base, k) for k in base.__dataclass_fields__ if k not in SEGWAY_MISMATCH},
+                          **{k: getattr(base, k) * theta[i] for i, k in enumerate(SEGWAY_MISMATCH)})
+        return segway.drift(x, P) + segway.input_matrix(x, P)[:, 0] * u[0]
+
+    lo, hi = seg.safety.bounds()
+    lo, hi = lo.copy(), hi.copy()
+    lo[1], hi[1], lo[3], hi[3] = -v_max, v_max, -w_max, w_max
+    sample = sbi_sampler(seg.system, seg.safety, seg.backup, seg.backup_set, horizon, dt, lo, hi, margin)
+    return CampaignSetup("segway", seg.system, filt, plant, len(SEGWAY_MISMATCH), sample, SEGWAY_MISMATCH,
+                         {"horizon": horizon, "dt": dt, "safety": seg.safety})
+
+
+def as_setup(obj, **kw) -> CampaignSetup:
+    """A CampaignSetup from: a CampaignSetup; 'pendulum' / 'segway'; an apps bundle (pendulum.make(),
+    segway.make()); or a tuple (system, filt, sampler[, plant, n_params])."""
+    if isinstance(obj, CampaignSetup):
+        return obj
+    if isinstance(obj, str):
+        if obj == "pendulum":
+            return pendulum_setup(**kw)
+        if obj == "segway":
+            return segway_setup(**kw)
+        raise ValueError(f"unknown app {obj!r}; choose 'pendulum' or 'segway'")
+    from ..apps import pendulum, segway
+
+    if isinstance(obj, pendulum.Pendulum):
+        return pendulum_setup(**kw)
+    if isinstance(obj, segway.Segway):
+        return segway_setup(**kw)
+    if isinstance(obj, tuple) and len(obj) in (3, 5):
+        system, filt, sampler = obj[:3]
+        if len(obj) == 5:
+            plant, n_params = obj[3], int(obj[4])
+        else:
+            plant, n_params = (lambda x, u, theta: system.dynamics(x, u)), 0
+        if not callable(sampler):
+            X0 = np.asarray(sampler, float)
+            sampler = lambda rng, count: X0[rng.integers(0, len(X0), count)]  # noqa: E731
+        return CampaignSetup(getattr(system, "name", "system"), system, filt, plant, n_params, sampler)
+    raise TypeError(f"cannot build a campaign from {type(obj).__name__}")
+
+
+# ----------------------------------------------------------------------------- simulation
+
+
+class _Sim:
+    """Compiled batched simulations for one setup (closed loop over filt.step)."""
+
+    def __init__(self, setup: CampaignSetup, dt: float, steps: int, delay: bool, substeps: int = 4):
+        filt = setup.filt
+        if getattr(filt, "step", None) is None:
+            raise ValueError("a campaign needs a filter with an in-JAX QP backend (qp='interval' or 'qpax')")
+        self.setup, self.dt, self.steps, self.delay, self.substeps = setup, dt, steps, delay, substeps
+        safety = filt.safety
+        sysm = setup.system
+        lo, hi = jnp.asarray(sysm.u_min), jnp.asarray(sysm.u_max)
+        h = dt / substeps
+
+        def one(x0, uds, noise, theta):
+            hmin0 = jnp.min(safety.h(x0))
+            u0, _ = filt.step(x0 + noise[0], uds[0])
+
+            def body(carry, inp):
+                x, u_prev = carry
+                ud, w = inp
+                u, info = filt.step(x + w, ud)
+                ua = u_prev if delay else u
+
+                def sub(z, _):
+                    return rk_step(lambda s: setup.plant(s, ua, theta), z, h, "rk4"), None
+
+                xn = jax.lax.scan(sub, x, None, length=substeps)[0]
+                return (xn, u), (xn, u, ua, info.status, jnp.min(safety.h(xn)))
+
+            _, (xs, us, uas, st, hs) = jax.lax.scan(body, (x0, u0), (uds, noise))
+            return xs, us, uas, st, jnp.concatenate([hmin0[None], hs])
+
+        def reduce(x0, uds, noise, theta):
+            xs, us, uas, st, hs = one(x0, uds, noise, theta)
+            du = jnp.max(jnp.abs(us - uds), axis=1)
+            bad = ~jnp.all(jnp.isfinite(us), axis=1) | jnp.any(us < lo - 1e-12, axis=1) | jnp.any(us > hi + 1e-12, axis=1)
+            hmin = jnp.min(jnp.where(jnp.isfinite(hs), hs, -jnp.inf))
+            counts = jnp.sum(jax.nn.one_hot(st, N_STATUS, dtype=jnp.int32), axis=0)
+            return hmin, jnp.sum(du > 1e-6), jnp.sum(du), counts, jnp.sum(bad)
+
+        self._batch = jax.jit(jax.vmap(reduce))
+        self._one = jax.jit(one)
+
+    def batch(self, x0s, uds, noise, theta):
+        return [np.asarray(a) for a in self._batch(x0s, uds, noise, theta)]
+
+    def trajectory(self, x0, uds, noise, theta):
+        xs, us, uas, st, hs = self._one(jnp.asarray(x0), jnp.asarray(uds), jnp.asarray(noise), jnp.asarray(theta))
+        x = np.concatenate([np.asarray(x0)[None], np.asarray(xs)])
+        return {"x": x, "u": np.asarray(us), "u_applied": np.asarray(uas), "status": np.asarray(st),
+                "h": np.asarray(hs)}
+
+
+def _segments_to_steps(seg: np.ndarray, steps: int) -> np.ndarray:
+    """(B, S, m) piecewise-constant values -> (B, steps, m)."""
+    S = seg.shape[1]
+    idx = np.minimum((np.arange(steps) * S) // steps, S - 1)
+    return seg[:, idx]
+
+
+def _bangbang(rng, B, steps, m, lo, hi, min_hold: int, max_hold: int) -> np.ndarray:
+    out = np.empty((B, steps, m))
+    for i in range(B):
+        for j in range(m):
+            k, side = 0, rng.integers(0, 2)
+            while k < steps:
+                d = int(rng.integers(min_hold, max_hold + 1))
+                out[i, k:k + d, j] = hi[j] if side else lo[j]
+                side, k = 1 - side, k + d
+    return out
+
+
+# ----------------------------------------------------------------------------- result
+
+
+@dataclass
+class CampaignResult:
+    """Outcome of run_campaign (see ``summary()``)."""
+
+    app: str
+    trials: int
+    simulations: int
+    violations: int
+    tol: float
+    min_h: float
+    min_h_per_trial: np.ndarray
+    adversary_per_trial: np.ndarray
+    min_h_by_adversary: dict
+    violations_by_adversary: dict
+    intervention_fraction: float
+    mean_abs_du: float
+    status_counts: dict
+    bad_outputs: int
+    nominal_setting: bool
+    settings: dict
+    wall_s: float
+    per_trial_s: float
+    worst_path: str | None = None
+    figure_path: str | None = None
+    worst: dict | None = None
+
+    @property
+    def ok(self) -> bool:
+        """No violation beyond tol and every filter output finite and in U."""
+        return self.violations == 0 and self.bad_outputs == 0
+
+    @property
+    def margin_needed(self) -> float:
+        """How much the safety set would have to be tightened to keep every run inside: max(0, -min h)."""
+        return max(0.0, -self.min_h)
+
+    @property
+    def failed(self) -> bool:
+        """True when the campaign should fail (exit status): violations in the nominal setting, or bad outputs."""
+        return self.bad_outputs > 0 or (self.nominal_setting and self.violations > 0)
+
+    def to_dict(self) -> dict:
+        d = {k: getattr(self, k) for k in ("app", "trials", "simulations", "violations", "tol", "min_h",
+                                           "min_h_by_adversary", "violations_by_adversary", "intervention_fraction",
+                                           "mean_abs_du", "status_counts", "bad_outputs", "nominal_setting",
+                                           "settings", "wall_s", "per_trial_s", "worst_path", "figure_path")}
+        d["margin_needed"] = self.margin_needed
+        d["ok"] = self.ok
+        return d
+
+    def summary(self) -> str:
+        s = self.settings
+        stress = "nominal (exact model, no noise, no delay)" if self.nominal_setting else (
+            f"stressed: mismatch {s['mismatch']:g}, noise {s['noise']:g}, delay {s['delay']}")
+        lines = [
+            f"verification campaign: {self.app}, {self.trials} trials ({self.simulations} closed-loop simulations "
+            f"incl. CEM search), {s['duration']:g} s at dt = {s['dt']:g}; {stress}",
+            f"  adversaries: {', '.join(s['adversaries'])}; seed {s['seed']}",
+            f"  violations (min h < -{self.tol:g}): {self.violations}  by adversary {self.violations_by_adversary}",
+            f"  min over all runs of min_t min_i h_i(x(t)): {self.min_h:.6g}  by adversary "
+            + json.dumps({k: float(f"{v:.6g}") for k, v in self.min_h_by_adversary.items()}),
+            f"  intervention: {100 * self.intervention_fraction:.2f}% of steps with |u - u_des| > 1e-6; "
+            f"mean |u - u_des| = {self.mean_abs_du:.4g}",
+            f"  filter status counts: {self.status_counts}",
+            f"  non-finite or out-of-U filter outputs: {self.bad_outputs}",
+            f"  wall {self.wall_s:.1f} s, {1e3 * self.per_trial_s:.2f} ms per trial",
+        ]
+        if not self.nominal_setting:
+            lines.append(f"  margin needed under this stress (most negative min h): {self.margin_needed:.4g}")
+        if self.worst_path:
+            lines.append(f"  worst case: {self.worst_path} (safefilter.verify.replay)")
+        if self.figure_path:
+            lines.append(f"  figure: {self.figure_path}")
+        lines.append("  verdict: " + ("FAIL" if self.failed else "PASS" if self.ok else "REPORT (stressed setting)"))
+        return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------- campaign
+
+
+def run_campaign(app, *, trials: int = 1024, duration: float = 3.0, dt: float | None = None,
+                 adversaries=ADVERSARIES, mismatch: float = 0.0, noise: float = 0.0, delay: bool = False,
+                 chunk: int = 256, seed: int = 0, progress: bool = True, tol: float = 1e-6,
+                 segments: int = 12, cem_population: int = 16, cem_iterations: int = 3, cem_elite: float = 0.25,
+                 bangbang_hold=(0.1, 1.0), out: str | Path | None = None, substeps: int = 4,
+                 setup_kw: dict | None = None) -> CampaignResult:
+    """Run ``trials`` adversarial closed loops (split evenly over ``adversaries``) and report.
+
+    ``app``: 'pendulum', 'segway', an apps bundle, a CampaignSetup or (system, filt, sampler).
+    ``dt``: control period (default: the filter's rollout step). ``noise``: std of the Gaussian
+    measurement noise added to the state the filter sees (state units). ``delay``: the plant gets
+    the previous step's filtered input. ``mismatch``: plant parameters scaled by 1 +/- mismatch
+    (random sign per parameter and trial). CEM: ``cem_population`` candidate sequences of
+    ``segments`` piecewise-constant values per trial, ``cem_iterations`` rounds, the best one found
+    is the trial's command. ``out``: folder for worst.npz, campaign.png and campaign.json.
+    """
+    t_start = time.perf_counter()
+    setup = as_setup(app, **(setup_kw or {}))
+    sysm = setup.system
+    n, m = sysm.n, sysm.m
+    dt = float(setup.filt.dt if dt is None else dt)
+    steps = int(round(duration / dt))
+    if steps < 1:
+        raise ValueError(f"duration {duration} must be at least one step dt = {dt}")
+    adversaries = tuple(adversaries)
+    for a in adversaries:
+        if a not in ADVERSARIES:
+            raise ValueError(f"unknown adversary {a!r}; choose from {ADVERSARIES}")
+    if trials < len(adversaries):
+        raise ValueError(f"need at least one trial per adversary ({len(adversaries)}), got {trials}")
+    if mismatch < 0 or noise < 0:
+        raise ValueError("mismatch and noise must be >= 0")
+    if mismatch > 0 and setup.n_params == 0:
+        raise ValueError("this setup has no plant parameters to perturb (mismatch needs plant and n_params)")
+    chunk = int(max(1, min(chunk, trials * (cem_population if "cem" in adversaries else 1))))
+    rng = np.random.default_rng(seed)
+    lo, hi = np.asarray(sysm.u_min), np.asarray(sysm.u_max)
+    sim = _Sim(setup, dt, steps, bool(delay), substeps)
+
+    # trials per adversary
+    base, extra = divmod(trials, len(adversaries))
+    counts = {a: base + (i < extra) for i, a in enumerate(adversaries)}
+    X0 = setup.sample(rng, trials)
+    theta_all = 1.0 + mismatch * rng.choice([-1.0, 1.0], size=(trials, max(setup.n_params, 1)))
+    hold = (max(1, int(round(bangbang_hold[0] / dt))), max(1, int(round(bangbang_hold[1] / dt))))
+
+    # Build the work list: (trial index, x0, u_des, noise, theta) rows; CEM rows are generated per round.
+    adv_of = np.empty(trials, dtype=object)
+    U_fixed, rows_fixed = [], []
+    k = 0
+    cem_idx = []
+    for a in adversaries:
+        idx = np.arange(k, k + counts[a])
+        k += counts[a]
+        adv_of[idx] = a
+        if a == "max":
+            U_fixed.append(np.broadcast_to(hi, (len(idx), steps, m)))
+        elif a == "min":
+            U_fixed.append(np.broadcast_to(lo, (len(idx), steps, m)))
+        elif a == "bangbang":
+            U_fixed.append(_bangbang(rng, len(idx), steps, m, lo, hi, *hold))
+        else:
+            cem_idx = idx
+            continue
+        rows_fixed.append(idx)
+    # per-trial noise seeds: regenerated identically in replay
+    noise_seeds = rng.integers(0, 2**31 - 1, size=trials)
+
+    def noise_for(ti: np.ndarray) -> np.ndarray:
+        if noise == 0:
+            return np.zeros((len(ti), steps, n))
+        return np.stack([np.random.default_rng(int(noise_seeds[i])).normal(0.0, noise, (steps, n)) for i in ti])
+
+    # chunked evaluation
+    def evaluate(trial_idx: np.ndarray, U: np.ndarray, bar=None):
+        outs = []
+        for s in range(0, len(trial_idx), chunk):
+            ti = trial_idx[s:s + chunk]
+            Uc = U[s:s + chunk]
+            pad = chunk - len(ti)
+            tip = np.concatenate([ti, np.repeat(ti[:1], pad)]) if pad else ti
+            Ucp = np.concatenate([Uc, np.repeat(Uc[:1], pad, 0)]) if pad else Uc
+            res = sim.batch(jnp.asarray(X0[tip]), jnp.asarray(Ucp), jnp.asarray(noise_for(tip)),
+                            jnp.asarray(theta_all[tip]))
+            outs.append([r[:len(ti)] for r in res])
+            if bar is not None:
+                bar.update(1)
+        return [np.concatenate([o[j] for o in outs]) for j in range(5)]
+
+    n_fixed = sum(len(r) for r in rows_fixed)
+    n_cem = len(cem_idx)
+    n_chunks = -(-n_fixed // chunk) + cem_iterations * (-(-(n_cem * cem_population) // chunk)) if n_fixed or n_cem else 0
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n_chunks, desc=f"verify {setup.name}", unit="chunk")
+
+    hmin = np.full(trials, np.inf)
+    n_int = np.zeros(trials)
+    sum_du = np.zeros(trials)
+    stat = np.zeros((trials, N_STATUS), dtype=np.int64)
+    bad = np.zeros(trials, dtype=np.int64)
+    U_trial = np.zeros((trials, steps, m))
+    simulations = 0
+    if rows_fixed:
+        ti = np.concatenate(rows_fixed)
+        U = np.concatenate(U_fixed)
+        r = evaluate(ti, U, bar)
+        simulations += len(ti)
+        hmin[ti], n_int[ti], sum_du[ti], stat[ti], bad[ti] = r
+        U_trial[ti] = U
+    if n_cem:
+        P, S = cem_population, segments
+        mean = np.broadcast_to(0.5 * (lo + hi), (n_cem, S, m)).copy()
+        std = np.broadcast_to(0.5 * (hi - lo), (n_cem, S, m)).copy()
+        best_h = np.full(n_cem, np.inf)
+        best = [None] * 5
+        best_U = np.zeros((n_cem, steps, m))
+        n_elite = max(1, int(round(cem_elite * P)))
+        for it in range(cem_iterations):
+            seg = np.clip(mean[:, None] + std[:, None] * rng.standard_normal((n_cem, P, S, m)), lo, hi)
+            if it == 0:  # seed the search with the bounds' extremes
+                seg[:, 0] = hi
+                seg[:, 1 % P] = lo
+            Useq = _segments_to_steps(seg.reshape(n_cem * P, S, m), steps)
+            ti = np.repeat(cem_idx, P)
+            r = evaluate(ti, Useq, bar)
+            simulations += len(ti)
+            hv = r[0].reshape(n_cem, P)
+            order = np.argsort(hv, axis=1)
+            elite = np.take_along_axis(seg, order[:, :n_elite, None, None], axis=1)
+            mean = elite.mean(axis=1)
+            std = np.maximum(elite.std(axis=1), 0.02 * (hi - lo))
+            j = order[:, 0]
+            improve = hv[np.arange(n_cem), j] < best_h
+            flat = np.arange(n_cem) * P + j
+            for q in range(5):
+                vals = r[q][flat]
+                best[q] = vals if best[q] is None else np.where(
+                    improve.reshape((-1,) + (1,) * (vals.ndim - 1)), vals, best[q])
+            best_U[improve] = Useq.reshape(n_cem, P, steps, m)[np.nonzero(improve)[0], j[improve]]
+            best_h = np.minimum(best_h, hv[np.arange(n_cem), j])
+        hmin[cem_idx], n_int[cem_idx], sum_du[cem_idx], stat[cem_idx], bad[cem_idx] = best
+        U_trial[cem_idx] = best_U
+    if bar is not None:
+        bar.close()
+
+    wall = time.perf_counter() - t_start
+    w = int(np.argmin(hmin))
+    viol = hmin < -tol
+    nominal_setting = mismatch == 0 and noise == 0 and not delay
+    settings = {"duration": duration, "dt": dt, "steps": steps, "adversaries": list(adversaries),
+                "mismatch": mismatch, "noise": noise, "delay": bool(delay), "seed": seed, "chunk": chunk,
+                "segments": segments, "cem_population": cem_population, "cem_iterations": cem_iterations,
+                "substeps": substeps, "horizon": getattr(setup.filt, "horizon", None)}
+    res = CampaignResult(
+        app=setup.name, trials=trials, simulations=simulations, violations=int(viol.sum()), tol=tol,
+        min_h=float(hmin.min()), min_h_per_trial=hmin, adversary_per_trial=adv_of.astype(str),
+        min_h_by_adversary={a: float(hmin[adv_of == a].min()) for a in adversaries},
+        violations_by_adversary={a: int(viol[adv_of == a].sum()) for a in adversaries},
+        intervention_fraction=float(n_int.sum() / (trials * steps)),
+        mean_abs_du=float(sum_du.sum() / (trials * steps)),
+        status_counts={FilterStatus(i).name: int(c) for i, c in enumerate(stat.sum(0)) if c},
+        bad_outputs=int(bad.sum()), nominal_setting=nominal_setting, settings=settings,
+        wall_s=wall, per_trial_s=wall / trials)
+    worst = {"x0": X0[w], "u_des": U_trial[w], "noise": noise_for(np.array([w]))[0], "theta": theta_all[w],
+             "adversary": str(adv_of[w]), "min_h": float(hmin[w]), "trial": w}
+    traj = sim.trajectory(worst["x0"], worst["u_des"], worst["noise"], worst["theta"])
+    worst.update(traj)
+    res.worst = worst
+    if out is not None:
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        res.worst_path = str(save_worst(out / f"worst_{setup.name}.npz", setup, res, worst))
+        res.figure_path = str(figure(out / f"campaign_{setup.name}.png", res, setup))
+        (out / f"campaign_{setup.name}.json").write_text(json.dumps(res.to_dict(), indent=2, default=float) + "\n")
+    return res
+
+
+# ----------------------------------------------------------------------------- worst case: save, replay
+
+
+def save_worst(path, setup: CampaignSetup, res: CampaignResult, worst: dict) -> Path:
+    """Store the worst trial (initial state, commands, noise, plant scaling, trajectory) as .npz."""
+    path = Path(path)
+    s = res.settings
+    np.savez_compressed(
+        path, app=setup.name, x0=worst["x0"], u_des=worst["u_des"], noise=worst["noise"], theta=worst["theta"],
+        dt=s["dt"], delay=s["delay"], substeps=s["substeps"], horizon=np.nan if s["horizon"] is None else s["horizon"],
+        filter_dt=getattr(setup.filt, "dt", s["dt"]), adversary=worst["adversary"], min_h=worst["min_h"],
+        x=worst["x"], u=worst["u"], u_applied=worst["u_applied"], status=worst["status"], h=worst["h"])
+    return path
+
+
+def replay(path, setup: CampaignSetup | None = None) -> dict:
+    """Re-simulate a stored worst case; returns {'x', 'u', 'u_applied', 'status', 'h', 'stored': npz dict}.
+
+    ``setup``: the CampaignSetup used (default: rebuilt from the stored app name with the stored
+    horizon and filter step; pass it for custom setups)."""
+    d = dict(np.load(path, allow_pickle=False))
+    if setup is None:
+        app = str(d["app"])
+        if app not in ("pendulum", "segway"):
+            raise ValueError(f"stored app {app!r} is not built in: pass the CampaignSetup")
+        setup = as_setup(app, horizon=float(d["horizon"]), dt=float(d["filter_dt"]))
+    steps = d["u_des"].shape[0]
+    sim = _Sim(setup, float(d["dt"]), steps, bool(d["delay"]), int(d["substeps"]))
+    traj = sim.trajectory(d["x0"], d["u_des"], d["noise"], d["theta"])
+    traj["stored"] = d
+    return traj
+
+
+# ----------------------------------------------------------------------------- figure
+
+
+def figure(path, res: CampaignResult, setup: CampaignSetup | None = None) -> Path:
+    """Histogram of min h per trial (by adversary) and the worst trajectory (h, u over time)."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    fig, axs = plt.subplots(1, 2, figsize=(10, 3.8))
+    ax = axs[0]
+    hm = res.min_h_per_trial
+    bins = np.linspace(min(hm.min(), 0.0), hm.max() + 1e-12, 40)
+    for a in res.settings["adversaries"]:
+        sel = res.adversary_per_trial == a
+        ax.hist(hm[sel], bins=bins, alpha=0.6, label=f"{a} ({sel.sum()})")
+    ax.axvline(0.0, color="k", lw=1)
+    ax.set_xlabel(r"$\min_t \min_i h_i(x(t))$ per trial")
+    ax.set_ylabel("trials")
+    ax.set_title(f"{res.app}: {res.trials} trials, {res.violations} violations")
+    ax.legend(fontsize=7)
+    ax = axs[1]
+    w = res.worst
+    t = np.arange(len(w["h"])) * res.settings["dt"]
+    ax.plot(t, w["h"], color="tab:red", label=r"$\min_i h_i(x(t))$")
+    ax.axhline(0.0, color="k", lw=0.8)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("h", color="tab:red")
+    ax2 = ax.twinx()
+    ax2.plot(t[:-1], w["u_des"][:, 0], color="0.6", lw=0.8, label=r"$u_{des}$")
+    ax2.plot(t[:-1], w["u"][:, 0], color="tab:blue", lw=0.8, label=r"$u$")
+    ax2.set_ylabel("input")
+    ax.set_title(f"worst: {w['adversary']}, min h = {w['min_h']:.4g}", fontsize=9)
+    h1, l1 = ax.get_legend_handles_labels()
+    h2, l2 = ax2.get_legend_handles_labels()
+    ax.legend(h1 + h2, l1 + l2, fontsize=7, loc="lower left")
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=70)
+    plt.close(fig)
+    return path
