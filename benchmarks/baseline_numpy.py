@@ -116,7 +116,7 @@ class BaselineImplicitFilter:
         Spacing of the constraint times t_k = k * dt, k = 0..round(T/dt).
     alpha, alpha_b : float
         Class-K (linear) gains for the safety and terminal constraints.
-    eps : float
+    eps : float or (4,) array
         Robustness margin subtracted from the safety functions.
     K : (2,) array_like
         Backup feedback gain.
@@ -132,7 +132,7 @@ class BaselineImplicitFilter:
         self.dt = float(dt)
         self.alpha = float(alpha)
         self.alpha_b = float(alpha_b)
-        self.eps = float(eps)
+        self.eps = np.broadcast_to(np.asarray(eps, dtype=float), (4,))  # per row of H_GRAD, or one value
         self.K = np.asarray(K, dtype=float)
         self.u_max = float(u_max)
 

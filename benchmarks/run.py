@@ -224,7 +224,9 @@ def main():
         r = bench_filter(filt, args.calls)
         print(f"  {r['median_us']:.1f} us median", flush=True)
         print("  NumPy/SciPy baseline ...", flush=True)
-        b, base = bench_baseline(p, T, dt, float(filt.epsilon[0]), args.baseline_calls)
+        # the library's Box rows are [theta+pi, theta_dot+pi, pi-theta, pi-theta_dot]; the baseline's
+        # are [theta+pi, pi-theta, theta_dot+pi, pi-theta_dot]: same tightening per row
+        b, base = bench_baseline(p, T, dt, filt.epsilon[[0, 2, 1, 3]], args.baseline_calls)
         diff, both = agreement(filt, base)
         r |= {"baseline": b, "speedup_vs_baseline": b["median_us"] / r["median_us"],
               "max_abs_diff_vs_baseline": diff, "agreement_states": both, "rows": filt.num_constraint_rows}
@@ -257,6 +259,9 @@ def report(res) -> str:
          "Command: `make bench` = `taskset -c 0 .venv/bin/python benchmarks/run.py --out BENCHMARKS.md`",
          "(one core of the machine; each filter call gets a different random state in the safety box",
          "and a random command; medians and p99 over the timed calls after 50 warm-up calls).", "",
+         "Absolute times on this shared machine move by up to ~30 % between processes and over minutes",
+         "(the same pendulum T = 1 call measured 40-43 us in some processes and 50-55 us in others, same",
+         "code, same hour); ratios against baselines measured in the same run are the stable figures.", "",
          f"Machine: {res['machine']}  ", f"Versions: {res['versions']}  ",
          f"XLA CPU loop option: {res['xla_tuning']}  ", f"Peak RSS of the run: {res['peak_rss_MiB']:.0f} MiB", "",
          "## Pendulum implicit filter, single state (RK4, dt = 0.01, all rollout points kept)", "",
