@@ -89,7 +89,7 @@ def lipschitz_constants(safety: Set, *, samples: int = 20000, domain=None, seed:
     if exact is not None:
         return np.asarray(exact, float), True
     X = sample_set(safety, samples, domain=domain, seed=seed + 1)
-    norms = jax.vmap(lambda x: jnp.linalg.norm(jax.jacfwd(safety.h)(x), axis=1))(jnp.asarray(X))
+    norms = jax.vmap(lambda x: jnp.linalg.norm(safety.jacobian(x), axis=1))(jnp.asarray(X))
     return SAMPLED_SUP_FACTOR * np.asarray(jnp.max(norms, axis=0)), False
 
 
@@ -104,7 +104,7 @@ def theorem1_margins(system: ControlAffine, safety: Set, backup: Callable, eta: 
     L_phi, count = max_backup_speed(system, backup, safety, samples=samples, domain=domain, seed=seed)
     X = jnp.asarray(sample_set(safety, samples, domain=domain, seed=seed))
     f_cl = system.closed_loop(backup)
-    rates = jax.vmap(lambda x: jnp.abs(jax.jacfwd(safety.h)(x) @ f_cl(x)))(X)
+    rates = jax.vmap(lambda x: jnp.abs(safety.jacobian(x) @ f_cl(x)))(X)
     rate = SAMPLED_SUP_FACTOR * np.asarray(jnp.max(rates, axis=0))
     rate = np.minimum(rate, L_h * L_phi)  # never looser than the paper's bound
     bound = rate if kind == "rate" else L_h * L_phi

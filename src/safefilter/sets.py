@@ -45,6 +45,17 @@ class Set:
         """(C, d) if h(x) = C x + d exactly, else None (lets callers use exact formulas)."""
         return None
 
+    def jacobian(self, x: Array) -> Array:
+        """grad h(x), shape (N, n): forward-mode autodiff, or the constant C of an affine set.
+
+        The constant matters: inside the rollout loop XLA does not always fold
+        jacfwd of an affine map (measured: a 13-state box, 539 vs 99 us per rollout).
+        """
+        aff = self.affine()
+        if aff is not None:
+            return jnp.asarray(aff[0])
+        return jax.jacfwd(self.h)(x)
+
     def value(self, x: Array) -> Array:
         """min_i h_i(x): >= 0 exactly on the set."""
         return jnp.min(self.h(x))

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from typing import Callable
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -38,7 +37,7 @@ class ExplicitCBFFilter(QPFilter):
     def _assemble(self, x, u_des):
         s = self.system
         h = self.safety.h(x)
-        J = jax.jacfwd(self.safety.h)(x)  # (N, n)
+        J = self.safety.jacobian(x)  # (N, n)
         Lf = J @ s.f(x)
         Lg = J @ s.g(x)
         return Assembly(
@@ -69,7 +68,7 @@ class RelaxedCBFFilter(QPFilter):
     def _assemble(self, x, u_des):
         s = self.system
         h = self.safety.h(x)
-        J = jax.jacfwd(self.safety.h)(x)
+        J = self.safety.jacobian(x)
         Lf = J @ s.f(x)
         Lg = J @ s.g(x)
         m = s.m

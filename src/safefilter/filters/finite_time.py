@@ -135,7 +135,7 @@ class FiniteTimeFilter(QPFilter):
         k = jnp.arange(self.steps + 2)
         use = jnp.where(in_bs, k == 0, (k < k_star) | (k == self.steps + 1))
         h = jax.vmap(self.safety.h)(X)  # (K, N_s)
-        J = jax.vmap(jax.jacfwd(self.safety.h))(X)
+        J = jax.vmap(self.safety.jacobian)(X)
         dh = jnp.sum(J[:, :, :, None] * V[:, None, :, :], axis=2)  # (K, N_s, 1 + m)
         a_s = jnp.where(use[:, None, None], dh[:, :, 1:], 0.0).reshape(-1, m)
         l_s = jnp.where(use[:, None], -(dh[:, :, 0] + self.alpha(h - self.epsilon)), -1.0).reshape(-1)

@@ -171,7 +171,7 @@ class ImplicitFilter(QPFilter):
         s = self.system
         f0, g0 = s.f(x0), s.g(x0)
         D = jnp.concatenate([f0[:, None], g0], 1)  # (n, 1 + m): directions [f(x0), g(x0)]
-        h_fn, J_fn = self.safety.h, jax.jacfwd(self.safety.h)
+        h_fn, J_fn = self.safety.h, self.safety.jacobian
 
         def observe(x, V):  # one constraint time t_k: rows a u >= l of (21b)
             h = h_fn(x)
@@ -182,7 +182,7 @@ class ImplicitFilter(QPFilter):
         obs, (xT, VT) = rollout_observe(
             self._f_cl, x0, D, self.dt, self.steps, observe, self.stride, self.integrator, reduce)
         hb = self.backup_set.h(xT)
-        dhb = jnp.sum(jax.jacfwd(self.backup_set.h)(xT)[:, :, None] * VT[None, :, :], axis=1)  # (N_b, 1 + m)
+        dhb = jnp.sum(self.backup_set.jacobian(xT)[:, :, None] * VT[None, :, :], axis=1)  # (N_b, 1 + m)
         term = (hb, dhb[:, 1:], -(dhb[:, 0] + self.alpha_b(hb)))  # rows of (21a)
         lb, ub = jnp.asarray(s.u_min), jnp.asarray(s.u_max)
         if self._fold:
