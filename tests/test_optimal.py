@@ -179,19 +179,7 @@ def test_ray_backend_matches_process_pool(settings, tmp_path):
     assert 0 < pool.feasible.sum() < len(G)
 
 
-def _adversarial_inputs(n_states, steps, rng):
-    plus = np.full((n_states, steps, 1), 1.5)
-    bang = np.empty((n_states, steps, 1))
-    for i in range(n_states):
-        k, sign = 0, rng.choice([-1.0, 1.0])
-        while k < steps:
-            d = rng.integers(10, 100)
-            bang[i, k:k + d] = 1.5 * sign
-            sign, k = -sign, k + d
-    return np.concatenate([plus, -plus, bang])
-
-
-def test_mlp_backup_filter_keeps_the_pendulum_safe(pend, mlp):
+def test_mlp_backup_filter_keeps_the_pendulum_safe(pend, mlp, adversarial_inputs):
     law, _ = mlp
     bset, _ = po.mlp_backup_set(pend, law)
     filt = sf.ImplicitFilter(pend.system, pend.safety, law, bset, T, DT)
@@ -202,7 +190,7 @@ def test_mlp_backup_filter_keeps_the_pendulum_safe(pend, mlp):
     assert len(X0) > 15
     X0 = X0[np.argsort(-np.abs(X0).max(axis=1))][:8]  # the states closest to the box edge
     steps = 400
-    U = _adversarial_inputs(len(X0), steps, np.random.default_rng(0))
+    U = adversarial_inputs(len(X0), steps, np.random.default_rng(0))
     r = sf.simulate_batch(pend.system, filt, np.concatenate([X0] * 3), U, DT)
     margin = np.pi - np.abs(r.x)
     assert margin.min() >= -1e-6, f"left the safety set by {-margin.min():.2e}"

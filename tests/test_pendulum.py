@@ -59,23 +59,11 @@ def test_states_outside_the_sbi_exist_and_leave_under_backup(pend):
     assert 0.3 < inside.mean() < 0.9
 
 
-def _adversarial_inputs(n_states, steps, rng):
-    plus = np.full((n_states, steps, 1), 1.5)
-    bang = np.empty((n_states, steps, 1))
-    for i in range(n_states):
-        k, sign = 0, rng.choice([-1.0, 1.0])
-        while k < steps:
-            d = rng.integers(10, 100)
-            bang[i, k:k + d] = 1.5 * sign
-            sign, k = -sign, k + d
-    return np.concatenate([plus, -plus, bang])
-
-
-def test_closed_loop_stays_safe_under_adversarial_commands(pend, filt, sbi_states):
+def test_closed_loop_stays_safe_under_adversarial_commands(pend, filt, sbi_states, adversarial_inputs):
     """From a grid inside the SBI, u_des = +max, -max, random bang-bang: 20 s, never outside the box."""
     steps = 2000
     rng = np.random.default_rng(0)
-    U = _adversarial_inputs(len(sbi_states), steps, rng)
+    U = adversarial_inputs(len(sbi_states), steps, rng)
     X0 = np.concatenate([sbi_states] * 3)
     r = sf.simulate_batch(pend.system, filt, X0, U, DT)
     margin = np.pi - np.abs(r.x)
