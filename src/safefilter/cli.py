@@ -28,6 +28,14 @@ def _out(path: str) -> Path:
     return p
 
 
+def _report(out: Path, text: str) -> int:
+    """Write summary.txt next to the figures and print it."""
+    text = text.rstrip("\n") + "\n"
+    (out / "summary.txt").write_text(text)
+    print(text)
+    return 0
+
+
 def _pendulum_sbi(args, out: Path, lines: list[str]):
     from .apps import pendulum as pd
 
@@ -86,11 +94,8 @@ def cmd_demo(args) -> int:
     _pendulum_sbi(args, out, lines)
     _pendulum_sim(args, out, lines)
     lines.append(f"total time {time.time() - t0:.1f} s")
-    text = "\n".join(lines) + "\n"
-    (out / "summary.txt").write_text(text)
-    print(text)
-    print(f"figures and summary.txt written to {out}")
-    return 0
+    lines.append(f"figures and summary.txt written to {out}")
+    return _report(out, "\n".join(lines))
 
 
 def cmd_finite_time(args) -> int:
@@ -114,10 +119,7 @@ def cmd_finite_time(args) -> int:
         lines.append(f"  theta0 = {r.x[0, 0]:+.2f}: {'reached the hard stop at t = %.2f s' % r.t[k] if hb.any() else 'stayed'}"
                      f"; min theta before = {before[:, 0].min():+.4f} (limit -pi/2 = {-np.pi / 2:+.4f}), "
                      f"max |theta_dot| = {np.abs(before[:, 1]).max():.3f} (limit {np.pi / 3:.3f})")
-    text = "\n".join(lines) + "\n"
-    (out / "summary.txt").write_text(text)
-    print(text)
-    return 0
+    return _report(out, "\n".join(lines))
 
 
 def cmd_segway(args) -> int:
@@ -126,10 +128,7 @@ def cmd_segway(args) -> int:
 
     out = _out(args.out)
     d = segway.figure13(out)
-    text = segway.summary_text(d)
-    (out / "summary.txt").write_text(text + "\n")
-    print(text)
-    return 0
+    return _report(out, segway.summary_text(d))
 
 
 def cmd_optimal(args) -> int:
@@ -138,10 +137,7 @@ def cmd_optimal(args) -> int:
 
     out = _out(args.out)
     s = po.demo(out, grid=args.grid, full=args.full, backend=args.backend, workers=args.workers)
-    text = po.summary_text(s)
-    (out / "summary.txt").write_text(text + "\n")
-    print(text)
-    return 0
+    return _report(out, po.summary_text(s))
 
 
 def cmd_blend(args) -> int:
@@ -153,9 +149,7 @@ def cmd_blend(args) -> int:
     p10, s10 = pb.figure10(out, args.K, args.horizon, args.dt, args.duration)
     text = (f"Fig. 9 (ramp (46), scale = {pb.SCALE} rad, scale_b = {pb.SCALE_B_FRACTION} x backup level): {p9}\n"
             f"  {s9}\nFig. 10 (ramp vs damped, zeta = {pb.ZETA} s): {p10}\n  {s10}\n")
-    (out / "summary.txt").write_text(text)
-    print(text)
-    return 0
+    return _report(out, text)
 
 
 def cmd_sbi(args) -> int:
