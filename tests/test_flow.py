@@ -59,7 +59,7 @@ def test_directional_sensitivities_equal_Q_times_directions(f_cl):
 def test_rollout_observe_matches_rollout_at_the_constraint_times(f_cl, stride):
     x0, D = jnp.array([-1.0, 0.5]), jnp.eye(2)
     ref = rollout(f_cl, x0, D, 0.01, 100)
-    obs, (xT, VT) = rollout_observe(f_cl, x0, D, 0.01, 100, lambda x, V: (x, V), stride)
+    obs, (xT, VT) = rollout_observe(f_cl, x0, D, 0.01, 100, lambda x, V, dx: (x, V), stride)
     assert np.allclose(obs[0], ref.xs[::stride], atol=1e-14)
     assert np.allclose(obs[1], ref.Vs[::stride], atol=1e-13)
     assert np.allclose(xT, ref.xs[-1]) and np.allclose(VT, ref.Vs[-1])

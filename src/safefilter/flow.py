@@ -20,10 +20,12 @@ needs known constraint times.
 
 from __future__ import annotations
 
+import numbers
 from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 Array = jax.Array
 
@@ -48,11 +50,11 @@ def _tableau(method: str):
         raise ValueError(f"unknown integrator {method!r}; choose one of {INTEGRATORS}") from None
 
 
-def rk_step(F: Callable, z, dt: float, method: str = "rk4"):
-    """One explicit RK step of z' = F(z) for a pytree z."""
+def rk_step(F: Callable, z, dt: float, method: str = "rk4", k1=None):
+    """One explicit RK step of z' = F(z) for a pytree z (``k1``: F(z) if already known)."""
     A, b, _ = _tableau(method)
-    ks = []
-    for row in A:
+    ks = [] if k1 is None else [k1]
+    for row in A[len(ks):]:
         zi = z
         for aij, kj in zip(row, ks):
             if aij != 0.0:
@@ -117,39 +119,102 @@ def sensitivity(f_cl: Callable, x0: Array, dt: float, steps: int, method: str = 
     return rollout(f_cl, x0, jnp.eye(x0.shape[0]), dt, steps, method)
 
 
-def rollout_observe(f_cl: Callable, x0: Array, directions: Array, dt: float, steps: int, observe: Callable,
-                    stride: int = 1, method: str = "rk4", reduce: Callable | None = None):
-    """Roll out the flow and sensitivities, applying ``observe(x, V)`` at t_k = k stride dt.
+def hermite_weights(interpolate: int) -> tuple[np.ndarray, np.ndarray]:
+    """Cubic Hermite weights of (z0, H F0, z1, H F1) at theta = j / c, j = 1..c: values and H * d/dt, each (4, c)."""
+    t = np.arange(1, interpolate + 1) / interpolate
+    value = np.stack([2 * t**3 - 3 * t**2 + 1, t**3 - 2 * t**2 + t, -2 * t**3 + 3 * t**2, t**3 - t**2])
+    slope = np.stack([6 * t**2 - 6 * t, 3 * t**2 - 4 * t + 1, -6 * t**2 + 6 * t, 3 * t**2 - 2 * t])
+    return value, slope
 
-    Returns (observations, (x_T, V_T)). Without ``reduce`` the observations
-    are stacked over k = 0..steps/stride; with ``reduce(acc, obs) -> acc`` they
-    are folded into a running accumulator instead (nothing is stored per step;
-    ``reduce(None, obs)`` starts the accumulator).
-    Observing inside the scan keeps the whole rollout plus constraint build in
-    one loop: on XLA CPU every op outside a loop costs about a microsecond.
+
+def _weigh(w: np.ndarray, a: Array) -> Array:
+    return jnp.asarray(w).reshape((-1,) + (1,) * jnp.ndim(a)) * a[None]
+
+
+def _hermite(w: np.ndarray, H: float, a, fa, b, fb):
+    return _weigh(w[0], a) + _weigh(H * w[1], fa) + _weigh(w[2], b) + _weigh(H * w[3], fb)
+
+
+def dense_step(F: Callable, z, Fz, H: float, interpolate: int, method: str = "rk4"):
+    """One RK step of size H from z (with F(z) = Fz known) plus its dense output.
+
+    Returns (z1, F(z1), zs, dxs): zs the cubic Hermite interpolant of the step
+    at t + j H / c, j = 1..c (stacked on a leading axis; the last is z1
+    exactly) and dxs the interpolant's time derivative of the state part (the
+    last is F(z1)'s exactly). The interpolant has O(H^4) error, RK4's order,
+    and costs no extra evaluation: F(z1) is the next step's first stage.
+    """
+    z1 = rk_step(F, z, H, method, k1=Fz)
+    F1 = F(z1)
+    if interpolate == 1:
+        return z1, F1, jax.tree.map(lambda a: a[None], z1), F1[0][None]
+    value, slope = hermite_weights(interpolate)
+    zs = jax.tree.map(lambda a, fa, b, fb: _hermite(value, H, a, fa, b, fb), z, Fz, z1, F1)
+    dxs = _hermite(slope, H, z[0], Fz[0], z1[0], F1[0]) / H
+    return z1, F1, zs, dxs
+
+
+def check_interpolate(interpolate, steps: int, stride: int = 1) -> int:
+    """Validate the dense-output factor: a positive integer dividing ``steps``, not combined with a stride."""
+    if isinstance(interpolate, bool) or not isinstance(interpolate, numbers.Integral) or interpolate < 1:
+        raise ValueError(f"interpolate must be a positive integer, got {interpolate!r}")
+    if steps % interpolate:
+        raise ValueError(f"interpolate = {interpolate} must divide the {steps} constraint intervals of the horizon")
+    if interpolate > 1 and stride > 1:
+        raise ValueError("use either stride (fewer constraint times) or interpolate (fewer RK steps), not both")
+    return int(interpolate)
+
+
+def rollout_observe(f_cl: Callable, x0: Array, directions: Array, dt: float, steps: int, observe: Callable,
+                    stride: int = 1, method: str = "rk4", reduce: Callable | None = None, interpolate: int = 1):
+    """Roll out the flow and sensitivities, applying ``observe(x, V, dx)`` at t_k = k stride dt.
+
+    ``dx`` is the trajectory's time derivative there (f_cl(x) at the
+    integration points, free: it is the next RK step's first stage). Returns
+    (observations, (x_T, V_T)). Without ``reduce`` the observations are
+    stacked over k = 0..steps/stride; with ``reduce(acc, obs) -> acc`` they
+    are folded into a running accumulator instead (nothing is stored per
+    step; ``reduce(None, obs)`` starts it). ``reduce`` receives observations
+    stacked on a leading axis of length ``interpolate`` (1 without), so it
+    must be an elementwise fold such as a running min.
+
+    With ``interpolate = c > 1`` the integrator takes steps of c dt and the
+    c - 1 times in between come from the step's cubic Hermite interpolant
+    (``dense_step``): c times fewer evaluations of f and its JVP, the same
+    constraint times. Observing inside the scan keeps the whole rollout plus
+    constraint build in one loop: on XLA CPU every op outside a loop costs
+    about a microsecond.
     """
     F = variational_field(f_cl)
-
-    def inner(z, _):
-        return rk_step(F, z, dt, method), None
-
-    def advance(z):
-        return jax.lax.scan(inner, z, None, length=stride)[0] if stride > 1 else rk_step(F, z, dt, method)
-
+    c = interpolate
+    if c > 1 and stride > 1:
+        raise ValueError("use either stride or interpolate, not both")
     z0 = (x0, directions)
-    first = observe(*z0)
+    F0 = F(z0)
+    first = jax.tree.map(lambda o: jnp.broadcast_to(o, (c,) + o.shape), observe(x0, directions, F0[0]))
+
+    def advance(z, Fz):
+        if stride > 1:  # unobserved steps between constraint times
+            def inner(zf, _):
+                z1 = rk_step(F, zf[0], dt, method, k1=zf[1])
+                return (z1, F(z1)), None
+
+            z, Fz = jax.lax.scan(inner, (z, Fz), None, length=stride - 1)[0]
+        z, Fz, zs, dxs = dense_step(F, z, Fz, c * dt, c, method)
+        return z, Fz, jax.vmap(observe)(zs[0], zs[1], dxs)  # observations stacked (c, ...)
+
     if reduce is not None:
         def body_r(carry, _):
-            z, acc = carry
-            z = advance(z)
-            return (z, reduce(acc, observe(*z))), None
+            z, Fz, acc = carry
+            z, Fz, obs = advance(z, Fz)
+            return (z, Fz, reduce(acc, obs)), None
 
-        (zT, acc), _ = jax.lax.scan(body_r, (z0, reduce(None, first)), None, length=steps // stride)
+        (zT, _, acc), _ = jax.lax.scan(body_r, (z0, F0, reduce(None, first)), None, length=steps // (c * stride))
         return acc, zT
 
-    def body(z, _):
-        z = advance(z)
-        return z, observe(*z)
+    def body(carry, _):
+        z, Fz, obs = advance(*carry)
+        return (z, Fz), obs
 
-    zT, obs = jax.lax.scan(body, z0, None, length=steps // stride)
-    return jax.tree.map(lambda a, b: jnp.concatenate([a[None], b], 0), first, obs), zT
+    (zT, _), obs = jax.lax.scan(body, (z0, F0), None, length=steps // (c * stride))
+    return jax.tree.map(lambda a, b: jnp.concatenate([a[:1], b.reshape((-1,) + b.shape[2:])], 0), first, obs), zT

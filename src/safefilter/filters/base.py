@@ -164,21 +164,28 @@ class CompiledFilter:
         self._packer = Packer(fn, xu)
         self._fast_unpack = not self._host and self._packer.treedef == jax.tree.structure(
             (jnp.zeros(m), FilterInfo(*([0] * len(FilterInfo._fields)))))
-        self._compiled = jax.jit(lambda xu: Packer.pack(fn(xu)))
+        # packed outputs, then a flag for non-finite input (checked inside the call: cheaper than in NumPy)
+        self._compiled = jax.jit(lambda xu: jnp.concatenate(
+            [Packer.pack(fn(xu)), jnp.where(jnp.all(jnp.isfinite(xu)), 0.0, 1.0)[None]]))
 
     def __call__(self, x, u_des):
         """u, info = filt(x, u_des): NumPy in, NumPy out. ValueError on bad shapes or NaN/inf."""
         xu = _fast_join(x, u_des, self._n, self._m)
-        if xu is None:  # wrong shape, dtype or non-finite: let the detailed checks say what
-            self.system.check_state(x, "x")
-            self.system.check_input(u_des, "u_des")
-            raise ValueError("x and u_des must be real-valued")  # pragma: no cover
+        if xu is None:  # wrong shape or dtype: let the detailed checks say what
+            self._check_inputs(x, u_des)
         out = np.asarray(self._compiled(xu))
+        if out[-1]:  # non-finite x or u_des: the result is discarded, the checks say what
+            self._check_inputs(x, u_des)
         if self._fast_unpack:
             return _unpack_step(out, self._m)
         if self._host:
             return self._host_solve(self._packer.unpack(out))
         return self._packer.unpack(out)
+
+    def _check_inputs(self, x, u_des):
+        self.system.check_state(x, "x")
+        self.system.check_input(u_des, "u_des")
+        raise ValueError("x and u_des must be real-valued")  # pragma: no cover
 
 
 class QPFilter(CompiledFilter):
@@ -244,7 +251,10 @@ class QPFilter(CompiledFilter):
 
 
 def _fast_join(x, u_des, n: int, m: int):
-    """[x, u_des] as one float64 vector, or None if anything is off (then re-checked slowly)."""
+    """[x, u_des] as one float64 vector, or None if a shape or dtype is off (then re-checked slowly)."""
+    if (type(x) is np.ndarray and type(u_des) is np.ndarray and x.dtype == np.float64
+            and u_des.dtype == np.float64 and x.shape == (n,) and u_des.shape == (m,)):
+        return np.concatenate((x, u_des))  # the common case, in one allocation
     try:
         x = np.asarray(x, dtype=np.float64)
         u_des = np.asarray(u_des, dtype=np.float64)
@@ -252,13 +262,10 @@ def _fast_join(x, u_des, n: int, m: int):
         return None
     if x.shape != (n,) or u_des.shape != (m,) and not (m == 1 and u_des.shape == ()):
         return None
-    xu = np.empty(n + m)
-    xu[:n] = x
-    xu[n:] = u_des
-    return xu if np.isfinite(xu).all() else None
+    return np.concatenate((x, u_des.reshape(m)))
 
 
 def _unpack_step(out: np.ndarray, m: int):
     """(u, FilterInfo) from the packed [u, status, slack, h_min, h_b, n_active, iters, u_backup]."""
     v = out.tolist()
-    return out[:m], FilterInfo(int(v[m]), v[m + 1], v[m + 2], v[m + 3], int(v[m + 4]), int(v[m + 5]), out[m + 6:])
+    return out[:m], FilterInfo(int(v[m]), v[m + 1], v[m + 2], v[m + 3], int(v[m + 4]), int(v[m + 5]), out[m + 6:2 * m + 6])

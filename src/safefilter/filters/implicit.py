@@ -10,10 +10,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..analysis import Margins, _steps, sample_set, theorem1_margins
-from ..flow import INTEGRATORS, rollout_observe
+from ..flow import INTEGRATORS, check_interpolate, rollout_observe
 from ..qp import interval_relaxed_solve
 from ..sets import Set, as_set
-from ..systems import ControlAffine
+from ..systems import ControlAffine, matvec
 from .base import Assembly, FilterStatus, QPFilter, class_k
 
 
@@ -92,37 +92,51 @@ def tightening(system: ControlAffine, safety: Set, backup, epsilon, eta: float, 
     return Margins(eps, np.full(n_s, np.nan), float("nan"), eta, False, 0)
 
 
-def _interval_fold(acc, obs):
-    """Fold rows a u >= l (one input) into (min h, lo, hi, infeasible-row indicator).
+def _interval_rows(obs):
+    """Rows a u >= l of one input as elementwise bounds (h, lo, hi, bad), each shaped like l.
 
-    The feasible set of a one-input QP is the interval [lo, hi]; rows with
-    a ~ 0 are either always satisfied (l <= 0) or make it empty. Accepts an
-    observation (h, a (N, 1), l (N,)) or an accumulator as ``acc`` (None: start from obs).
+    The feasible set of a one-input QP is the interval [max lo, min hi]; rows
+    with a ~ 0 are either always satisfied (l <= 0) or make it empty (bad > 0).
     """
-    def as_acc(t):
-        if len(t) == 4:
-            return t
-        h, a, l = t
-        a = a[:, 0]
-        tiny = jnp.abs(a) <= 1e-12
-        ratio = l / jnp.where(tiny, 1.0, a)
-        lo = jnp.max(jnp.where((a > 0) & ~tiny, ratio, -jnp.inf))
-        hi = jnp.min(jnp.where((a < 0) & ~tiny, ratio, jnp.inf))
-        bad = jnp.max(jnp.where(tiny, jnp.maximum(l - 1e-12 * (1.0 + jnp.abs(l)), 0.0), 0.0))
-        return jnp.min(h), lo, hi, bad
+    h, a, l = obs
+    a = a[..., 0]
+    tiny = jnp.abs(a) <= 1e-12
+    ratio = l / jnp.where(tiny, 1.0, a)
+    lo = jnp.where((a > 0) & ~tiny, ratio, -jnp.inf)
+    hi = jnp.where((a < 0) & ~tiny, ratio, jnp.inf)
+    bad = jnp.where(tiny, jnp.maximum(l - 1e-12 * (1.0 + jnp.abs(l)), 0.0), 0.0)
+    return h, lo, hi, bad
 
+
+def _interval_fold(acc, obs):
+    """Fold an observation (h, a, l) into the elementwise accumulator (None: start from obs).
+
+    Elementwise only, so XLA fuses one rollout step's fold into one kernel;
+    the reductions over rows happen once, after the loop (_interval_total).
+    """
+    rows = _interval_rows(obs)
     if acc is None:
-        return as_acc(obs)
-    (h1, lo1, hi1, b1), (h2, lo2, hi2, b2) = as_acc(acc), as_acc(obs)
-    return jnp.minimum(h1, h2), jnp.maximum(lo1, lo2), jnp.minimum(hi1, hi2), jnp.maximum(b1, b2)
+        return rows
+    return tuple(op(p, q) for op, p, q in zip(_FOLD_OPS, acc, rows))
+
+
+_FOLD_OPS = (jnp.minimum, jnp.maximum, jnp.minimum, jnp.maximum)
+
+
+def _interval_total(acc):
+    """(min h, lo, hi, bad) over every row of an accumulator."""
+    return tuple(jnp.min(v) if op is jnp.minimum else jnp.max(v) for op, v in zip(_FOLD_OPS, acc))
 
 
 class ImplicitFilter(QPFilter):
     """Implicit safety filter: QP (10) over the sub-regulation map of the SBI S_T.
 
     At each call the backup law is rolled out from x0 for ``horizon`` seconds
-    (``integrator`` steps of ``dt``), with the sensitivities Q(t_k) [f(x0), g(x0)]
-    (19). With f0(u) = f(x0) + g(x0) u, the constraints are
+    (``integrator`` steps of ``dt``), with the sensitivities Q(t_k) g(x0) (19;
+    the drift direction is free: Q(t) f_cl(x0) = f_cl(x_t)); ``interpolate = c`` takes RK steps of c dt instead and fills the
+    constraint times in between by the steps' cubic Hermite interpolants
+    (same rows, c times fewer evaluations of f; see flow.dense_step).
+    With f0(u) = f(x0) + g(x0) u, the constraints are
 
         grad h_b(x_T) Q(T) f0(u) + alpha_b(h_b(x_T)) >= 0                (21a)
         grad h_i(x_k) Q(t_k) f0(u) + alpha(h_i(x_k) - eps_i) >= 0       (21b)
@@ -142,8 +156,8 @@ class ImplicitFilter(QPFilter):
 
     def __init__(self, system: ControlAffine, safety: Set | Callable, backup: Callable, backup_set: Set | Callable,
                  horizon: float, dt: float, *, alpha=1.0, alpha_b=None, epsilon="theorem1",
-                 integrator: str = "rk4", stride: int = 1, qp="auto", relax: float | None = None,
-                 max_slack: float = np.inf, domain=None):
+                 integrator: str = "rk4", stride: int = 1, interpolate: int = 1, qp="auto",
+                 relax: float | None = None, max_slack: float = np.inf, domain=None):
         if isinstance(stride, bool) or not isinstance(stride, numbers.Integral):
             raise ValueError(f"stride must be a positive integer, got {stride!r}")
         self.alpha = class_k(alpha)
@@ -156,6 +170,7 @@ class ImplicitFilter(QPFilter):
         if stride < 1 or self.steps % stride:
             raise ValueError(f"stride must be a positive divisor of the {self.steps} rollout steps, got {stride}")
         self.stride = stride
+        self.interpolate = check_interpolate(interpolate, self.steps, stride)
         self.margins = tightening(system, self.safety, backup, epsilon, stride * self.dt, domain)
         self.epsilon = self.margins.eps
         # One input, exact solve, no relaxation: fold the rows into the interval as they are produced.
@@ -169,26 +184,32 @@ class ImplicitFilter(QPFilter):
 
     def _assemble(self, x0, u_des):
         s = self.system
-        f0, g0 = s.f(x0), s.g(x0)
-        D = jnp.concatenate([f0[:, None], g0], 1)  # (n, 1 + m): directions [f(x0), g(x0)]
-        h_fn, J_fn = self.safety.h, self.safety.jacobian
+        g0, ub0 = s.g(x0), self.backup(x0)
+        # Only the m directions g(x0) are propagated: with f(x0) + g(x0) u = f_cl(x0) + g(x0) (u - u_b(x0))
+        # and Q(t) f_cl(x0) = f_cl(phi_t(x0)) (differentiate phi_t(phi_s(x0)) = phi_{t+s}(x0) in s),
+        #   Q(t) (f(x0) + g(x0) u) = f_cl(x_t) + Q(t) g(x0) (u - u_b(x0)).
+        h_fn, J_fn, f_cl = self.safety.h, self.safety.jacobian, self._f_cl
 
-        def observe(x, V):  # one constraint time t_k: rows a u >= l of (21b)
+        def rows(h, J, dx, V, alpha):  # a u >= l with a = grad h Q g0, l = -(grad h Q f0 + alpha(h))
+            a = jnp.sum(J[:, :, None] * V[None], axis=1)  # (N, m); not a dot: XLA CPU calls out for tiny dots
+            return h, a, -(matvec(J, dx) - matvec(a, ub0) + alpha)
+
+        def observe(x, V, dx):  # one constraint time t_k (dx = f_cl(x_k)): rows of (21b)
             h = h_fn(x)
-            dh = jnp.sum(J_fn(x)[:, :, None] * V[None, :, :], axis=1)  # (N_s, 1 + m) = grad h Q [f0 g0]
-            return h, dh[:, 1:], -(dh[:, 0] + self.alpha(h - self.epsilon))
+            return rows(h, J_fn(x), dx, V, self.alpha(h - self.epsilon))
 
         reduce = _interval_fold if self._fold else None
         obs, (xT, VT) = rollout_observe(
-            self._f_cl, x0, D, self.dt, self.steps, observe, self.stride, self.integrator, reduce)
+            f_cl, x0, g0, self.dt, self.steps, observe, self.stride, self.integrator, reduce, self.interpolate)
         hb = self.backup_set.h(xT)
-        dhb = jnp.sum(self.backup_set.jacobian(xT)[:, :, None] * VT[None, :, :], axis=1)  # (N_b, 1 + m)
-        term = (hb, dhb[:, 1:], -(dhb[:, 0] + self.alpha_b(hb)))  # rows of (21a)
+        term = rows(hb, self.backup_set.jacobian(xT), f_cl(xT), VT, self.alpha_b(hb))  # rows of (21a)
         lb, ub = jnp.asarray(s.u_min), jnp.asarray(s.u_max)
         if self._fold:
-            _, lo, hi, bad = _interval_fold(obs, term)
+            folded = [_interval_total(obs), _interval_total(_interval_rows(term))]
+            h = folded[0][0]
+            _, lo, hi, bad = (op(p, q) for op, p, q in zip(_FOLD_OPS, *folded))
             # the whole of (21) as the equivalent rows u >= lo, -u >= -hi, 0 u >= (infeasible ? bad : -1)
-            h, A = obs[0], jnp.array([[1.0], [-1.0], [0.0]])
+            A = jnp.array([[1.0], [-1.0], [0.0]])
             l = jnp.stack([jnp.maximum(lo, lb[0]), -jnp.minimum(hi, ub[0]), jnp.where(bad > 0, bad, -1.0)])
         else:
             h, a, l = obs
@@ -196,7 +217,7 @@ class ImplicitFilter(QPFilter):
             l = jnp.concatenate([l.reshape(-1), term[2]])
         return Assembly(
             H=jnp.eye(s.m), c=-u_des, A=A, l=l, lb=lb, ub=ub,
-            u_fallback=s.clip(self.backup(x0)), h_min=jnp.min(h), h_backup_end=jnp.min(hb),
+            u_fallback=s.clip(ub0), h_min=jnp.min(h), h_backup_end=jnp.min(hb),
         )
 
     def _step(self, x0, u_des):

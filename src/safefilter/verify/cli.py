@@ -14,6 +14,8 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=3.0, help="simulated time per trial [s] (default 3)")
     p.add_argument("--dt", type=float, default=None, help="control period [s] (default: the filter's step)")
     p.add_argument("--horizon", type=float, default=None, help="backup horizon T (default: the app's)")
+    p.add_argument("--interpolate", type=int, default=1,
+                   help="filter RK steps of this many control periods, Hermite-interpolated between (default 1)")
     p.add_argument("--adversaries", default="max,min,bangbang,cem", help="comma list of max,min,bangbang,cem")
     p.add_argument("--mismatch", type=float, default=0.0, help="plant parameters scaled by 1 +/- this")
     p.add_argument("--noise", type=float, default=0.0, help="measurement-noise std (state units)")
@@ -34,6 +36,8 @@ def cmd_verify(args) -> int:
 
     out = Path(args.out).resolve()
     setup_kw = {} if args.horizon is None else {"horizon": args.horizon}
+    if args.interpolate != 1:
+        setup_kw["interpolate"] = args.interpolate
     res = run_campaign(args.app, trials=args.trials, duration=args.duration, dt=args.dt,
                        adversaries=tuple(a.strip() for a in args.adversaries.split(",") if a.strip()),
                        mismatch=args.mismatch, noise=args.noise, delay=args.delay, chunk=args.chunk,
