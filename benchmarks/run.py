@@ -94,12 +94,13 @@ def bench_sbi(p, T, dt, num=200, reps=5):
     _, _, G = sf.grid_2d(p.safety.lower, p.safety.upper, num)
     G = jnp.asarray(G.reshape(-1, 2))
     t0 = time.perf_counter()
-    value = np.asarray(sf.safe_backward_image(p.system, p.safety, p.backup, p.backup_set, T, dt, G).value)
+    sbi = sf.SafeBackwardImage(p.system, p.safety, p.backup, p.backup_set, T, dt)
+    value = np.asarray(sbi(G).value)
     first = time.perf_counter() - t0
     ts = []
     for _ in range(reps):
         t0 = time.perf_counter()
-        sf.safe_backward_image(p.system, p.safety, p.backup, p.backup_set, T, dt, G).value.block_until_ready()
+        sbi(G).value.block_until_ready()
         ts.append(time.perf_counter() - t0)
     med = float(np.median(ts))
     # baseline: a Python loop over states with the same compiled single-state function (1000 states)
@@ -123,8 +124,9 @@ def profile(filt, x, ud, n=3000):
 
     s = filt.system
     xj = jnp.asarray(x)
-    D = jnp.concatenate([s.f(xj)[:, None], s.g(xj)], 1)
-    roll = jax.jit(lambda x0: rollout(filt._f_cl, x0, D, filt.dt, filt.steps, filt.integrator).Vs[-1])
+    D = s.g(xj)  # the filter propagates the m directions Q g(x0)
+    c = filt.interpolate
+    roll = jax.jit(lambda x0: rollout(filt._f_cl, x0, D, c * filt.dt, filt.steps // c, filt.integrator).Vs[-1])
     xu = np.concatenate([x, ud])
 
     def loop(fn):
@@ -140,11 +142,11 @@ def profile(filt, x, ud, n=3000):
     return {"rollout_with_sensitivity_us": r, "compiled_step_us": c, "full_call_us": f}
 
 
-def bench_segway(calls):
+def bench_segway(calls, interpolate=1):
     from safefilter.apps import segway
 
     seg = segway.make()
-    filt = seg.filter(1.0, 0.01)
+    filt = seg.filter(1.0, 0.01, interpolate=interpolate)
     rng = np.random.default_rng(0)
     X = np.asarray(seg.x_eq) + rng.uniform([-0.8, -0.5, -0.3, -0.5], [0.8, 0.5, 0.3, 0.5], (calls, 4))
     U = rng.uniform(-20, 20, (calls, 1))
@@ -160,10 +162,29 @@ def bench_segway(calls):
     med, p99 = timeit(call, calls)
     out = {"median_us": med * 1e6, "p99_us": p99 * 1e6, "kHz": 1e-3 / med, "first_call_s": first,
            "rows": filt.num_constraint_rows, "profile": profile(filt, X[0], U[0])}
+    if interpolate > 1:
+        return out
     daqp = seg.filter(1.0, 0.01, qp="daqp")
     it2 = iter(range(10**9))
     med2, p992 = timeit(lambda: daqp(X[next(it2) % calls], U[0]), max(500, calls // 5))
     out["qp_daqp"] = {"median_us": med2 * 1e6, "p99_us": p992 * 1e6}
+    return out
+
+
+def accuracy(app, horizon=1.0, dt=0.01, samples=200):
+    """Max over sampled states and constraint times of |x - x_ref| (x_ref: RK4 at dt / 20)."""
+    from safefilter.analysis import sample_set
+    from safefilter.flow import integrate, rollout_observe
+
+    f = app.system.closed_loop(app.backup)
+    X = jnp.asarray(sample_set(app.safety, samples, domain=getattr(app, "domain", None), seed=1))
+    N = int(round(horizon / dt))
+    ref = jax.vmap(lambda x: integrate(f, x, dt / 20, 20 * N, "rk4"))(X)[:, ::20]
+    D = jnp.zeros((app.system.n, 1))
+    out = {"euler_0.01": float(jnp.max(jnp.abs(jax.vmap(lambda x: integrate(f, x, dt, N, "euler"))(X) - ref)))}
+    for c in (1, 5, 10):
+        xs = jax.vmap(lambda x: rollout_observe(f, x, D, dt, N, lambda x, V, dx: x, interpolate=c)[0])(X)
+        out[f"rk4_{c * dt:g}"] = float(jnp.max(jnp.abs(xs - ref)))
     return out
 
 
@@ -215,7 +236,8 @@ def main():
     ap.add_argument("--baseline-calls", type=int, default=200)
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
-    res = {"machine": machine(), "versions": versions(), "xla_tuning": sf.xla_tuning_status(), "cases": {}}
+    res = {"machine": machine(), "versions": versions(), "xla_tuning": sf.xla_tuning_status(), "cases": {},
+           "cases_interp": {}}
     p = pendulum.make((3.0, 3.0))
     dt = 0.01
     for T in (1.0, 5.0):
@@ -237,8 +259,18 @@ def main():
         r["untuned"] = untuned_subprocess(T, dt, max(500, args.calls // 5))
         r["profile"] = profile(filt, np.array([0.5, 0.2]), np.array([1.0]))
         res["cases"][f"pendulum_T{T:g}"] = r
+        print("  RK4 steps of 0.1 s, Hermite-interpolated at every 0.01 s (interpolate=10) ...", flush=True)
+        fast = p.filter(T, dt, interpolate=10)
+        rf = bench_filter(fast, args.calls)
+        diff, both = agreement(fast, base)
+        rf |= {"speedup_vs_baseline": b["median_us"] / rf["median_us"], "max_abs_diff_vs_baseline": diff,
+               "agreement_states": both, "profile": profile(fast, np.array([0.5, 0.2]), np.array([1.0]))}
+        res["cases_interp"][f"pendulum_T{T:g}"] = rf
     print("Segway T = 1 ...", flush=True)
     res["segway"] = bench_segway(args.calls)
+    res["segway_interp"] = {c: bench_segway(args.calls, c) for c in (5, 10)}
+    from safefilter.apps import segway
+    res["accuracy"] = {"pendulum": accuracy(p), "segway": accuracy(segway.make())}
     print("SBI 200x200, T = 5 ...", flush=True)
     res["sbi"] = bench_sbi(p, 5.0, dt)
     res["sbi_coarse"] = bench_sbi(p, 5.0, 0.02)
@@ -271,6 +303,13 @@ def report(res) -> str:
         L.append(f"| {name} | {r['rows']} | {r['median_us']:.1f} | {r['p99_us']:.1f} | {r['kHz']:.1f} | "
                  f"{r['first_call_s']:.2f} | {r['baseline']['median_us']:.0f} | {r['speedup_vs_baseline']:.0f}x | "
                  f"{r['max_abs_diff_vs_baseline']:.1e} ({r['agreement_states']} states) |")
+    L += ["", "Same filter with RK4 steps of 0.1 s and the constraint times in between (every 0.01 s, the same",
+          "rows and the same Theorem 1 margins) from the steps' cubic Hermite interpolants (`interpolate=10`):", "",
+          "| case | median us | p99 us | kHz | first call s | speed-up vs baseline | max abs diff vs baseline |",
+          "|---|---|---|---|---|---|---|"]
+    for name, r in res["cases_interp"].items():
+        L.append(f"| {name} | {r['median_us']:.1f} | {r['p99_us']:.1f} | {r['kHz']:.1f} | {r['first_call_s']:.2f} | "
+                 f"{r['speedup_vs_baseline']:.0f}x | {r['max_abs_diff_vs_baseline']:.1e} ({r['agreement_states']} states) |")
     L += ["", "Baseline: `benchmarks/baseline_numpy.py`, solve_ivp (RK45, rtol 1e-8) for rollout + full sensitivity,",
           "quadprog for the QP, same constraints (21a)/(21b) and the same epsilon. The diff column compares the",
           "two filters' outputs on 200 random states where both report success (RK4 vs RK45 rollouts).", "",
@@ -285,16 +324,33 @@ def report(res) -> str:
           "| rows | median us | p99 us | kHz | first call s | daqp backend median us |", "|---|---|---|---|---|---|",
           f"| {g['rows']} | {g['median_us']:.1f} | {g['p99_us']:.1f} | {g['kHz']:.1f} | {g['first_call_s']:.2f} | "
           f"{g['qp_daqp']['median_us']:.1f} |", "",
-          "## Where the time goes (median us per call, same run)", "",
+          "With RK4 steps of c x 0.01 s, Hermite-interpolated at every 0.01 s (same rows):", "",
+          "| interpolate c | RK4 step s | median us | p99 us | kHz | first call s |", "|---|---|---|---|---|---|"]
+    for c, r in res["segway_interp"].items():
+        L.append(f"| {c} | {0.01 * c:g} | {r['median_us']:.1f} | {r['p99_us']:.1f} | {r['kHz']:.1f} | "
+                 f"{r['first_call_s']:.2f} |")
+    a = res["accuracy"]
+    L += ["", "## Rollout accuracy (T = 1 s, constraint times every 0.01 s)", "",
+          "Max over 200 sampled initial states of the safety set and over the constraint times of |x - x_ref|",
+          "(x_ref: RK4 at 0.0005 s), for the authors' integrator (Euler, 0.01 s) and the library's RK4 with",
+          "dense output:", "",
+          "| app | " + " | ".join(k.replace("_", " ") + " s" for k in a["pendulum"]) + " |",
+          "|---|" + "---|" * len(a["pendulum"])]
+    for app, r in a.items():
+        L.append(f"| {app} | " + " | ".join(f"{v:.1e}" for v in r.values()) + " |")
+    L += ["", "## Where the time goes (median us per call, same run)", "",
           "| case | rollout + sensitivities alone (jit) | whole compiled step | full call incl. Python checks |",
           "|---|---|---|---|"]
-    for name, r in list(res["cases"].items()) + [("segway_T1", g)]:
+    rows = (list(res["cases"].items()) + [("segway_T1", g)]
+            + [(f"{k} interpolate=10", r) for k, r in res["cases_interp"].items()]
+            + [(f"segway_T1 interpolate={c}", r) for c, r in res["segway_interp"].items()])
+    for name, r in rows:
         pr = r["profile"]
         L.append(f"| {name} | {pr['rollout_with_sensitivity_us']:.1f} | {pr['compiled_step_us']:.1f} | "
                  f"{pr['full_call_us']:.1f} |")
     s = res["sbi"]
     L += ["", "## Batched safe backward image", "",
-          f"`safe_backward_image` on a {s['grid']} pendulum grid, T = {s['T']:g}, RK4 step {s['dt']:g} "
+          f"`SafeBackwardImage` (compiled once) on a {s['grid']} pendulum grid, T = {s['T']:g}, RK4 step {s['dt']:g} "
           f"({int(round(s['T'] / s['dt']))} steps): median {s['median_s']:.3f} s = {s['states_per_s']:.3g} states/s "
           f"(first call incl. compile {s['first_call_s']:.2f} s). A Python loop over states calling the same compiled "
           f"single-state rollout: {s['python_loop_states_per_s']:.3g} states/s, so the batch path is "

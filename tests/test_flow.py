@@ -63,3 +63,42 @@ def test_rollout_observe_matches_rollout_at_the_constraint_times(f_cl, stride):
     assert np.allclose(obs[0], ref.xs[::stride], atol=1e-14)
     assert np.allclose(obs[1], ref.Vs[::stride], atol=1e-13)
     assert np.allclose(xT, ref.xs[-1]) and np.allclose(VT, ref.Vs[-1])
+
+
+def test_dense_output_is_exact_at_the_steps_and_fourth_order_between(f_cl):
+    """interpolate=c: RK4 steps of c dt, cubic Hermite in between (flow.dense_step)."""
+    x0, D, dt, N = jnp.array([2.0, -1.0]), jnp.eye(2), 0.01, 100
+    fine = rollout(f_cl, x0, D, dt / 10, 10 * N)
+    obs = lambda x, V, dx: (x, V, dx)  # noqa: E731
+    errs = {}
+    for c in (5, 10):
+        (xs, Vs, dxs), (xT, VT) = rollout_observe(f_cl, x0, D, dt, N, obs, interpolate=c)
+        assert xs.shape == (N + 1, 2) and Vs.shape == (N + 1, 2, 2)
+        coarse = rollout(f_cl, x0, D, c * dt, N // c)
+        assert np.allclose(xs[::c], coarse.xs, atol=1e-14) and np.allclose(Vs[::c], coarse.Vs, atol=1e-13)
+        assert np.allclose(dxs[::c], jax.vmap(f_cl)(coarse.xs), atol=1e-13)  # dx = f_cl(x) at the steps
+        assert np.allclose(xT, coarse.xs[-1]) and np.allclose(VT, coarse.Vs[-1])
+        errs[c] = float(np.max(np.abs(xs - fine.xs[::10])))
+        assert np.max(np.abs(Vs - fine.Vs[::10])) < 1e3 * errs[c] + 1e-9
+        assert np.max(np.abs(dxs - jax.vmap(f_cl)(xs))) < 0.05  # slope of the interpolant ~ f_cl
+    assert errs[10] < 1e-4
+    assert errs[10] / errs[5] > 8  # halving the step: ~16x (order 4)
+
+
+def test_dense_output_reduce_equals_stacked_then_reduced(f_cl):
+    x0, D = jnp.array([-1.0, 0.5]), jnp.eye(2)
+    obs = lambda x, V, dx: x  # noqa: E731
+    xs, _ = rollout_observe(f_cl, x0, D, 0.01, 100, obs, interpolate=5)
+    mn, _ = rollout_observe(f_cl, x0, D, 0.01, 100, obs, interpolate=5,
+                            reduce=lambda a, o: o if a is None else jnp.minimum(a, o))
+    assert np.allclose(jnp.min(mn.reshape(-1, 2), axis=0), jnp.min(xs, axis=0), atol=0)
+
+
+@pytest.mark.parametrize("bad", [0, 3, 2.0, True])
+def test_interpolate_must_divide_the_steps(bad):
+    from safefilter.flow import check_interpolate
+
+    with pytest.raises(ValueError, match="interpolate"):
+        check_interpolate(bad, 100)
+    with pytest.raises(ValueError, match="not both"):
+        check_interpolate(5, 100, stride=2)

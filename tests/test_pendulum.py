@@ -59,8 +59,11 @@ def test_states_outside_the_sbi_exist_and_leave_under_backup(pend):
     assert 0.3 < inside.mean() < 0.9
 
 
-def test_closed_loop_stays_safe_under_adversarial_commands(pend, filt, sbi_states, adversarial_inputs):
-    """From a grid inside the SBI, u_des = +max, -max, random bang-bang: 20 s, never outside the box."""
+@pytest.mark.parametrize("interpolate", [1, 10])
+def test_closed_loop_stays_safe_under_adversarial_commands(pend, filt, sbi_states, adversarial_inputs, interpolate):
+    """From a grid inside the SBI, u_des = +max, -max, random bang-bang: 20 s, never outside the box
+    (also with RK4 steps of 0.1 s and Hermite dense output at the 0.01 s constraint times)."""
+    filt = filt if interpolate == 1 else pend.filter(T, DT, interpolate=interpolate)
     steps = 2000
     rng = np.random.default_rng(0)
     U = adversarial_inputs(len(sbi_states), steps, rng)

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._config import ensure_x64
-from .flow import rk_step
+from .flow import check_interpolate, dense_step
 from .sets import Set, as_set
 from .systems import ControlAffine
 
@@ -140,58 +140,82 @@ def _steps(horizon: float, dt: float) -> int:
     return steps
 
 
-def sbi_value_fn(f_cl: Callable, safety: Set, backup_set: Set, dt: float, steps: int, method: str = "rk4"):
+def sbi_value_fn(f_cl: Callable, safety: Set, backup_set: Set, dt: float, steps: int, method: str = "rk4",
+                 interpolate: int = 1):
     """x0 -> (h_{S_T}(x0) (17), h_b(phi_T(x0)) (14)) from one rollout carrying the running min of h.
 
-    Nothing is stored per step; used by ``safe_backward_image`` and the blending filter.
+    h is checked every ``dt``; with ``interpolate = c`` the integrator steps
+    c dt and the times in between come from the cubic Hermite interpolant
+    (flow.dense_step). Nothing is stored per step; used by
+    ``safe_backward_image`` and the blending filter.
     """
+    c = check_interpolate(interpolate, steps)
+
     def values(x0):
         def body(carry, _):
-            z, hmin = carry
-            z = rk_step(f_cl, z, dt, method)
-            return (z, jnp.minimum(hmin, jnp.min(safety.h(z)))), None
+            x, fx, hmin = carry
+            x, fx, xs, _ = dense_step(f_cl, x, fx, c * dt, c, method)
+            return (x, fx, jnp.minimum(hmin, jnp.min(jax.vmap(safety.h)(xs)))), None
 
-        (xT, hmin), _ = jax.lax.scan(body, (x0, jnp.min(safety.h(x0))), None, length=steps)
+        carry0 = (x0, f_cl(x0), jnp.min(safety.h(x0)))
+        (xT, _, hmin), _ = jax.lax.scan(body, carry0, None, length=steps // c)
         return hmin, jnp.min(backup_set.h(xT))
 
     return values
 
 
+class SafeBackwardImage:
+    """The SBI S_T = R_T cap Omega_T (Def. 3) as a compiled batch evaluator: ``sbi(grid) -> SBIValues``.
+
+    Build once, call on many grids (the compile, ~0.3-1 s, happens on the first
+    call). Each state's rollout uses ``method`` with step ``dt`` (or
+    ``interpolate`` * dt, Hermite-interpolated at every dt: see sbi_value_fn)
+    and h is evaluated every dt. States are vmapped in chunks of ``chunk``:
+    small chunks keep the scan's working set in cache (256 was fastest on the
+    benchmark machine, 4x faster than 4096).
+    """
+
+    def __init__(self, system: ControlAffine, safety: Set | Callable, backup: Callable, backup_set: Set | Callable,
+                 horizon: float, dt: float, *, method: str = "rk4", interpolate: int = 1, chunk: int = 256):
+        ensure_x64()
+        self.n = system.n
+        safety, backup_set = as_set(safety, system.n), as_set(backup_set, system.n)
+        one = sbi_value_fn(system.closed_loop(backup), safety, backup_set, dt, _steps(horizon, dt), method,
+                           interpolate)
+        self._values = jax.jit(jax.vmap(one))
+        self.chunk = max(1, int(chunk))
+
+    def __call__(self, grid, progress: bool = False) -> SBIValues:
+        """h_{S_T} (17) and h_b o phi_T (14) at every state of ``grid`` (shape (..., n)), each shaped grid.shape[:-1]."""
+        grid = jnp.asarray(grid, dtype=jnp.float64)
+        if grid.shape[-1] != self.n:
+            raise ValueError(f"grid must have last axis of size n = {self.n}, got shape {grid.shape}")
+        X = grid.reshape(-1, self.n)
+        total = X.shape[0]
+        chunk = min(self.chunk, total)
+        pad = (-total) % chunk  # pad the last chunk: one compiled shape for every chunk
+        X = jnp.concatenate([X, jnp.broadcast_to(X[:1], (pad, self.n))]) if pad else X
+        chunks = range(0, X.shape[0], chunk)
+        if progress:
+            from tqdm import tqdm
+
+            chunks = tqdm(chunks, desc="SBI", unit="chunk")
+        out = [self._values(X[i:i + chunk]) for i in chunks]
+        h_traj = jnp.concatenate([o[0] for o in out])[:total].reshape(grid.shape[:-1])
+        h_end = jnp.concatenate([o[1] for o in out])[:total].reshape(grid.shape[:-1])
+        return SBIValues(h_traj, h_end)
+
+
 def safe_backward_image(system: ControlAffine, safety: Set | Callable, backup: Callable, backup_set: Set | Callable,
-                        horizon: float, dt: float, grid, *, method: str = "rk4", chunk: int = 256,
-                        progress: bool = False) -> SBIValues:
-    """Evaluate the SBI S_T = R_T cap Omega_T (Def. 3) at every state of ``grid`` (shape (..., n)).
+                        horizon: float, dt: float, grid, *, method: str = "rk4", interpolate: int = 1,
+                        chunk: int = 256, progress: bool = False) -> SBIValues:
+    """Evaluate the SBI at every state of ``grid`` once (see SafeBackwardImage, to reuse the compiled evaluator).
 
     Returns h_{S_T} (17) and h_b o phi_T (14), each shaped grid.shape[:-1];
-    a state is in the SBI where both are >= 0. The rollout uses ``method``
-    with step ``dt``; h is evaluated at every step (vmap over states, in
-    chunks of ``chunk`` states: small chunks keep the scan's working set in
-    cache; 256 was fastest on the benchmark machine, 4x faster than 4096).
+    a state is in the SBI where both are >= 0.
     """
-    ensure_x64()
-    safety = as_set(safety, system.n)
-    backup_set = as_set(backup_set, system.n)
-    steps = _steps(horizon, dt)
-    grid = jnp.asarray(grid, dtype=jnp.float64)
-    if grid.shape[-1] != system.n:
-        raise ValueError(f"grid must have last axis of size n = {system.n}, got shape {grid.shape}")
-    one = sbi_value_fn(system.closed_loop(backup), safety, backup_set, dt, steps, method)
-    values = jax.jit(jax.vmap(one))
-
-    X = grid.reshape(-1, system.n)
-    total = X.shape[0]
-    chunk = max(1, min(int(chunk), total))
-    pad = (-total) % chunk  # pad the last chunk: one compiled shape for every chunk
-    X = jnp.concatenate([X, jnp.broadcast_to(X[:1], (pad, system.n))]) if pad else X
-    chunks = range(0, X.shape[0], chunk)
-    if progress:
-        from tqdm import tqdm
-
-        chunks = tqdm(chunks, desc="SBI", unit="chunk")
-    out = [values(X[i:i + chunk]) for i in chunks]
-    h_traj = jnp.concatenate([o[0] for o in out])[:total].reshape(grid.shape[:-1])
-    h_end = jnp.concatenate([o[1] for o in out])[:total].reshape(grid.shape[:-1])
-    return SBIValues(h_traj, h_end)
+    return SafeBackwardImage(system, safety, backup, backup_set, horizon, dt, method=method,
+                             interpolate=interpolate, chunk=chunk)(grid, progress)
 
 
 def grid_2d(lower, upper, num: int | tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
