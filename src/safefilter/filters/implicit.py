@@ -13,7 +13,7 @@ from ..analysis import Margins, _steps, sample_set, theorem1_margins
 from ..flow import INTEGRATORS, check_interpolate, rollout_observe
 from ..qp import interval_relaxed_solve
 from ..sets import Set, as_set
-from ..systems import ControlAffine
+from ..systems import ControlAffine, matvec
 from .base import Assembly, FilterStatus, QPFilter, class_k
 
 
