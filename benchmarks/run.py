@@ -188,15 +188,16 @@ def accuracy(app, horizon=1.0, dt=0.01, samples=200):
     return out
 
 
-def untuned_subprocess(T, dt, n):
-    """The same filter in a process without the XLA loop option (it is read at JAX start-up)."""
+def untuned_subprocess(T, dt, n, opt_out="SAFEFILTER_XLA_TUNING", interpolate=1):
+    """The same filter in a process with one of the start-up settings off (XLA loop option, sync dispatch)."""
     code = (
         "import sys, json; sys.path.insert(0, 'benchmarks'); import run; "
         f"from safefilter.apps import pendulum; p = pendulum.make(); "
-        f"print(json.dumps(run.bench_filter(p.filter({T}, {dt}), {n})))"
+        f"print(json.dumps(run.bench_filter(p.filter({T}, {dt}, interpolate={interpolate}), {n})))"
     )
-    env = dict(os.environ, SAFEFILTER_XLA_TUNING="0")
-    env.pop("XLA_FLAGS", None)
+    env = dict(os.environ, **{opt_out: "0"})
+    if opt_out == "SAFEFILTER_XLA_TUNING":
+        env.pop("XLA_FLAGS", None)
     out = subprocess.run([sys.executable, "-W", "ignore", "-c", code], env=env, capture_output=True, text=True,
                          cwd=Path(__file__).parent.parent, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -236,7 +237,8 @@ def main():
     ap.add_argument("--baseline-calls", type=int, default=200)
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
-    res = {"machine": machine(), "versions": versions(), "xla_tuning": sf.xla_tuning_status(), "cases": {},
+    res = {"machine": machine(), "versions": versions(), "xla_tuning": sf.xla_tuning_status(),
+           "sync_dispatch": sf.sync_dispatch(), "cases": {},
            "cases_interp": {}}
     p = pendulum.make((3.0, 3.0))
     dt = 0.01
@@ -264,7 +266,8 @@ def main():
         rf = bench_filter(fast, args.calls)
         diff, both = agreement(fast, base)
         rf |= {"speedup_vs_baseline": b["median_us"] / rf["median_us"], "max_abs_diff_vs_baseline": diff,
-               "agreement_states": both, "profile": profile(fast, np.array([0.5, 0.2]), np.array([1.0]))}
+               "agreement_states": both, "profile": profile(fast, np.array([0.5, 0.2]), np.array([1.0])),
+               "async": untuned_subprocess(T, dt, max(500, args.calls // 5), "SAFEFILTER_SYNC_DISPATCH", 10)}
         res["cases_interp"][f"pendulum_T{T:g}"] = rf
     print("Segway T = 1 ...", flush=True)
     res["segway"] = bench_segway(args.calls)
@@ -295,7 +298,7 @@ def report(res) -> str:
          "(the same pendulum T = 1 call measured 40-43 us in some processes and 50-55 us in others, same",
          "code, same hour); ratios against baselines measured in the same run are the stable figures.", "",
          f"Machine: {res['machine']}  ", f"Versions: {res['versions']}  ",
-         f"XLA CPU loop option: {res['xla_tuning']}  ", f"Peak RSS of the run: {res['peak_rss_MiB']:.0f} MiB", "",
+         f"XLA CPU loop option: {res['xla_tuning']}  ", f"Synchronous CPU dispatch: {res['sync_dispatch']}  ", f"Peak RSS of the run: {res['peak_rss_MiB']:.0f} MiB", "",
          "## Pendulum implicit filter, single state (RK4, dt = 0.01, all rollout points kept)", "",
          "| case | rows | median us | p99 us | kHz | first call (compile) s | NumPy/SciPy baseline median us | speed-up | max abs diff vs baseline |",
          "|---|---|---|---|---|---|---|---|---|"]
@@ -304,12 +307,15 @@ def report(res) -> str:
                  f"{r['first_call_s']:.2f} | {r['baseline']['median_us']:.0f} | {r['speedup_vs_baseline']:.0f}x | "
                  f"{r['max_abs_diff_vs_baseline']:.1e} ({r['agreement_states']} states) |")
     L += ["", "Same filter with RK4 steps of 0.1 s and the constraint times in between (every 0.01 s, the same",
-          "rows and the same Theorem 1 margins) from the steps' cubic Hermite interpolants (`interpolate=10`):", "",
-          "| case | median us | p99 us | kHz | first call s | speed-up vs baseline | max abs diff vs baseline |",
-          "|---|---|---|---|---|---|---|"]
+          "rows and the same Theorem 1 margins) from the steps' cubic Hermite interpolants (`interpolate=10`);",
+          "last column: the same in a process with JAX's default asynchronous CPU dispatch",
+          "(`SAFEFILTER_SYNC_DISPATCH=0`):", "",
+          "| case | median us | p99 us | kHz | first call s | speed-up vs baseline | max abs diff vs baseline | async dispatch median us |",
+          "|---|---|---|---|---|---|---|---|"]
     for name, r in res["cases_interp"].items():
         L.append(f"| {name} | {r['median_us']:.1f} | {r['p99_us']:.1f} | {r['kHz']:.1f} | {r['first_call_s']:.2f} | "
-                 f"{r['speedup_vs_baseline']:.0f}x | {r['max_abs_diff_vs_baseline']:.1e} ({r['agreement_states']} states) |")
+                 f"{r['speedup_vs_baseline']:.0f}x | {r['max_abs_diff_vs_baseline']:.1e} ({r['agreement_states']} states) | "
+                 f"{r['async']['median_us']:.1f} |")
     L += ["", "Baseline: `benchmarks/baseline_numpy.py`, solve_ivp (RK45, rtol 1e-8) for rollout + full sensitivity,",
           "quadprog for the QP, same constraints (21a)/(21b) and the same epsilon. The diff column compares the",
           "two filters' outputs on 200 random states where both report success (RK4 vs RK45 rollouts).", "",

@@ -86,3 +86,20 @@ def test_sbi_evaluator_is_reusable_and_interpolation_keeps_the_classification(pe
     assert np.mean(np.asarray(dense.inside) == np.asarray(a.inside)) > 0.999
     with pytest.raises(ValueError, match="last axis"):
         sbi(np.zeros((3, 3)))
+
+
+def test_paired_box_rows_equal_the_generic_rows(pend):
+    """A two-sided Box is folded pairwise (one division per coordinate); the same box as an
+    Intersection goes through the generic row fold: identical outputs and statuses."""
+    eps = pend.filter(1.0, 0.01).epsilon
+    paired = sf.ImplicitFilter(pend.system, pend.safety, pend.backup, pend.backup_set, 1.0, 0.01, epsilon=eps)
+    generic = sf.ImplicitFilter(pend.system, pend.safety & pend.safety, pend.backup, pend.backup_set, 1.0, 0.01,
+                                epsilon=np.concatenate([eps, eps]))
+    assert paired._pairs is not None and generic._pairs is None
+    rng = np.random.default_rng(11)
+    statuses = set()
+    for x, ud in zip(rng.uniform(-3.3, 3.3, (300, 2)), rng.uniform(-2, 2, (300, 1))):
+        (u1, i1), (u2, i2) = paired(x, ud), generic(x, ud)
+        assert i1.status == i2.status and abs(u1[0] - u2[0]) < 1e-12 and abs(i1.h_min - i2.h_min) < 1e-12
+        statuses.add(int(i1.status))
+    assert {0, 2} <= statuses  # both feasible and infeasible calls were compared

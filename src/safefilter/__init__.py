@@ -11,7 +11,7 @@ from ._config import _apply_xla_tuning
 
 _apply_xla_tuning()  # before anything initialises a JAX backend; speed only, opt out: SAFEFILTER_XLA_TUNING=0
 
-from ._config import ensure_x64, xla_tuning_status  # noqa: E402
+from ._config import ensure_x64, sync_dispatch, xla_tuning_status  # noqa: E402
 from .analysis import (Margins, SafeBackwardImage, SBIValues, SBRSValues, grid_2d, safe_backward_image,  # noqa: E402
                        safe_backward_reachable_set, theorem1_margins)
 from .backup import (LinearBackup, LyapunovReport, SaturatedBackup, lyapunov_backup_set,  # noqa: E402
@@ -33,6 +33,6 @@ __all__ = [
     "ExplicitCBFFilter", "RelaxedCBFFilter", "ImplicitFilter", "FilterInfo", "FilterStatus",
     "FiniteTimeFilter", "FiniteTimeInfo", "BlendingFilter", "FaultTolerant", "safe_backward_reachable_set", "SBRSValues",
     "safe_backward_image", "SafeBackwardImage", "SBIValues", "grid_2d", "theorem1_margins", "Margins",
-    "simulate", "simulate_batch", "SimResult", "ensure_x64", "xla_tuning_status", "optimal",
+    "simulate", "simulate_batch", "SimResult", "ensure_x64", "xla_tuning_status", "sync_dispatch", "optimal",
     "verify", "run_campaign", "replay", "CampaignResult",
 ]

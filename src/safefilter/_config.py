@@ -17,6 +17,13 @@ are handled deliberately here rather than silently:
   yet*, ``safefilter`` appends it to ``XLA_FLAGS``. It changes speed only, not
   results. Opt out with ``SAFEFILTER_XLA_TUNING=0``. If JAX was already
   initialised, :func:`xla_tuning_status` reports it and filters warn once.
+* **Synchronous CPU dispatch.** By default JAX runs a CPU computation on a
+  worker thread and the caller waits for it; for a 20-40 us filter call that
+  hand-off costs ~6 us (measured: pendulum call 32.6 -> 26.6 us). At import,
+  if no JAX backend is initialised yet, ``safefilter`` sets
+  ``jax_cpu_enable_async_dispatch`` to False (read only when the CPU backend
+  starts). Results are unchanged; your own CPU computations then also run in
+  the calling thread. Opt out with ``SAFEFILTER_SYNC_DISPATCH=0``.
 """
 
 from __future__ import annotations
@@ -39,11 +46,17 @@ def _backends_initialized() -> bool:
 
 
 def _apply_xla_tuning() -> None:
-    """Append the loop option to XLA_FLAGS if JAX has not initialised yet."""
+    """Append the loop option to XLA_FLAGS and make CPU dispatch synchronous, if JAX has not initialised yet."""
+    if _backends_initialized():
+        return
+    if os.environ.get("SAFEFILTER_SYNC_DISPATCH", "1") != "0":
+        import jax
+
+        jax.config.update("jax_cpu_enable_async_dispatch", False)
     if os.environ.get("SAFEFILTER_XLA_TUNING", "1") == "0":
         return
     flags = os.environ.get("XLA_FLAGS", "")
-    if _XLA_OPTION in flags or _backends_initialized():
+    if _XLA_OPTION in flags:
         return
     opt = f"{_XLA_OPTION}={_XLA_VALUE}"
     key = "--xla_backend_extra_options="
@@ -53,6 +66,13 @@ def _apply_xla_tuning() -> None:
         flags = (flags + " " + key + opt).strip()
     os.environ["XLA_FLAGS"] = flags
     _state["applied_by_us"] = True
+
+
+def sync_dispatch() -> bool:
+    """True if JAX CPU dispatch is synchronous (see the module docstring)."""
+    import jax
+
+    return not jax.config.jax_cpu_enable_async_dispatch
 
 
 def xla_tuning_status() -> str:

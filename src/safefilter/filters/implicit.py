@@ -12,7 +12,7 @@ import numpy as np
 from ..analysis import Margins, _steps, sample_set, theorem1_margins
 from ..flow import INTEGRATORS, check_interpolate, rollout_observe
 from ..qp import interval_relaxed_solve
-from ..sets import Set, as_set
+from ..sets import Box, Set, as_set
 from ..systems import ControlAffine, matvec
 from .base import Assembly, FilterStatus, QPFilter, class_k
 
@@ -108,13 +108,29 @@ def _interval_rows(obs):
     return h, lo, hi, bad
 
 
-def _interval_fold(acc, obs):
-    """Fold an observation (h, a, l) into the elementwise accumulator (None: start from obs).
+def _paired_interval_rows(h_lo, h_hi, a, q, l_lo, l_hi):
+    """_interval_rows for row pairs with opposite gradients (both bounds of a box coordinate), one division each.
+
+    Rows a u >= l_lo and -a u >= l_hi: for a > 0 they bound u below by l_lo / a
+    and above by -l_hi / a; for a < 0 the other way round.
+    """
+    tiny = jnp.abs(a) <= 1e-12
+    r = 1.0 / jnp.where(tiny, 1.0, a)
+    p1, p2 = l_lo * r, -l_hi * r
+    pos = a > 0
+    lo = jnp.where(tiny, -jnp.inf, jnp.where(pos, p1, p2))
+    hi = jnp.where(tiny, jnp.inf, jnp.where(pos, p2, p1))
+    worst = jnp.maximum(l_lo, l_hi)
+    bad = jnp.where(tiny, jnp.maximum(worst - 1e-12 * (1.0 + jnp.abs(worst)), 0.0), 0.0)
+    return jnp.minimum(h_lo, h_hi), lo, hi, bad
+
+
+def _interval_fold(acc, rows):
+    """Fold interval bounds (h, lo, hi, bad) into the elementwise accumulator (None: start from them).
 
     Elementwise only, so XLA fuses one rollout step's fold into one kernel;
     the reductions over rows happen once, after the loop (_interval_total).
     """
-    rows = _interval_rows(obs)
     if acc is None:
         return rows
     return tuple(op(p, q) for op, p, q in zip(_FOLD_OPS, acc, rows))
@@ -126,6 +142,14 @@ _FOLD_OPS = (jnp.minimum, jnp.maximum, jnp.minimum, jnp.maximum)
 def _interval_total(acc):
     """(min h, lo, hi, bad) over every row of an accumulator."""
     return tuple(jnp.min(v) if op is jnp.minimum else jnp.max(v) for op, v in zip(_FOLD_OPS, acc))
+
+
+def _box_pairs(safety: Set, eps: np.ndarray):
+    """(coordinates, lower, upper, eps_lower, eps_upper) if safety is a Box bounded on both sides wherever bounded."""
+    if not isinstance(safety, Box) or not np.array_equal(safety._ilo, safety._ihi):
+        return None
+    k = safety._ilo.size
+    return safety._ilo, safety.lower[safety._ilo], safety.upper[safety._ilo], eps[:k], eps[k:]
 
 
 class ImplicitFilter(QPFilter):
@@ -175,6 +199,7 @@ class ImplicitFilter(QPFilter):
         self.epsilon = self.margins.eps
         # One input, exact solve, no relaxation: fold the rows into the interval as they are produced.
         self._fold = system.m == 1 and relax is None and qp in ("auto", "interval")
+        self._pairs = _box_pairs(self.safety, self.epsilon)
         self._init_qp(qp, system.m)
 
     @property
@@ -196,7 +221,17 @@ class ImplicitFilter(QPFilter):
 
         def observe(x, V, dx):  # one constraint time t_k (dx = f_cl(x_k)): rows of (21b)
             h = h_fn(x)
-            return rows(h, J_fn(x), dx, V, self.alpha(h - self.epsilon))
+            r = rows(h, J_fn(x), dx, V, self.alpha(h - self.epsilon))
+            return _interval_rows(r) if self._fold else r
+
+        if self._fold and self._pairs is not None:
+            idx, lower, upper, eps_lo, eps_hi = self._pairs
+
+            def observe(x, V, dx):  # noqa: F811  both bounds of each box coordinate at once
+                xi, a, q = x[idx], V[idx, 0], dx[idx] - V[idx, 0] * ub0[0]  # q = grad h (f_cl - V u_b0)
+                h_lo, h_hi = xi - lower, upper - xi
+                return _paired_interval_rows(h_lo, h_hi, a, q, -(q + self.alpha(h_lo - eps_lo)),
+                                             -(-q + self.alpha(h_hi - eps_hi)))
 
         reduce = _interval_fold if self._fold else None
         obs, (xT, VT) = rollout_observe(
