@@ -307,3 +307,15 @@ def test_more_invasive_than_qp_from_rest(pend, filters, qp):
     print(f"\nfrom rest, u_des = 0, mean |u_act|: {mean_u}")
     for sw in SWITCHINGS:
         assert mean_u[sw] > mean_u["qp"]
+
+
+@pytest.mark.parametrize("switching", ["ramp6", "damped"])
+def test_interpolated_rollout_gives_the_same_blend(pend, switching):
+    fine = sf.BlendingFilter(pend.system, pend.safety, pend.backup, pend.backup_set, 5.0, 0.01, switching=switching)
+    fast = sf.BlendingFilter(pend.system, pend.safety, pend.backup, pend.backup_set, 5.0, 0.01, switching=switching,
+                             interpolate=10)
+    rng = np.random.default_rng(2)
+    out = [(fine(x, u), fast(x, u)) for x, u in zip(rng.uniform(-3, 3, (100, 2)), rng.uniform(-1.5, 1.5, (100, 1)))]
+    lam = np.array([a[1].slack for a, _ in out])
+    assert np.sum((lam > 0) & (lam < 1)) > 30  # most states really blend
+    assert max(abs(a[0][0] - b[0][0]) for a, b in out) < 1e-4  # measured 1.2e-5 (ramp6), 3.5e-5 (damped)

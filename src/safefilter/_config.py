@@ -72,7 +72,7 @@ def sync_dispatch() -> bool:
     """True if JAX CPU dispatch is synchronous (see the module docstring)."""
     import jax
 
-    return not jax.config.jax_cpu_enable_async_dispatch
+    return not jax.config.values["jax_cpu_enable_async_dispatch"]
 
 
 def xla_tuning_status() -> str:

@@ -122,7 +122,8 @@ class BlendingFilter(CompiledFilter):
 
     def __init__(self, system: ControlAffine, safety: Set | Callable, backup: Callable, backup_set: Set | Callable,
                  horizon: float, dt: float, *, switching="ramp6", scale: float = 1.0, scale_b: float | None = None,
-                 zeta: float = 0.3, delta: float = 1.0, integrator: str = "rk4", domain=None):
+                 zeta: float = 0.3, delta: float = 1.0, integrator: str = "rk4", interpolate: int = 1,
+                 domain=None):
         self.scale = _positive(scale, "scale")
         self.scale_b = self.scale if scale_b is None else _positive(scale_b, "scale_b")
         if isinstance(zeta, bool) or not isinstance(zeta, numbers.Real) or not np.isfinite(zeta) or zeta < 0:
@@ -132,7 +133,8 @@ class BlendingFilter(CompiledFilter):
         self.switching = switching
         self._lambda, self._uses_rate = self._switching_fn(switching)
         setup_backup_problem(self, system, safety, backup, backup_set, horizon, dt, integrator, domain)
-        self.values = sbi_value_fn(self._f_cl, self.safety, self.backup_set, self.dt, self.steps, self.integrator)
+        self.values = sbi_value_fn(self._f_cl, self.safety, self.backup_set, self.dt, self.steps, self.integrator,
+                                   interpolate)  # interpolate: RK steps of c dt, h checked every dt (flow.dense_step)
         self._compile()
 
     def _switching_fn(self, switching):
