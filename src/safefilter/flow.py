@@ -138,20 +138,21 @@ def _hermite(w: np.ndarray, H: float, a, fa, b, fb):
 def dense_step(F: Callable, z, Fz, H: float, interpolate: int, method: str = "rk4"):
     """One RK step of size H from z (with F(z) = Fz known) plus its dense output.
 
-    Returns (z1, F(z1), zs, dxs): zs the cubic Hermite interpolant of the step
-    at t + j H / c, j = 1..c (stacked on a leading axis; the last is z1
-    exactly) and dxs the interpolant's time derivative of the state part (the
-    last is F(z1)'s exactly). The interpolant has O(H^4) error, RK4's order,
-    and costs no extra evaluation: F(z1) is the next step's first stage.
+    Returns (z1, F(z1), zs, dzs): zs the cubic Hermite interpolant of the
+    step at t + j H / c, j = 1..c (stacked on a leading axis; the last is z1
+    exactly) and dzs its time derivative (the last is F(z1) exactly); XLA
+    drops whatever a caller does not use. The interpolant has O(H^4) error,
+    RK4's order, and costs no extra evaluation: F(z1) is the next step's
+    first stage.
     """
     z1 = rk_step(F, z, H, method, k1=Fz)
     F1 = F(z1)
     if interpolate == 1:
-        return z1, F1, jax.tree.map(lambda a: a[None], z1), F1[0][None]
+        return z1, F1, *(jax.tree.map(lambda a: a[None], t) for t in (z1, F1))
     value, slope = hermite_weights(interpolate)
     zs = jax.tree.map(lambda a, fa, b, fb: _hermite(value, H, a, fa, b, fb), z, Fz, z1, F1)
-    dxs = _hermite(slope, H, z[0], Fz[0], z1[0], F1[0]) / H
-    return z1, F1, zs, dxs
+    dzs = jax.tree.map(lambda a, fa, b, fb: _hermite(slope, H, a, fa, b, fb) / H, z, Fz, z1, F1)
+    return z1, F1, zs, dzs
 
 
 def check_interpolate(interpolate, steps: int, stride: int = 1) -> int:
@@ -186,9 +187,7 @@ def rollout_observe(f_cl: Callable, x0: Array, directions: Array, dt: float, ste
     about a microsecond.
     """
     F = variational_field(f_cl)
-    c = interpolate
-    if c > 1 and stride > 1:
-        raise ValueError("use either stride or interpolate, not both")
+    c = check_interpolate(interpolate, steps, stride)
     z0 = (x0, directions)
     F0 = F(z0)
     first = jax.tree.map(lambda o: jnp.broadcast_to(o, (c,) + o.shape), observe(x0, directions, F0[0]))
@@ -200,8 +199,8 @@ def rollout_observe(f_cl: Callable, x0: Array, directions: Array, dt: float, ste
                 return (z1, F(z1)), None
 
             z, Fz = jax.lax.scan(inner, (z, Fz), None, length=stride - 1)[0]
-        z, Fz, zs, dxs = dense_step(F, z, Fz, c * dt, c, method)
-        return z, Fz, jax.vmap(observe)(zs[0], zs[1], dxs)  # observations stacked (c, ...)
+        z, Fz, zs, dzs = dense_step(F, z, Fz, c * dt, c, method)
+        return z, Fz, jax.vmap(observe)(zs[0], zs[1], dzs[0])  # observations stacked (c, ...)
 
     if reduce is not None:
         def body_r(carry, _):

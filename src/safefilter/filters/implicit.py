@@ -108,7 +108,7 @@ def _interval_rows(obs):
     return h, lo, hi, bad
 
 
-def _paired_interval_rows(h_lo, h_hi, a, q, l_lo, l_hi):
+def _paired_interval_rows(h_lo, h_hi, a, l_lo, l_hi):
     """_interval_rows for row pairs with opposite gradients (both bounds of a box coordinate), one division each.
 
     Rows a u >= l_lo and -a u >= l_hi: for a > 0 they bound u below by l_lo / a
@@ -219,19 +219,20 @@ class ImplicitFilter(QPFilter):
             a = jnp.sum(J[:, :, None] * V[None], axis=1)  # (N, m); not a dot: XLA CPU calls out for tiny dots
             return h, a, -(matvec(J, dx) - matvec(a, ub0) + alpha)
 
-        def observe(x, V, dx):  # one constraint time t_k (dx = f_cl(x_k)): rows of (21b)
-            h = h_fn(x)
-            r = rows(h, J_fn(x), dx, V, self.alpha(h - self.epsilon))
-            return _interval_rows(r) if self._fold else r
-
         if self._fold and self._pairs is not None:
             idx, lower, upper, eps_lo, eps_hi = self._pairs
 
-            def observe(x, V, dx):  # noqa: F811  both bounds of each box coordinate at once
-                xi, a, q = x[idx], V[idx, 0], dx[idx] - V[idx, 0] * ub0[0]  # q = grad h (f_cl - V u_b0)
+            def observe(x, V, dx):  # rows of (21b) at t_k, both bounds of each box coordinate at once
+                xi, a = x[idx], V[idx, 0]
+                q = dx[idx] - a * ub0[0]  # grad h (f_cl - V u_b0) for the lower-bound row; negated for the upper
                 h_lo, h_hi = xi - lower, upper - xi
-                return _paired_interval_rows(h_lo, h_hi, a, q, -(q + self.alpha(h_lo - eps_lo)),
+                return _paired_interval_rows(h_lo, h_hi, a, -(q + self.alpha(h_lo - eps_lo)),
                                              -(-q + self.alpha(h_hi - eps_hi)))
+        else:
+            def observe(x, V, dx):  # one constraint time t_k (dx = f_cl(x_k)): rows of (21b)
+                h = h_fn(x)
+                r = rows(h, J_fn(x), dx, V, self.alpha(h - self.epsilon))
+                return _interval_rows(r) if self._fold else r
 
         reduce = _interval_fold if self._fold else None
         obs, (xT, VT) = rollout_observe(
