@@ -188,6 +188,16 @@ def accuracy(app, horizon=1.0, dt=0.01, samples=200):
     return out
 
 
+def margin_additions(app, horizon=1.0, dt=0.01):
+    """eps of the Theorem 1 margins and what integration_margin adds to it, per configuration."""
+    base = app.filter(horizon, dt).epsilon
+    out = {"eps (Theorem 1)": base}
+    for name, kw in (("euler 0.01", {"integrator": "euler"}), ("rk4 0.05", {"interpolate": 5}),
+                     ("rk4 0.1", {"interpolate": 10})):
+        out[name] = app.filter(horizon, dt, **kw).margins.integration
+    return {k: float(np.max(v)) for k, v in out.items()}
+
+
 def untuned_subprocess(T, dt, n, opt_out="SAFEFILTER_XLA_TUNING", interpolate=1):
     """The same filter in a process with one of the start-up settings off (XLA loop option, sync dispatch)."""
     code = (
@@ -274,6 +284,7 @@ def main():
     res["segway_interp"] = {c: bench_segway(args.calls, c) for c in (5, 10)}
     from safefilter.apps import segway
     res["accuracy"] = {"pendulum": accuracy(p), "segway": accuracy(segway.make())}
+    res["margins"] = {"pendulum": margin_additions(p), "segway": margin_additions(segway.make())}
     print("SBI 200x200, T = 5 ...", flush=True)
     res["sbi"] = bench_sbi(p, 5.0, dt)
     res["sbi_coarse"] = bench_sbi(p, 5.0, 0.02)
@@ -343,6 +354,12 @@ def report(res) -> str:
           "| app | " + " | ".join(k.replace("_", " ") + " s" for k in a["pendulum"]) + " |",
           "|---|" + "---|" * len(a["pendulum"])]
     for app, r in a.items():
+        L.append(f"| {app} | " + " | ".join(f"{v:.1e}" for v in r.values()) + " |")
+    mg = res["margins"]
+    L += ["", "What the filter adds to the Theorem 1 margin eps for these rollouts (max over rows of",
+          "`filt.margins.integration`, the sampled integration error of h_i, see docs/theory.md):", "",
+          "| app | " + " | ".join(mg["pendulum"]) + " |", "|---|" + "---|" * len(mg["pendulum"])]
+    for app, r in mg.items():
         L.append(f"| {app} | " + " | ".join(f"{v:.1e}" for v in r.values()) + " |")
     L += ["", "## Where the time goes (median us per call, same run)", "",
           "| case | rollout + sensitivities alone (jit) | whole compiled step | full call incl. Python checks |",

@@ -53,7 +53,10 @@ def test_interpolated_filter_matches_the_fine_one(app_name):
     app = pendulum.make() if app_name == "pendulum" else segway.make()
     fine, fast = app.filter(1.0, 0.01), app.filter(1.0, 0.01, interpolate=5)
     assert fast.num_constraint_rows == fine.num_constraint_rows
-    assert np.array_equal(fast.epsilon, fine.epsilon)
+    # same Theorem 1 margins plus the coarser rollout's integration error (small here)
+    assert fine.margins.integration is None and fast.margins.integration is not None
+    assert np.allclose(fast.epsilon, fine.epsilon + fast.margins.integration, rtol=0, atol=1e-15)
+    assert np.all(fast.margins.integration > 0) and np.all(fast.margins.integration < 0.05 * fine.epsilon)
     rng = np.random.default_rng(4)
     if app_name == "pendulum":
         X = rng.uniform(-3, 3, (150, 2))
@@ -103,3 +106,20 @@ def test_paired_box_rows_equal_the_generic_rows(pend):
         assert i1.status == i2.status and abs(u1[0] - u2[0]) < 1e-12 and abs(i1.h_min - i2.h_min) < 1e-12
         statuses.add(int(i1.status))
     assert {0, 2} <= statuses  # both feasible and infeasible calls were compared
+
+
+@pytest.mark.parametrize("method, c", [("rk4", 10), ("euler", 1)])
+def test_integration_margin_bounds_fresh_samples(pend, method, c):
+    """The sampled integration error (x 1.2) is not exceeded by much on 4x as many fresh states."""
+    from safefilter.analysis import SAMPLED_SUP_FACTOR, integration_error
+
+    est = integration_error(pend.system, pend.safety, pend.backup, 1.0, 0.01, method, c)
+    fresh = integration_error(pend.system, pend.safety, pend.backup, 1.0, 0.01, method, c, samples=8192,
+                              seed=9) / SAMPLED_SUP_FACTOR
+    assert np.all(fresh <= 1.2 * est)
+    fine = integration_error(pend.system, pend.safety, pend.backup, 1.0, 0.01)
+    assert np.all(est > 10 * fine)  # the coarser rollout's error is what is measured, not noise
+    filt = pend.filter(1.0, 0.01, integrator=method, interpolate=c)
+    assert np.allclose(filt.margins.integration, est) and "integration error" in str(filt.margins)
+    off = pend.filter(1.0, 0.01, integrator=method, interpolate=c, integration_margin=False)
+    assert off.margins.integration is None and np.all(off.epsilon < filt.epsilon)

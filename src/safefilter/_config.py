@@ -19,7 +19,7 @@ are handled deliberately here rather than silently:
   initialised, :func:`xla_tuning_status` reports it and filters warn once.
 * **Synchronous CPU dispatch.** By default JAX runs a CPU computation on a
   worker thread and the caller waits for it; for a 20-40 us filter call that
-  hand-off costs ~6 us (measured: pendulum call 32.6 -> 26.6 us). At import,
+  hand-off costs ~6 us (BENCHMARKS.md: pendulum call 30.5 -> 24.1 us). At import,
   if no JAX backend is initialised yet, ``safefilter`` sets
   ``jax_cpu_enable_async_dispatch`` to False (read only when the CPU backend
   starts). Results are unchanged; your own CPU computations then also run in

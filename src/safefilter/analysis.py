@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._config import ensure_x64
-from .flow import check_interpolate, dense_step
+from .flow import check_interpolate, dense_step, integrate, rollout_observe
 from .sets import Set, as_set
 from .systems import ControlAffine
 
@@ -63,15 +63,19 @@ class Margins(NamedTuple):
     samples: int
     rate: np.ndarray | None = None  # (N_s,) R_i = sup |grad h_i . f_cl| (sampled x factor)
     kind: str = "given"
+    integration: np.ndarray | None = None  # (N_s,) rollout error of h_i included in eps (integration_error)
 
     def __str__(self):
+        extra = ("" if self.integration is None else
+                 f"; includes the rollout's integration error {np.format_float_scientific(np.max(self.integration), 2)}")
         if self.kind == "given":
-            return f"tightening eps = {np.round(self.eps, 6).tolist()} (given)"
+            return f"tightening eps = {np.round(self.eps, 6).tolist()} (given){extra}"
         kind = "exact" if self.lipschitz_exact else f"sampled x{SAMPLED_SUP_FACTOR}"
         return (f"Theorem 1 margins ({self.kind}): eps = {np.round(self.eps, 6).tolist()}; rate bound "
                 f"sup|grad h_i . f_cl| = {np.round(self.rate, 4).tolist()} (sampled x{SAMPLED_SUP_FACTOR}); "
                 f"paper's bound L_h L_phi with L_h {kind} = {np.round(self.L_h, 4).tolist()}, "
-                f"L_phi = {self.L_phi:.4f} (sampled x{SAMPLED_SUP_FACTOR}); {self.samples} states, eta = {self.eta:g}")
+                f"L_phi = {self.L_phi:.4f} (sampled x{SAMPLED_SUP_FACTOR}); {self.samples} states, "
+                f"eta = {self.eta:g}{extra}")
 
 
 def max_backup_speed(system: ControlAffine, backup: Callable, safety: Set, *, samples: int = 20000,
@@ -109,6 +113,35 @@ def theorem1_margins(system: ControlAffine, safety: Set, backup: Callable, eta: 
     rate = np.minimum(rate, L_h * L_phi)  # never looser than the paper's bound
     bound = rate if kind == "rate" else L_h * L_phi
     return Margins(bound * eta / 2.0, L_h, L_phi, float(eta), exact, count, rate, kind)
+
+
+def integration_error(system: ControlAffine, safety: Set, backup: Callable, horizon: float, dt: float,
+                      method: str = "rk4", interpolate: int = 1, *, samples: int = 2048, domain=None,
+                      seed: int = 0) -> np.ndarray:
+    """Sampled sup of |h_i(x_k) - h_i(x_ref(t_k))| over the constraint times, x SAMPLED_SUP_FACTOR.
+
+    x_k is the filter's rollout (``method``, steps of ``interpolate`` * dt,
+    Hermite-interpolated at every dt), x_ref RK4 at dt / 4. Initial states
+    are sampled in the safety set; those whose reference trajectory leaves it
+    are dropped (the filter's guarantee concerns trajectories that stay).
+    Theorem 1 is stated for the exact flow; adding this to eps covers the
+    difference between the exact and the computed flow at the constraint
+    times (as far as sampling shows).
+    """
+    ensure_x64()
+    f_cl = system.closed_loop(backup)
+    steps = _steps(horizon, dt)
+    X = jnp.asarray(sample_set(safety, samples, domain=domain, seed=seed))
+    D = jnp.zeros((system.n, 1))
+    h = jax.vmap(jax.vmap(safety.h))
+    ref = h(jax.vmap(lambda x: integrate(f_cl, x, dt / 4, 4 * steps, "rk4"))(X)[:, ::4])
+    got = h(jax.vmap(lambda x: rollout_observe(f_cl, x, D, dt, steps, lambda x, V, dx: x, 1, method,
+                                               interpolate=interpolate)[0])(X))
+    stays = np.asarray(jnp.all(jnp.isfinite(ref), axis=(1, 2)) & (jnp.min(ref, axis=(1, 2)) >= 0))
+    if not stays.any():
+        raise ValueError("no sampled state's backup trajectory stays in the safety set: is the SBI empty?")
+    err = np.asarray(jnp.max(jnp.abs(got - ref)[stays], axis=(0, 1)))
+    return SAMPLED_SUP_FACTOR * np.where(np.isfinite(err), err, np.inf)
 
 
 class SBIValues(NamedTuple):

@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..analysis import Margins, _steps, sample_set, theorem1_margins
+from ..analysis import Margins, _steps, integration_error, sample_set, theorem1_margins
 from ..flow import INTEGRATORS, check_interpolate, rollout_observe
 from ..qp import interval_relaxed_solve
 from ..sets import Box, Set, as_set
@@ -170,6 +170,11 @@ class ImplicitFilter(QPFilter):
     sup of |grad h_i . f_cl| over the safety set (Theorem 1 via Lemma 1's rate
     bound, eta = stride * dt; see analysis.Margins); 'theorem1-lipschitz' uses
     the paper's L_{h_i} L_phi instead; a number or array sets it directly.
+    ``integration_margin`` adds the rollout's sampled integration error of
+    each h_i (analysis.integration_error) to eps; by default it does so with
+    the Theorem 1 margins whenever the rollout is coarser than RK4 at every
+    constraint time (interpolate > 1, or Euler/Heun), where it is not
+    negligible.
 
     Infeasible QP: the backup law u_b(x0) (``info.status`` FALLBACK_INFEASIBLE),
     or with ``relax=M`` the slack-relaxed QP min |u - u_des|^2 + M s^2 with s
@@ -181,7 +186,8 @@ class ImplicitFilter(QPFilter):
     def __init__(self, system: ControlAffine, safety: Set | Callable, backup: Callable, backup_set: Set | Callable,
                  horizon: float, dt: float, *, alpha=1.0, alpha_b=None, epsilon="theorem1",
                  integrator: str = "rk4", stride: int = 1, interpolate: int = 1, qp="auto",
-                 relax: float | None = None, max_slack: float = np.inf, domain=None):
+                 relax: float | None = None, max_slack: float = np.inf, integration_margin: bool | None = None,
+                 domain=None):
         if isinstance(stride, bool) or not isinstance(stride, numbers.Integral):
             raise ValueError(f"stride must be a positive integer, got {stride!r}")
         self.alpha = class_k(alpha)
@@ -196,6 +202,12 @@ class ImplicitFilter(QPFilter):
         self.stride = stride
         self.interpolate = check_interpolate(interpolate, self.steps, stride)
         self.margins = tightening(system, self.safety, backup, epsilon, stride * self.dt, domain)
+        if integration_margin is None:  # auto: with the Theorem 1 margins, whenever the rollout is not fine RK4
+            integration_margin = isinstance(epsilon, str) and (self.interpolate > 1 or integrator != "rk4")
+        if integration_margin:
+            err = integration_error(system, self.safety, backup, self.horizon, self.dt, integrator,
+                                    self.interpolate, domain=domain)
+            self.margins = self.margins._replace(eps=self.margins.eps + err, integration=err)
         self.epsilon = self.margins.eps
         # One input, exact solve, no relaxation: fold the rows into the interval as they are produced.
         self._fold = system.m == 1 and relax is None and qp in ("auto", "interval")
