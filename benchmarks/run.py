@@ -318,7 +318,7 @@ def report(res) -> str:
                  f"{r['first_call_s']:.2f} | {r['baseline']['median_us']:.0f} | {r['speedup_vs_baseline']:.0f}x | "
                  f"{r['max_abs_diff_vs_baseline']:.1e} ({r['agreement_states']} states) |")
     L += ["", "Same filter with RK4 steps of 0.1 s and the constraint times in between (every 0.01 s, the same",
-          "rows and the same Theorem 1 margins) from the steps' cubic Hermite interpolants (`interpolate=10`);",
+          "rows; eps plus the sampled integration error) from the steps' cubic Hermite interpolants (`interpolate=10`);",
           "last column: the same in a process with JAX's default asynchronous CPU dispatch",
           "(`SAFEFILTER_SYNC_DISPATCH=0`):", "",
           "| case | median us | p99 us | kHz | first call s | speed-up vs baseline | max abs diff vs baseline | async dispatch median us |",
