@@ -300,6 +300,21 @@ def main():
         Path(args.out).write_text(md)
 
 
+def _latency(r) -> str:
+    return f"{r['median_us']:.1f} | {r['p99_us']:.1f} | {r['kHz']:.1f}"
+
+
+def _agreement(r) -> str:
+    return f"{r['speedup_vs_baseline']:.0f}x | {r['max_abs_diff_vs_baseline']:.1e} ({r['agreement_states']} states)"
+
+
+def _app_table(by_app, label) -> list[str]:
+    """Markdown rows of {app: {column: value}} with values in scientific notation."""
+    cols = next(iter(by_app.values()))
+    out = ["| app | " + " | ".join(label(k) for k in cols) + " |", "|---|" + "---|" * len(cols)]
+    return out + [f"| {app} | " + " | ".join(f"{v:.1e}" for v in r.values()) + " |" for app, r in by_app.items()]
+
+
 def report(res) -> str:
     L = ["# Benchmarks", "",
          "Command: `make bench` = `taskset -c 0 .venv/bin/python benchmarks/run.py --out BENCHMARKS.md`",
@@ -314,9 +329,8 @@ def report(res) -> str:
          "| case | rows | median us | p99 us | kHz | first call (compile) s | NumPy/SciPy baseline median us | speed-up | max abs diff vs baseline |",
          "|---|---|---|---|---|---|---|---|---|"]
     for name, r in res["cases"].items():
-        L.append(f"| {name} | {r['rows']} | {r['median_us']:.1f} | {r['p99_us']:.1f} | {r['kHz']:.1f} | "
-                 f"{r['first_call_s']:.2f} | {r['baseline']['median_us']:.0f} | {r['speedup_vs_baseline']:.0f}x | "
-                 f"{r['max_abs_diff_vs_baseline']:.1e} ({r['agreement_states']} states) |")
+        L.append(f"| {name} | {r['rows']} | {_latency(r)} | {r['first_call_s']:.2f} | "
+                 f"{r['baseline']['median_us']:.0f} | {_agreement(r)} |")
     L += ["", "Same filter with RK4 steps of 0.1 s and the constraint times in between (every 0.01 s, the same",
           "rows; eps plus the sampled integration error) from the steps' cubic Hermite interpolants (`interpolate=10`);",
           "last column: the same in a process with JAX's default asynchronous CPU dispatch",
@@ -324,8 +338,7 @@ def report(res) -> str:
           "| case | median us | p99 us | kHz | first call s | speed-up vs baseline | max abs diff vs baseline | async dispatch median us |",
           "|---|---|---|---|---|---|---|---|"]
     for name, r in res["cases_interp"].items():
-        L.append(f"| {name} | {r['median_us']:.1f} | {r['p99_us']:.1f} | {r['kHz']:.1f} | {r['first_call_s']:.2f} | "
-                 f"{r['speedup_vs_baseline']:.0f}x | {r['max_abs_diff_vs_baseline']:.1e} ({r['agreement_states']} states) | "
+        L.append(f"| {name} | {_latency(r)} | {r['first_call_s']:.2f} | {_agreement(r)} | "
                  f"{r['async']['median_us']:.1f} |")
     L += ["", "Baseline: `benchmarks/baseline_numpy.py`, solve_ivp (RK45, rtol 1e-8) for rollout + full sensitivity,",
           "quadprog for the QP, same constraints (21a)/(21b) and the same epsilon. The diff column compares the",
@@ -339,28 +352,21 @@ def report(res) -> str:
     g = res["segway"]
     L += ["", "## Segway implicit filter, single state (T = 1 s, RK4, dt = 0.01, all points kept)", "",
           "| rows | median us | p99 us | kHz | first call s | daqp backend median us |", "|---|---|---|---|---|---|",
-          f"| {g['rows']} | {g['median_us']:.1f} | {g['p99_us']:.1f} | {g['kHz']:.1f} | {g['first_call_s']:.2f} | "
-          f"{g['qp_daqp']['median_us']:.1f} |", "",
+          f"| {g['rows']} | {_latency(g)} | {g['first_call_s']:.2f} | {g['qp_daqp']['median_us']:.1f} |", "",
           "With RK4 steps of c x 0.01 s, Hermite-interpolated at every 0.01 s (same rows):", "",
           "| interpolate c | RK4 step s | median us | p99 us | kHz | first call s |", "|---|---|---|---|---|---|"]
     for c, r in res["segway_interp"].items():
-        L.append(f"| {c} | {0.01 * c:g} | {r['median_us']:.1f} | {r['p99_us']:.1f} | {r['kHz']:.1f} | "
-                 f"{r['first_call_s']:.2f} |")
+        L.append(f"| {c} | {0.01 * c:g} | {_latency(r)} | {r['first_call_s']:.2f} |")
     a = res["accuracy"]
     L += ["", "## Rollout accuracy (T = 1 s, constraint times every 0.01 s)", "",
           "Max over 200 sampled initial states of the safety set and over the constraint times of |x - x_ref|",
           "(x_ref: RK4 at 0.0005 s), for the authors' integrator (Euler, 0.01 s) and the library's RK4 with",
           "dense output:", "",
-          "| app | " + " | ".join(k.replace("_", " ") + " s" for k in a["pendulum"]) + " |",
-          "|---|" + "---|" * len(a["pendulum"])]
-    for app, r in a.items():
-        L.append(f"| {app} | " + " | ".join(f"{v:.1e}" for v in r.values()) + " |")
+          *_app_table(a, lambda k: k.replace("_", " ") + " s")]
     mg = res["margins"]
     L += ["", "What the filter adds to the Theorem 1 margin eps for these rollouts (max over rows of",
           "`filt.margins.integration`, the sampled integration error of h_i, see docs/theory.md):", "",
-          "| app | " + " | ".join(mg["pendulum"]) + " |", "|---|" + "---|" * len(mg["pendulum"])]
-    for app, r in mg.items():
-        L.append(f"| {app} | " + " | ".join(f"{v:.1e}" for v in r.values()) + " |")
+          *_app_table(mg, str)]
     L += ["", "## Where the time goes (median us per call, same run)", "",
           "| case | rollout + sensitivities alone (jit) | whole compiled step | full call incl. Python checks |",
           "|---|---|---|---|"]

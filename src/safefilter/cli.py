@@ -152,20 +152,20 @@ def cmd_blend(args) -> int:
     return _report(out, text)
 
 
-def cmd_sbi(args) -> int:
-    out = _out(args.out)
+def _print_lines(experiment, args) -> int:
+    """Run one pendulum experiment that appends summary lines, and print them."""
     lines: list[str] = []
-    _pendulum_sbi(args, out, lines)
+    experiment(args, _out(args.out), lines)
     print("\n".join(lines))
     return 0
+
+
+def cmd_sbi(args) -> int:
+    return _print_lines(_pendulum_sbi, args)
 
 
 def cmd_sim(args) -> int:
-    out = _out(args.out)
-    lines: list[str] = []
-    _pendulum_sim(args, out, lines)
-    print("\n".join(lines))
-    return 0
+    return _print_lines(_pendulum_sim, args)
 
 
 def build_parser() -> argparse.ArgumentParser:
