@@ -1,5 +1,8 @@
 """Optimal backup laws (paper Sec. V): the backup OCP (39) on a grid, the dataset job, the MLP backup."""
 
+import shutil
+import tempfile
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -165,12 +168,16 @@ def test_ray_backend_matches_process_pool(settings, tmp_path):
     import ray
     _, _, G = grid_states(settings, 4)
     pool = solve_dataset(settings, G, cache_dir=None, chunk_size=4, backend="process", workers=2, progress=False)
-    ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
+    # A session directory of its own (short: Ray's socket paths must fit 107 characters), so that two test
+    # runs on one machine do not share /tmp/ray/session_latest.
+    ray_dir = tempfile.mkdtemp(prefix="sfray", dir="/tmp")
+    ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False, _temp_dir=ray_dir)
     try:
         rr = solve_dataset(settings, G, cache_dir=tmp_path, chunk_size=4, backend="ray", progress=False)
         assert ray.is_initialized()  # an existing Ray session is used, not shut down
     finally:
         ray.shutdown()
+        shutil.rmtree(ray_dir, ignore_errors=True)
     assert rr.computed == [0, 1, 2, 3]
     for k in ("feasible", "status"):
         assert np.array_equal(getattr(rr, k), getattr(pool, k)), k

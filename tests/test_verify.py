@@ -230,7 +230,7 @@ def _teleport_loop(f, system, rng, steps=120, jump_at=(40, 80), box=4.0):
         assert np.all(np.isfinite(u)) and np.all(np.abs(u) <= 1.5 + 1e-12), (k, x, u, info)
         if info.fell_back:
             assert np.allclose(u, np.clip(info.u_backup, -1.5, 1.5))
-        statuses.append(int(info.status))
+        statuses.append((int(info.status), np.array_equal(u, np.clip(ud, -1.5, 1.5))))
         x = np.asarray(plant(jnp.asarray(x), jnp.asarray(u)))
         if not np.all(np.isfinite(x)):
             break
@@ -240,9 +240,13 @@ def _teleport_loop(f, system, rng, steps=120, jump_at=(40, 80), box=4.0):
 @pytest.mark.parametrize("qp", ["interval", "daqp", "failed"])
 def test_state_jumps_keep_output_finite_and_in_bounds(pend, qp):
     f = pend.filter(T, DT, qp=_Fake("failed") if qp == "failed" else qp)
-    statuses = _teleport_loop(f, pend.system, np.random.default_rng(11))
+    out = _teleport_loop(f, pend.system, np.random.default_rng(11))
+    statuses = {s for s, _ in out}
     if qp == "failed":
-        assert set(statuses) == {int(sf.FilterStatus.FALLBACK_SOLVER)}
+        # a failing solver gives the backup law; OK only where clip(u_des) meets every row (exact, no solve)
+        assert int(sf.FilterStatus.FALLBACK_SOLVER) in statuses
+        assert statuses <= {int(sf.FilterStatus.OK), int(sf.FilterStatus.FALLBACK_SOLVER)}
+        assert all(clipped for s, clipped in out if s == int(sf.FilterStatus.OK))
     else:
         assert int(sf.FilterStatus.OK) in statuses
 

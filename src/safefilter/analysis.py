@@ -23,8 +23,42 @@ Array = jax.Array
 SAMPLED_SUP_FACTOR = 1.2
 
 
+def check_domain(safety: Set, domain):
+    """Validate a sampling domain (lower, upper) for ``safety``: None, or two (n,) arrays with lower < upper.
+
+    A domain that does not cover the safety set's bounding box samples only
+    part of the set, and Theorem 1's margins are suprema over all of it: that
+    is warned about (the margins may be under-estimated).
+    """
+    if domain is None:
+        return None
+    try:
+        lo, hi = (np.asarray(d, dtype=np.float64) for d in domain)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"domain must be a pair (lower, upper) of arrays of shape ({safety.n},): {e}") from None
+    if lo.shape != (safety.n,) or hi.shape != (safety.n,):
+        raise ValueError(f"domain must be (lower, upper) with shapes ({safety.n},), got {lo.shape} and {hi.shape}")
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo < hi)):
+        raise ValueError(f"domain must be finite with lower < upper, got lower={lo}, upper={hi}")
+    slo, shi = safety.bounds()
+    short = (np.isfinite(slo) & (lo > slo)) | (np.isfinite(shi) & (hi < shi))
+    if short.any():
+        import warnings
+
+        warnings.warn(
+            f"domain {lo.tolist()}..{hi.tolist()} does not cover the safety set's bounding box "
+            f"{slo.tolist()}..{shi.tolist()} (coordinates {np.nonzero(short)[0].tolist()}): Theorem 1 margins "
+            "sampled on it may be under-estimated", stacklevel=3)
+    return lo, hi
+
+
 def _sampling_box(safety: Set, domain) -> tuple[np.ndarray, np.ndarray]:
-    lo, hi = safety.bounds() if domain is None else (np.asarray(domain[0], float), np.asarray(domain[1], float))
+    if domain is not None:
+        lo, hi = (np.asarray(d, dtype=np.float64) for d in domain)
+        if lo.shape != (safety.n,) or hi.shape != (safety.n,):
+            raise ValueError(f"domain must be (lower, upper) with shapes ({safety.n},), got {lo.shape}, {hi.shape}")
+    else:
+        lo, hi = safety.bounds()
     if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
         raise ValueError(
             "the safety set is unbounded in some direction, so it cannot be sampled: pass "
@@ -192,7 +226,9 @@ def sbi_value_fn(f_cl: Callable, safety: Set, backup_set: Set, dt: float, steps:
 
         carry0 = (x0, f_cl(x0), jnp.min(safety.h(x0)))
         (xT, _, hmin), _ = jax.lax.scan(body, carry0, None, length=steps // c)
-        return hmin, jnp.min(backup_set.h(xT))
+        # NaN/inf in any rollout state persists to x_T: report NaN rather than a value a set's h may mask
+        ok = jnp.all(jnp.isfinite(xT))
+        return jnp.where(ok, hmin, jnp.nan), jnp.where(ok, jnp.min(backup_set.h(xT)), jnp.nan)
 
     return values
 

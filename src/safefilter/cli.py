@@ -3,16 +3,66 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 from pathlib import Path
 
 
+# ----------------------------------------------------------------------------- argument types
+# argparse `type=` functions: a bad value exits with status 2 and "argument --opt: <message>".
+
+
+def _number(text: str, kind=float):
+    try:
+        return kind(text)
+    except ValueError:
+        what = "an integer" if kind is int else "a number"
+        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+
+
+def _argument_type(kind, ok, requirement: str, doc: str):
+    """An argparse type: parse ``text`` as ``kind`` and require ``ok(value)`` ("must be <requirement>")."""
+    def parse(text: str):
+        v = _number(text, kind)
+        if not ok(v):
+            raise argparse.ArgumentTypeError(f"must be {requirement}, got {text!r}")
+        return v
+
+    parse.__doc__ = doc
+    return parse
+
+
+positive_float = _argument_type(float, lambda v: math.isfinite(v) and v > 0, "a positive finite number",
+                                "A finite number > 0.")
+nonnegative_float = _argument_type(float, lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0",
+                                   "A finite number >= 0.")
+finite_float = _argument_type(float, math.isfinite, "a finite number", "Any finite number.")
+unit_fraction = _argument_type(float, lambda v: 0 <= v < 1, "in [0, 1)", "A number in [0, 1).")
+positive_int = _argument_type(int, lambda v: v >= 1, "a positive integer", "An integer >= 1.")
+nonnegative_int = _argument_type(int, lambda v: v >= 0, "an integer >= 0", "An integer >= 0.")
+grid_size = _argument_type(int, lambda v: v >= 2, "an integer >= 2 (points per axis)",
+                           "Grid points per axis: an integer >= 2.")
+
+
+def _check_pendulum_gain(K, text: str) -> tuple:
+    """A pendulum backup gain [K1, K2]: u = -K x stabilises theta'' = theta + u iff K1 > 1 and K2 > 0."""
+    if len(K) != 2 or not all(math.isfinite(k) for k in K):
+        raise argparse.ArgumentTypeError(f"a pendulum gain is two finite numbers K1,K2, got {text!r}")
+    if not (K[0] > 1 and K[1] > 0):
+        raise argparse.ArgumentTypeError(
+            f"gain {text!r} does not stabilise the upright pendulum (u = -K x needs K1 > 1 and K2 > 0)")
+    return tuple(K)
+
+
 def _parse_gains(text: str):
     try:
-        return [tuple(float(v) for v in g.split(",")) for g in text.split(";") if g.strip()]
+        gains = [tuple(float(v) for v in g.split(",")) for g in text.split(";") if g.strip()]
     except ValueError:
         raise argparse.ArgumentTypeError(f"gains must look like '1.5,1;3,3', got {text!r}") from None
+    if not gains:
+        raise argparse.ArgumentTypeError(f"gains must look like '1.5,1;3,3', got {text!r}")
+    return [_check_pendulum_gain(K, ",".join(f"{k:g}" for k in K)) for K in gains]
 
 
 def _parse_floats(text: str):
@@ -20,6 +70,57 @@ def _parse_floats(text: str):
         return [float(v) for v in text.split(",") if v.strip()]
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+
+
+def _parse_gain(text: str) -> tuple:
+    return _check_pendulum_gain(_parse_floats(text), text)
+
+
+def _parse_horizons(text: str):
+    hs = _parse_floats(text)
+    if not hs or not all(math.isfinite(h) and h > 0 for h in hs):
+        raise argparse.ArgumentTypeError(f"expected comma-separated positive horizons, e.g. '1,2,5', got {text!r}")
+    return hs
+
+
+def whole_steps(value: float, dt: float, what: str, dt_what: str = "--dt") -> None:
+    """ArgumentTypeError unless ``value`` is a whole number (>= 1) of steps ``dt``, within 1e-9 relative."""
+    steps = round(value / dt)
+    if steps < 1:
+        raise argparse.ArgumentTypeError(f"{what} {value:g} is shorter than one step of {dt_what} = {dt:g}")
+    if abs(steps * dt - value) > 1e-9 * value:
+        raise argparse.ArgumentTypeError(
+            f"{what} {value:g} is not a whole number of steps of {dt_what} = {dt:g} ({value / dt:.6g} steps)")
+
+
+def checked(func, parser: argparse.ArgumentParser, check):
+    """``func`` run after ``check(args)``; an ArgumentTypeError from the check becomes ``parser.error``
+    (usage and message on stderr, exit status 2) before any work starts."""
+    def run(args):
+        try:
+            check(args)
+        except argparse.ArgumentTypeError as e:
+            parser.error(str(e))
+        return func(args)
+
+    run.__name__, run.__doc__, run.__wrapped__, run.check = func.__name__, func.__doc__, func, check
+    return run
+
+
+def _pendulum_check(*uses: str):
+    """Cross-option check of a pendulum command: the options it uses among --horizon, --horizons
+    (only with --vary horizons/both where it has --vary) and --duration are whole numbers of --dt steps."""
+    def check(args) -> None:
+        vary = getattr(args, "vary", "both")
+        if "horizon" in uses and vary in ("gains", "both"):
+            whole_steps(args.horizon, args.dt, "--horizon")
+        if "horizons" in uses and vary in ("horizons", "both"):
+            for T in args.horizons:
+                whole_steps(T, args.dt, "--horizons entry")
+        if "duration" in uses:
+            whole_steps(args.duration, args.dt, "--duration")
+
+    return check
 
 
 def _out(path: str) -> Path:
@@ -175,42 +276,43 @@ def build_parser() -> argparse.ArgumentParser:
     def common(p, out_default):
         p.add_argument("app", choices=["pendulum"], help="application")
         p.add_argument("--out", default=out_default, help=f"output folder (default {out_default})")
-        p.add_argument("--K", type=lambda s: tuple(_parse_floats(s)), default=(3.0, 3.0), help="backup gain, e.g. 3,3")
-        p.add_argument("--horizon", type=float, default=5.0, help="backup horizon T [s] (default 5)")
-        p.add_argument("--dt", type=float, default=0.01, help="rollout step [s] (default 0.01)")
-        p.add_argument("--grid", type=int, default=200, help="SBI grid points per axis (default 200)")
+        p.add_argument("--K", type=_parse_gain, default=(3.0, 3.0), help="backup gain, e.g. 3,3")
+        p.add_argument("--horizon", type=positive_float, default=5.0, help="backup horizon T [s] (default 5)")
+        p.add_argument("--dt", type=positive_float, default=0.01, help="rollout step [s] (default 0.01)")
+        p.add_argument("--grid", type=grid_size, default=200, help="SBI grid points per axis (default 200)")
         p.add_argument("--gains", type=_parse_gains, default=[(1.5, 1.0), (2.0, 2.0), (3.0, 3.0), (8.0, 6.0)],
                        help="gains for Fig. 3, e.g. '1.5,1;3,3'")
-        p.add_argument("--horizons", type=_parse_floats, default=[1.0, 2.0, 3.0, 5.0], help="horizons for Fig. 4")
-        p.add_argument("--duration", type=float, default=10.0, help="simulated time for Fig. 5 [s]")
+        p.add_argument("--horizons", type=_parse_horizons, default=[1.0, 2.0, 3.0, 5.0], help="horizons for Fig. 4")
+        p.add_argument("--duration", type=positive_float, default=10.0, help="simulated time for Fig. 5 [s]")
 
     p = sub.add_parser("demo", help="main demo: Figs. 3-5 and a summary")
     common(p, "out/demo")
-    p.set_defaults(func=cmd_demo)
+    p.set_defaults(func=checked(cmd_demo, p, _pendulum_check("horizon", "horizons", "duration")))
     p = sub.add_parser("sbi", help="safe backward images (Fig. 3: --vary gains, Fig. 4: --vary horizons)")
     common(p, "out/sbi")
     p.add_argument("--vary", choices=["gains", "horizons", "both"], default="both")
-    p.set_defaults(func=cmd_sbi)
+    p.set_defaults(func=checked(cmd_sbi, p, _pendulum_check("horizon", "horizons")))
     p = sub.add_parser("sim", help="closed-loop trajectories under the implicit filter (Fig. 5)")
     common(p, "out/sim")
-    p.set_defaults(func=cmd_sim)
+    p.set_defaults(func=checked(cmd_sim, p, _pendulum_check("horizon", "duration")))
     p = sub.add_parser("finite-time", help="finite-time safety (Sec. IV-D): Figs. 6 and 7")
     common(p, "out/finite_time")
-    p.set_defaults(func=cmd_finite_time, horizon=11.0, duration=12.0)
+    p.set_defaults(func=checked(cmd_finite_time, p, _pendulum_check("horizon", "duration")),
+                   horizon=11.0, duration=12.0)
     p = sub.add_parser("blend", help="scalable blending filter (Sec. VI): Figs. 9 and 10")
     common(p, "out/blend")
-    p.set_defaults(func=cmd_blend)
+    p.set_defaults(func=checked(cmd_blend, p, _pendulum_check("horizon", "duration")))
     p = sub.add_parser("segway", help="Segway (Sec. VII-A): Fig. 13 with and without the filter")
     p.add_argument("--out", default="out/segway", help="output folder (default out/segway)")
     p.set_defaults(func=cmd_segway)
     p = sub.add_parser("optimal", help="optimal backup laws (Sec. V): backup OCP on a grid, MLP backup, Fig. 8")
     p.add_argument("app", choices=["pendulum"], help="application")
     p.add_argument("--out", default="out/optimal", help="output folder (default out/optimal; OCP cache in OUT/ocp_cache)")
-    p.add_argument("--grid", type=int, default=30, help="OCP grid points per axis (default 30)")
+    p.add_argument("--grid", type=grid_size, default=30, help="OCP grid points per axis (default 30)")
     p.add_argument("--full", action="store_true", help="the paper's 200 x 200 OCP grid (overrides --grid)")
     p.add_argument("--backend", choices=["process", "ray", "serial"], default="process",
                    help="where the OCPs run (default: a local process pool)")
-    p.add_argument("--workers", type=int, default=None, help="process-pool size (default: all cores)")
+    p.add_argument("--workers", type=positive_int, default=None, help="process-pool size (default: all cores)")
     p.set_defaults(func=cmd_optimal)
     from .verify.cli import add_parser as add_verify_parser
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+import numbers
 from typing import NamedTuple
 
 import jax
@@ -32,6 +34,99 @@ class SimResult(NamedTuple):
         return {st.name: int(np.sum(s == st)) for st in FilterStatus if np.any(s == st)}
 
 
+# ----------------------------------------------------------------------------- argument checks
+
+
+def _real(name: str, value) -> float:
+    """A real scalar (Python, NumPy or 0-d array; not a bool) as float, else ValueError naming ``name``."""
+    if isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"{name} must be a real number, got {value!r}")
+    if isinstance(value, numbers.Real):
+        return float(value)
+    try:
+        a = np.asarray(value)
+    except Exception:
+        a = None
+    if a is None or a.shape != () or a.dtype.kind not in "iuf":
+        raise ValueError(f"{name} must be a real number, got {value!r}")
+    return float(a)
+
+
+def check_finite_float(name: str, value) -> float:
+    """``value`` as a float; ValueError naming ``name`` unless it is a finite number."""
+    v = _real(name, value)
+    if not math.isfinite(v):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    return v
+
+
+def check_positive_float(name: str, value) -> float:
+    """``value`` as a float; ValueError naming ``name`` unless it is a finite number > 0."""
+    v = _real(name, value)
+    if not (math.isfinite(v) and v > 0):
+        raise ValueError(f"{name} must be positive and finite, got {value!r}")
+    return v
+
+
+def check_nonnegative_float(name: str, value) -> float:
+    """``value`` as a float; ValueError naming ``name`` unless it is a finite number >= 0."""
+    v = _real(name, value)
+    if not (math.isfinite(v) and v >= 0):
+        raise ValueError(f"{name} must be >= 0 and finite, got {value!r}")
+    return v
+
+
+def check_positive_int(name: str, value, minimum: int = 1) -> int:
+    """``value`` as an int; ValueError naming ``name`` unless it is an integer >= ``minimum``
+    (bools and non-integral floats such as 2.7 are rejected; 4.0 is accepted)."""
+    bad = ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    if isinstance(value, (bool, np.bool_)):
+        raise bad
+    if isinstance(value, numbers.Integral):
+        v = int(value)
+    else:
+        try:
+            f = _real(name, value)
+        except ValueError:
+            raise bad from None
+        if not (math.isfinite(f) and f.is_integer()):
+            raise bad
+        v = int(f)
+    if v < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return v
+
+
+def check_steps(duration, dt, what: str = "duration") -> int:
+    """Number of steps dt in ``duration``: both positive and finite, duration a whole number of
+    steps (within 1e-9 relative). ValueError naming the argument otherwise."""
+    dt = check_positive_float("dt", dt)
+    duration = check_positive_float(what, duration)
+    steps = round(duration / dt)
+    if steps < 1:
+        raise ValueError(f"{what} = {duration:g} is shorter than one step dt = {dt:g}")
+    if abs(steps * dt - duration) > 1e-9 * duration:
+        raise ValueError(f"{what} = {duration:g} is not a whole number of steps dt = {dt:g} "
+                         f"({duration / dt:.6g} steps); choose a multiple of dt")
+    return int(steps)
+
+
+def check_plant(system: ControlAffine, plant) -> ControlAffine:
+    """The plant to integrate (``system`` when None): needs ``dynamics`` and the same n and m."""
+    if plant is None:
+        return system
+    if not callable(getattr(plant, "dynamics", None)):
+        raise TypeError(f"plant must be a ControlAffine (x' = plant.dynamics(x, u)), got {type(plant).__name__}")
+    pn, pm = getattr(plant, "n", None), getattr(plant, "m", None)
+    if (pn, pm) != (system.n, system.m):
+        raise ValueError(f"plant must have the system's state and input dimensions (n, m) = ({system.n}, "
+                         f"{system.m}), got (n, m) = ({pn}, {pm}) for plant '{getattr(plant, 'name', '?')}'")
+    return plant
+
+
+# ----------------------------------------------------------------------------- simulation
+
+
 def _plant_step(plant: ControlAffine, dt: float, substeps: int):
     h = dt / substeps
 
@@ -49,8 +144,23 @@ def _nominal_fn(nominal, m: int, steps: int):
     if nominal is None:
         return lambda k, t, x: np.zeros(m)
     if callable(nominal):
-        return lambda k, t, x: nominal(t, x)
-    seq = np.asarray(nominal, dtype=np.float64).reshape(-1, m)
+        def call(k, t, x):
+            u = np.asarray(nominal(t, x), dtype=np.float64)
+            if u.size != m:
+                raise ValueError(f"nominal(t, x) must return {m} input value(s) (shape ({m},)), "
+                                 f"got shape {u.shape} at t = {t:g}")
+            return u
+
+        return call
+    try:
+        seq = np.asarray(nominal, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise TypeError("nominal must be None, a callable (t, x) -> u_des or an (N, m) input sequence, "
+                        f"got {type(nominal).__name__}") from e
+    if m == 1 and seq.ndim == 1:
+        seq = seq[:, None]
+    if seq.ndim != 2 or seq.shape[1] != m:
+        raise ValueError(f"nominal input sequence must have shape (N, {m}) (N >= {steps} steps), got {seq.shape}")
     if seq.shape[0] < steps:
         raise ValueError(f"nominal input sequence has {seq.shape[0]} steps, the simulation needs {steps}")
     return lambda k, t, x: seq[k]
@@ -66,15 +176,13 @@ def simulate(system: ControlAffine, controller, x0, duration: float, dt: float, 
     the system integrated (default ``system``; pass a perturbed model for
     mismatch). The plant is integrated with RK4 at ``substeps`` steps per dt.
     """
-    plant = system if plant is None else plant
-    steps = int(round(duration / dt))
-    if steps <= 0:
-        raise ValueError(f"duration {duration} must be at least one step dt = {dt}")
-    if int(substeps) < 1:
-        raise ValueError(f"substeps must be >= 1, got {substeps}")
-    step = _plant_step(plant, dt, int(substeps))
+    steps = check_steps(duration, dt)
+    dt = float(dt)
+    substeps = check_positive_int("substeps", substeps)
+    plant = check_plant(system, plant)
     nom = _nominal_fn(nominal, system.m, steps)
     x = jnp.asarray(system.check_state(x0, "x0"))
+    step = _plant_step(plant, dt, substeps)
     xs, uds, us, infos = [np.asarray(x)], [], [], []
     it = range(steps)
     if progress:
@@ -107,16 +215,18 @@ def simulate_batch(system: ControlAffine, filt, x0s, u_des, dt: float, *, plant:
     """
     if getattr(filt, "step", None) is None:
         raise ValueError("simulate_batch needs a filter with an in-JAX QP backend (qp='interval' or 'qpax')")
-    plant = system if plant is None else plant
+    dt = check_positive_float("dt", dt)
+    substeps = check_positive_int("substeps", substeps)
+    plant = check_plant(system, plant)
     x0s = np.asarray(x0s, dtype=np.float64)
     u_des = np.asarray(u_des, dtype=np.float64)
     if x0s.ndim != 2 or x0s.shape[1] != system.n:
         raise ValueError(f"x0s must have shape (B, {system.n}), got {x0s.shape}")
-    if u_des.ndim != 3 or u_des.shape[0] != x0s.shape[0] or u_des.shape[2] != system.m:
+    if u_des.ndim != 3 or u_des.shape[0] != x0s.shape[0] or u_des.shape[1] < 1 or u_des.shape[2] != system.m:
         raise ValueError(f"u_des must have shape (B, N, {system.m}) with B = {x0s.shape[0]}, got {u_des.shape}")
     if not (np.all(np.isfinite(x0s)) and np.all(np.isfinite(u_des))):
         raise ValueError("x0s or u_des contain NaN/inf")
-    h = dt / int(substeps)
+    h = dt / substeps
 
     def one(x0, uds):
         def body(x, ud):
@@ -125,7 +235,7 @@ def simulate_batch(system: ControlAffine, filt, x0s, u_des, dt: float, *, plant:
             def sub(z, _):
                 return rk_step(lambda s: plant.dynamics(s, u), z, h, "rk4"), None
 
-            xn = jax.lax.scan(sub, x, None, length=int(substeps))[0]
+            xn = jax.lax.scan(sub, x, None, length=substeps)[0]
             return xn, (xn, u, info)
 
         _, (xs, us, infos) = jax.lax.scan(body, x0, uds)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numbers
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -14,25 +15,88 @@ from ._config import ensure_x64
 Array = jax.Array
 
 
+def _real_array(v, what: str) -> np.ndarray:
+    """v as float64 NumPy; ValueError for None, complex, text or other non-numbers (never silently truncated)."""
+    if v is None:
+        raise ValueError(f"{what} is None; pass an array of numbers")
+    a = np.asarray(v)
+    if a.dtype.kind not in "iuf":
+        kind = {"c": "complex", "b": "boolean", "U": "text", "S": "bytes", "O": "object"}.get(a.dtype.kind, str(a.dtype))
+        raise ValueError(f"{what} must be real numbers, got a {kind} array {a!r}")
+    return a.astype(np.float64)
+
+
 def matvec(M: Array, v: Array) -> Array:
     """M @ v as a broadcast multiply-and-sum: for the tiny matrices here XLA CPU
     fuses this into neighbouring ops, while ``@`` becomes a separate dot call."""
     return jnp.sum(M * v, axis=-1)
 
 
-def _probe_state_dim(f: Callable, max_n: int = 64) -> int:
-    """Find n such that f maps shape (n,) to shape (n,), by abstract evaluation."""
+def _shape_or_none(fn: Callable, spec) -> tuple | None:
+    """The output shape of fn(spec) by abstract evaluation, or None where it fails or is not an array."""
+    try:
+        out = jax.eval_shape(fn, spec)
+    except Exception:
+        return None
+    shape = getattr(out, "shape", None)
+    return tuple(shape) if shape is not None else None
+
+
+def _format_dims(dims: list[int], limit: int = 8) -> str:
+    if len(dims) <= limit:
+        return ", ".join(str(d) for d in dims)
+    return ", ".join(str(d) for d in dims[:limit]) + f", ... ({len(dims)} values)"
+
+
+def _probe_state_dim(f: Callable, g: Callable | None = None, m: int = 1, max_n: int = 64) -> tuple[int, str]:
+    """Infer n from f AND g by abstract evaluation (jax.eval_shape, nothing is computed).
+
+    A candidate n has f mapping shape (n,) to (n,) and g(x) evaluating to shape (n, m) (or (n,)
+    when m == 1) on a state of shape (n,), for n = 1..max_n. Exactly one candidate: it is used.
+    Several: ValueError listing them (pass n=...). None: ValueError when f fits no n; when f fits
+    but g never does, the smallest n that f fits is returned and the caller's g check reports.
+    Returns (n, note), ``note`` being text to append to a g error (empty when g agrees).
+    """
+    f_fits, both = [], []
     for n in range(1, max_n + 1):
-        try:
-            out = jax.eval_shape(f, jax.ShapeDtypeStruct((n,), jnp.float64))
-        except Exception:
+        spec = jax.ShapeDtypeStruct((n,), jnp.float64)
+        if _shape_or_none(f, spec) != (n,):
             continue
-        if getattr(out, "shape", None) == (n,):
-            return n
-    raise ValueError(
-        "could not infer the state dimension from f: f(x) must return an array of "
-        "the same shape (n,) as x; pass n=... explicitly"
+        f_fits.append(n)
+        if g is None:
+            break
+        g_shape = _shape_or_none(g, spec)
+        if g_shape == (n, m) or (m == 1 and g_shape == (n,)):
+            both.append(n)
+    if not f_fits:
+        raise ValueError(
+            "could not infer the state dimension from f: f(x) must return an array of "
+            f"the same shape (n,) as x (tried n = 1..{max_n}); pass n=... explicitly"
+        )
+    if g is None:
+        return f_fits[0], ""
+    if len(both) == 1:
+        return both[0], ""
+    if len(both) > 1:
+        raise ValueError(
+            f"the state dimension is ambiguous: f(x) has shape (n,) and g(x) shape (n, {m}) for n = "
+            f"{_format_dims(both)} (probed n = 1..{max_n}); pass n=... explicitly"
+        )
+    return f_fits[0], (
+        f" (n = {f_fits[0]} was inferred from f, which maps (n,) -> (n,) for n = {_format_dims(f_fits)}, "
+        f"but g(x) has shape (n, {m}) for none of them; pass n=... if n is wrong)"
     )
+
+
+@dataclass(frozen=True)
+class _Column:
+    """g(x) of shape (n,) as the (n, 1) matrix of a one-input system (a class, not a closure: it pickles)."""
+
+    g: Callable[[Array], Array]
+    n: int
+
+    def __call__(self, x: Array) -> Array:
+        return jnp.reshape(self.g(x), (self.n, 1))
 
 
 @dataclass(frozen=True, eq=False, init=False)
@@ -55,8 +119,10 @@ class ControlAffine:
         ensure_x64()
         if not callable(f) or not callable(g):
             raise TypeError("ControlAffine(f, g, ...): f and g must be callables x -> array")
-        u_min = np.atleast_1d(np.asarray(u_min, dtype=np.float64))
-        u_max = np.atleast_1d(np.asarray(u_max, dtype=np.float64))
+        u_min = np.atleast_1d(_real_array(u_min, "u_min"))
+        u_max = np.atleast_1d(_real_array(u_max, "u_max"))
+        if u_min.size == 0 and u_max.size == 0:
+            raise ValueError("the system needs at least one input: u_min and u_max are empty (m = 0)")
         if u_min.ndim != 1 or u_min.shape != u_max.shape:
             raise ValueError(
                 f"u_min and u_max must be 1-D of equal length, got shapes {u_min.shape} and {u_max.shape}"
@@ -67,10 +133,16 @@ class ControlAffine:
         if bad.size:
             i = int(bad[0])
             raise ValueError(f"u_min > u_max for input {i}: {u_min[i]} > {u_max[i]}")
-        n = _probe_state_dim(f) if n is None else int(n)
+        m = u_min.shape[0]
+        note = ""
+        if n is None:
+            n, note = _probe_state_dim(f, g, m)
+        else:
+            if isinstance(n, (bool, np.bool_)) or not isinstance(n, numbers.Integral):
+                raise ValueError(f"state dimension n must be a positive integer, got {n!r}")
+            n = int(n)
         if n <= 0:
             raise ValueError(f"state dimension n must be positive, got {n}")
-        m = u_min.shape[0]
         x_spec = jax.ShapeDtypeStruct((n,), jnp.float64)
         try:
             f_shape = jax.eval_shape(f, x_spec).shape
@@ -81,13 +153,12 @@ class ControlAffine:
         try:
             g_shape = jax.eval_shape(g, x_spec).shape
         except Exception as e:
-            raise ValueError(f"g(x) failed on a state of shape ({n},): {e}") from e
+            raise ValueError(f"g(x) failed on a state of shape ({n},){note}: {e}") from e
         if g_shape == (n,) and m == 1:
-            g_user = g
-            g = lambda x: jnp.reshape(g_user(x), (n, 1))  # noqa: E731
+            g = _Column(g, n)
         elif g_shape != (n, m):
             raise ValueError(
-                f"g(x) must return shape (n, m) = ({n}, {m}) (m from u_min), got {g_shape}"
+                f"g(x) must return shape (n, m) = ({n}, {m}) (m from u_min), got {g_shape}{note}"
             )
         object.__setattr__(self, "f", f)
         object.__setattr__(self, "g", g)
@@ -122,8 +193,8 @@ class ControlAffine:
         return np.asarray(A), np.asarray(B)
 
     def check_state(self, x, what: str = "x") -> np.ndarray:
-        """Validate a state: shape (n,), finite. Returns it as float64 NumPy."""
-        x = np.asarray(x, dtype=np.float64)
+        """Validate a state: shape (n,), real, finite. Returns it as float64 NumPy."""
+        x = _real_array(x, what)
         if x.shape != (self.n,):
             raise ValueError(f"{what} must have shape ({self.n},) for system '{self.name}', got {x.shape}")
         if not np.all(np.isfinite(x)):
@@ -131,8 +202,8 @@ class ControlAffine:
         return x
 
     def check_input(self, u, what: str = "u_des") -> np.ndarray:
-        """Validate an input: shape (m,) (a scalar is accepted when m == 1), finite."""
-        u = np.asarray(u, dtype=np.float64)
+        """Validate an input: shape (m,) (a scalar is accepted when m == 1), real, finite."""
+        u = _real_array(u, what)
         if u.shape == () and self.m == 1:
             u = u.reshape(1)
         if u.shape != (self.m,):

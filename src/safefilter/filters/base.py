@@ -57,9 +57,15 @@ class FilterInfo(NamedTuple):
 
 
 class Assembly(NamedTuple):
-    """A filter QP in standard form plus what the filter reports around it."""
+    """A filter QP in standard form plus what the filter reports around it.
 
-    H: Array  # (d, d)
+    H is diagonal and positive (every filter QP here is a weighted distance
+    to a target), so the box-clipped target clip(-c / diag H) is the
+    unconstrained optimum over the box: when it satisfies every row it is the
+    exact answer, and otherwise its cost bounds the answer's from below.
+    """
+
+    H: Array  # (d, d), diagonal, positive
     c: Array  # (d,)
     A: Array  # (p, d): rows a_i with a_i . z >= l_i
     l: Array  # (p,)
@@ -68,6 +74,7 @@ class Assembly(NamedTuple):
     u_fallback: Array  # (m,) backup input, already inside U
     h_min: Array
     h_backup_end: Array
+    finite: Array | bool = True  # False when any h, rollout state or backup input behind the rows is non-finite
 
 
 def class_k(alpha) -> Callable[[Array], Array]:
@@ -80,18 +87,107 @@ def class_k(alpha) -> Callable[[Array], Array]:
     return lambda h: a * h
 
 
-def _finish(xp, asm, z, qp_status, m, relaxed=None):
+# u_des farther than this many diameters of U from U's centre is pulled in radially before solving:
+# solvers lose all accuracy on targets like 1e50 (the answer moves by at most ~1/CAP of U's size).
+TARGET_CAP = 1e3
+
+
+def unit_rows(xp, A, l):
+    """Rows scaled to unit norm (rows with A_i ~ 0 unscaled): the relaxed QPs' slack is then in input units."""
+    nrm = xp.sqrt(xp.sum(A * A, axis=1))
+    sc = xp.where(nrm > 1e-12, nrm, 1.0)
+    return A / sc[:, None], l / sc
+
+
+def cap_target(xp, asm: Assembly, m: int) -> Assembly:
+    """asm with the input target -c[:m] pulled to within TARGET_CAP diameters of U's centre (no-op otherwise)."""
+    lo, hi = asm.lb[:m], asm.ub[:m]
+    mid = 0.5 * (lo + hi)
+    d = -asm.c[:m] - mid
+    dist = xp.sqrt(xp.sum(d * d))
+    R = TARGET_CAP * xp.maximum(xp.sqrt(xp.sum((hi - lo) ** 2)), 1e-12)
+    shrink = xp.where(dist > R, R / xp.where(dist > R, dist, 1.0), 1.0)
+    return asm._replace(c=xp.concatenate([-(mid + d * shrink), asm.c[m:]]))
+
+
+def into_box(xp, u, lo, hi):
+    """u clipped into [lo, hi], non-finite entries replaced by the box centre: the output is always in U."""
+    return xp.clip(xp.where(xp.isfinite(u), u, 0.5 * (lo + hi)), lo, hi)
+
+
+def box_target(xp, asm: Assembly):
+    """clip(-c / diag H, lb, ub): the QP's optimum over the box alone."""
+    return xp.clip(-asm.c / xp.diagonal(asm.H), asm.lb, asm.ub)
+
+
+def _distance(xp, asm: Assembly, z):
+    """The QP objective as a weighted squared distance to its target (>= 0; same minimiser)."""
+    hd = xp.diagonal(asm.H)
+    return xp.sum(hd * (z + asm.c / hd) ** 2)
+
+
+def _rows_times(xp, A, z):
+    """A z: a matrix product in NumPy, a multiply-and-sum in JAX (XLA CPU calls out for tiny dots)."""
+    return A @ z if xp is np else jnp.sum(A * z, axis=1)
+
+
+class Prepared(NamedTuple):
+    """A filter QP with everything about it that does not depend on the answer (computed in JAX, fused).
+
+    Host paths get this from the compiled call, so the NumPy side only
+    checks the answer: a few array operations.
+    """
+
+    asm: Assembly  # target capped (cap_target)
+    scale: Array  # (p,) max(1, |a_i|): rows are checked as (l_i - a_i z) / scale_i <= FEASIBILITY_TOL
+    A_unit: Array  # (p, d) rows scaled to unit norm: what host solvers and the relaxed QPs get
+    l_unit: Array  # (p,)
+    finite: Array  # every number behind the QP is finite (rows, bounds, h values, backup input, rollout)
+    z_box: Array  # (d,) box-clipped target: the exact answer when z_box_ok
+    z_box_ok: Array
+    z_backup: Array  # (d,) the backup input (extra variables at their box target)
+    z_backup_ok: Array  # z_backup meets every row: the answer must not cost more
+    cost_backup: Array
+
+
+def prepare(asm: Assembly, m: int) -> Prepared:
+    """Cap the target and compute the answer-independent checks of a filter QP (in JAX)."""
+    asm = cap_target(jnp, asm, m)
+    A, l = asm.A, asm.l
+    finite = (jnp.all(jnp.isfinite(A)) & jnp.all(jnp.isfinite(l)) & jnp.all(jnp.isfinite(asm.lb))
+              & jnp.all(jnp.isfinite(asm.ub)) & ~jnp.isnan(asm.h_min) & ~jnp.isnan(asm.h_backup_end)
+              & jnp.all(jnp.isfinite(asm.u_fallback)) & jnp.asarray(asm.finite))
+    scale = jnp.maximum(1.0, jnp.sqrt(jnp.sum(A * A, axis=1)))
+    A_unit, l_unit = unit_rows(jnp, A, l)
+    zc = box_target(jnp, asm)
+    zb = jnp.concatenate([asm.u_fallback, zc[m:]])
+    return Prepared(asm, scale, A_unit, l_unit, finite, zc, _feasible(jnp, asm, scale, zc), zb,
+                    _feasible(jnp, asm, scale, zb), _distance(jnp, asm, zb))
+
+
+def _feasible(xp, asm: Assembly, scale, z):
+    """z finite, in the box (1e-9) and meeting every row (scaled residual <= FEASIBILITY_TOL)."""
+    viol = (asm.l - _rows_times(xp, asm.A, z)) / scale
+    return (xp.all(viol <= FEASIBILITY_TOL) & xp.all(z >= asm.lb - 1e-9) & xp.all(z <= asm.ub + 1e-9)
+            & xp.all(xp.isfinite(z)))
+
+
+def _finish(xp, prep: Prepared, z, qp_status, m, relaxed=None, max_slack=np.inf):
     """Check the QP answer, pick the output and status. Works with xp = numpy or jax.numpy.
 
-    ``relaxed`` = (z_relaxed, slack, slack_ok) when a relaxed QP was solved.
+    The answer z is used only if the data are finite, z is finite, inside the
+    box, satisfies every row (FEASIBILITY_TOL, rows scaled by max(1, |a_i|)),
+    the solver said SOLVED, and it costs no more than the backup input when
+    that is feasible (a cheap test of gross non-optimality). ``relaxed`` =
+    (z_relaxed, slack) when a relaxed QP was solved on the unit rows: it is
+    used only if the hard answer is rejected, the data are finite, and
+    z_relaxed is finite, inside the box, and satisfies every unit row with
+    slack s, where s is measured from z_relaxed, finite, and at most the
+    solver's slack and ``max_slack``.
     """
-    A, l = asm.A, asm.l
-    finite = xp.all(xp.isfinite(A)) & xp.all(xp.isfinite(l))
-    scale = xp.maximum(1.0, xp.sqrt(xp.sum(A * A, axis=1)))
-
-    viol = (l - xp.sum(A * z, axis=1)) / scale
-    inside = xp.all(z >= asm.lb - 1e-9) & xp.all(z <= asm.ub + 1e-9)
-    ok = xp.all(viol <= FEASIBILITY_TOL) & inside & xp.all(xp.isfinite(z)) & finite & (qp_status == QPStatus.SOLVED)
+    asm, finite = prep.asm, prep.finite
+    optimal_enough = ~prep.z_backup_ok | (_distance(xp, asm, z) <= prep.cost_backup * (1.0 + 1e-6) + 1e-6)
+    ok = _feasible(xp, asm, prep.scale, z) & finite & (qp_status == QPStatus.SOLVED) & optimal_enough
     fail_status = xp.where(
         ~finite,
         FilterStatus.FALLBACK_NONFINITE,
@@ -101,15 +197,19 @@ def _finish(xp, asm, z, qp_status, m, relaxed=None):
     u = xp.where(ok, z[:m], asm.u_fallback)
     slack = xp.zeros(())
     if relaxed is not None:
-        zr, s, s_ok = relaxed
-        use = ~ok & finite & s_ok & xp.all(xp.isfinite(zr))
+        zr, s = relaxed
+        s_meas = xp.maximum(xp.max(prep.l_unit - _rows_times(xp, prep.A_unit, zr), initial=0.0), 0.0)
+        inside = xp.all(zr >= asm.lb - 1e-9) & xp.all(zr <= asm.ub + 1e-9)
+        s_ok = (xp.isfinite(s) & (s >= -FEASIBILITY_TOL) & xp.isfinite(s_meas)
+                & (s_meas <= xp.maximum(s, 0.0) + FEASIBILITY_TOL) & (s_meas <= max_slack))
+        use = ~ok & finite & s_ok & inside & xp.all(xp.isfinite(zr))
         status = xp.where(use, FilterStatus.RELAXED, status)
         u = xp.where(use, zr[:m], u)
-        slack = xp.where(use, s, 0.0)
+        slack = xp.where(use, s_meas, 0.0)
     lo, hi = asm.lb[:m], asm.ub[:m]
-    u = xp.clip(xp.where(xp.isfinite(u), u, 0.5 * (lo + hi)), lo, hi)
+    u = into_box(xp, u, lo, hi)
     z_out = xp.concatenate([u, z[m:]])
-    n_active = (xp.sum(xp.abs((l - xp.sum(A * z_out, axis=1)) / scale) <= 1e-6)
+    n_active = (xp.sum(xp.abs((asm.l - _rows_times(xp, asm.A, z_out)) / prep.scale) <= 1e-6)
                 + xp.sum(xp.abs(u - lo) <= 1e-9) + xp.sum(xp.abs(u - hi) <= 1e-9))
     return u, status, slack, n_active, z_out
 
@@ -168,12 +268,42 @@ class CompiledFilter:
         self._compiled = jax.jit(lambda xu: jnp.concatenate(
             [Packer.pack(fn(xu)), jnp.where(jnp.all(jnp.isfinite(xu)), 0.0, 1.0)[None]]))
 
+    def __new__(cls, *args, **kwargs):
+        obj = super().__new__(cls)
+        obj._init_args = (args, kwargs)  # what pickling rebuilds the filter from
+        return obj
+
+    def __reduce__(self):
+        """Pickle as the construction arguments; unpickling rebuilds (and recompiles) the filter.
+
+        Standard pickle needs every argument picklable: module-level functions
+        and the library's sets and backup laws are; lambdas and closures are not
+        (use cloudpickle, or define them at module level).
+        """
+        args, kwargs = self._init_args
+        return _rebuild, (type(self), args, kwargs)
+
+    def compile(self):
+        """Compile now (a call on a representative input) instead of on the first call; returns self.
+
+        The first call otherwise takes 0.3-5 s; call this before a control loop starts.
+        """
+        self._compiled(np.zeros(self._n + self._m))
+        return self
+
     def __call__(self, x, u_des):
         """u, info = filt(x, u_des): NumPy in, NumPy out. ValueError on bad shapes or NaN/inf."""
         xu = _fast_join(x, u_des, self._n, self._m)
         if xu is None:  # wrong shape or dtype: let the detailed checks say what
             self._check_inputs(x, u_des)
-        out = np.asarray(self._compiled(xu))
+        try:
+            out = np.asarray(self._compiled(xu))
+        except (TypeError, ValueError) as e:
+            if not jax.config.jax_enable_x64:
+                raise RuntimeError(
+                    "jax_enable_x64 was turned off after this filter was built; safefilter filters compute in "
+                    "float64: turn it back on (jax.config.update('jax_enable_x64', True))") from e
+            raise
         if out[-1]:  # non-finite x or u_des: the result is discarded, the checks say what
             self._check_inputs(x, u_des)
         if self._fast_unpack:
@@ -199,17 +329,24 @@ class QPFilter(CompiledFilter):
 
     def _init_qp(self, qp, num_vars: int):
         self.qp = get_backend(qp, num_vars)
-        self._compile(None if self.qp.in_jax else self._assemble)
+        self._compile(None if self.qp.in_jax else lambda x, u_des: prepare(self._assemble(x, u_des), self.system.m))
 
     # -- pure JAX path ------------------------------------------------------
-    def _relaxed(self, asm: Assembly):
-        """(z, slack, ok) of the relaxed QP, or None when the filter does not relax."""
+    max_slack: float = np.inf  # relaxed answers with a larger slack are rejected (filters that relax set it)
+
+    def _relaxed(self, prep: Prepared):
+        """(z, slack) of the relaxed QP on the unit rows, or None when the filter does not relax."""
         return None
 
     def _step(self, x: Array, u_des: Array):
-        asm = self._assemble(x, u_des)
+        m = self.system.m
+        prep = prepare(self._assemble(x, u_des), m)
+        asm = prep.asm
         sol = self.qp.solve(asm.H, asm.c, asm.A, asm.l, asm.lb, asm.ub)
-        u, status, slack, n_active, z = _finish(jnp, asm, sol.u, sol.status, self.system.m, self._relaxed(asm))
+        # the box-clipped target is the exact answer whenever it meets every row: take it
+        z = jnp.where(prep.z_box_ok, prep.z_box, sol.u)
+        qs = jnp.where(prep.z_box_ok, QPStatus.SOLVED, sol.status)
+        u, status, slack, n_active, z = _finish(jnp, prep, z, qs, m, self._relaxed(prep), self.max_slack)
         return u, self._info(jnp, asm, status, self._slack(status, slack, z), n_active, sol.iterations)
 
     def _slack(self, status, slack, z):
@@ -228,26 +365,32 @@ class QPFilter(CompiledFilter):
         )
 
     # -- host path ----------------------------------------------------------
-    def _host_relaxed(self, asm):
+    def _host_relaxed(self, prep: Prepared):
         return None
 
-    def _host_solve(self, asm: Assembly):
-        # unit-norm rows: host solvers misjudge feasibility of rows like 1e-10 u >= 5e-11
-        nrm = np.sqrt(np.sum(asm.A * asm.A, axis=1))
-        sc = np.where(nrm > 1e-12, nrm, 1.0)
-        A, l = asm.A / sc[:, None], asm.l / sc
-        try:
-            sol = self.qp.solve(asm.H, asm.c, A, l, asm.lb, asm.ub)
-            z = np.asarray(sol.u, dtype=np.float64).reshape(asm.c.shape)
-        except Exception:  # a solver that raises is a failed solve: fall back, never propagate
-            sol = QPResult(np.zeros(asm.c.shape), QPStatus.FAILED, 0)
-            z = sol.u
-        relaxed = None if sol.status == QPStatus.SOLVED else self._host_relaxed(asm)
-        with np.errstate(invalid="ignore", over="ignore"):  # a garbage answer is judged, not warned about
-            u, status, slack, n_active, z = _finish(np, asm, z, sol.status, self.system.m, relaxed)
+    def _host_solve(self, prep: Prepared):
+        m, asm = self.system.m, prep.asm
+        with np.errstate(invalid="ignore", over="ignore", divide="ignore"):  # garbage is judged, not warned about
+            if prep.z_box_ok:  # u_des (clipped) already meets every row: the exact answer, no solve
+                sol = QPResult(prep.z_box, QPStatus.SOLVED, 0)
+            else:  # unit rows: host solvers misjudge rows like 1e-10 u >= 5e-11
+                sol = self._host_qp(asm.H, asm.c, prep.A_unit, prep.l_unit, asm.lb, asm.ub)
+            relaxed = None if sol.status == QPStatus.SOLVED else self._host_relaxed(prep)
+            u, status, slack, n_active, z = _finish(np, prep, sol.u, sol.status, m, relaxed, self.max_slack)
         slack = np.asarray(self._slack(status, slack, z))
         return u, self._info(np, asm, status, slack, n_active, sol.iterations)
 
+    def _host_qp(self, H, c, A, l, lb, ub) -> QPResult:
+        """The host solver; a solver that raises or answers garbage shapes is a failed solve (never propagates)."""
+        try:
+            sol = self.qp.solve(H, c, A, l, lb, ub)
+            return QPResult(np.asarray(sol.u, dtype=np.float64).reshape(c.shape), sol.status, sol.iterations)
+        except Exception:
+            return QPResult(np.zeros(c.shape), QPStatus.FAILED, 0)
+
+
+def _rebuild(cls, args, kwargs):
+    return cls(*args, **kwargs)
 
 
 def _fast_join(x, u_des, n: int, m: int):
@@ -256,10 +399,12 @@ def _fast_join(x, u_des, n: int, m: int):
             and u_des.dtype == np.float64 and x.shape == (n,) and u_des.shape == (m,)):
         return np.concatenate((x, u_des))  # the common case, in one allocation
     try:
-        x = np.asarray(x, dtype=np.float64)
-        u_des = np.asarray(u_des, dtype=np.float64)
+        x, u_des = np.asarray(x), np.asarray(u_des)
     except (TypeError, ValueError):
         return None
+    if x.dtype.kind not in "iuf" or u_des.dtype.kind not in "iuf":  # None, complex, bool, text: the checks say
+        return None
+    x, u_des = x.astype(np.float64), u_des.astype(np.float64)
     if x.shape != (n,) or u_des.shape != (m,) and not (m == 1 and u_des.shape == ()):
         return None
     return np.concatenate((x, u_des.reshape(m)))

@@ -19,7 +19,7 @@ import numpy as np
 from ..analysis import sbi_value_fn
 from ..sets import Set
 from ..systems import ControlAffine
-from .base import CompiledFilter, FilterInfo, FilterStatus
+from .base import CompiledFilter, FilterInfo, FilterStatus, into_box
 from .implicit import setup_backup_problem
 
 Array = jax.Array
@@ -123,7 +123,7 @@ class BlendingFilter(CompiledFilter):
     def __init__(self, system: ControlAffine, safety: Set | Callable, backup: Callable, backup_set: Set | Callable,
                  horizon: float, dt: float, *, switching="ramp6", scale: float = 1.0, scale_b: float | None = None,
                  zeta: float = 0.3, delta: float = 1.0, integrator: str = "rk4", interpolate: int = 1,
-                 domain=None):
+                 domain=None, check_backup_set: bool = True):
         self.scale = _positive(scale, "scale")
         self.scale_b = self.scale if scale_b is None else _positive(scale_b, "scale_b")
         if isinstance(zeta, bool) or not isinstance(zeta, numbers.Real) or not np.isfinite(zeta) or zeta < 0:
@@ -132,7 +132,8 @@ class BlendingFilter(CompiledFilter):
         self.delta = _positive(delta, "delta")
         self.switching = switching
         self._lambda, self._uses_rate = self._switching_fn(switching)
-        setup_backup_problem(self, system, safety, backup, backup_set, horizon, dt, integrator, domain)
+        setup_backup_problem(self, system, safety, backup, backup_set, horizon, dt, integrator, domain,
+                             check_backup_set)
         self.values = sbi_value_fn(self._f_cl, self.safety, self.backup_set, self.dt, self.steps, self.integrator,
                                    interpolate)  # interpolate: RK steps of c dt, h checked every dt (flow.dense_step)
         self._compile()
@@ -172,11 +173,10 @@ class BlendingFilter(CompiledFilter):
             (H, hs, hb), dH = self._h_scaled(x), jnp.zeros(())
         h = jnp.maximum(H, 0.0)
         lam = jnp.clip(self._lambda(h, dH), 0.0, 1.0)
-        finite = jnp.isfinite(H) & jnp.isfinite(dH) & jnp.isfinite(lam)
+        finite = jnp.isfinite(H) & jnp.isfinite(dH) & jnp.isfinite(lam) & jnp.all(jnp.isfinite(ub))
         lam = jnp.where(finite & (H > 0), lam, 1.0)  # (45) exactly; outside the SBI / on trouble: u_b
         u = jnp.where(lam >= 1.0, ub, lam * ub + (1.0 - lam) * ud)
-        lo, hi = jnp.asarray(s.u_min), jnp.asarray(s.u_max)
-        u = jnp.clip(jnp.where(jnp.isfinite(u), u, 0.5 * (lo + hi)), lo, hi)
+        u = into_box(jnp, u, jnp.asarray(s.u_min), jnp.asarray(s.u_max))
         status = jnp.where(finite, FilterStatus.OK, FilterStatus.FALLBACK_NONFINITE)
         return u, FilterInfo(
             status=jnp.asarray(status, jnp.int32), slack=lam, h_min=hs, h_backup_end=hb,

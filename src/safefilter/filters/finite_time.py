@@ -35,7 +35,7 @@ from ..flow import rk_step, rollout, variational_field
 from ..qp import get_backend
 from ..sets import Set
 from ..systems import ControlAffine
-from .base import Assembly, FilterStatus, QPFilter, _finish, class_k
+from .base import Assembly, FilterStatus, QPFilter, _finish, class_k, into_box, prepare
 from .implicit import setup_backup_problem, tightening
 
 
@@ -100,17 +100,21 @@ class FiniteTimeFilter(QPFilter):
 
     def __init__(self, system: ControlAffine, safety: Set | Callable, backup: Callable, backup_set: Set | Callable,
                  horizon: float, dt: float, *, alpha=1.0, beta=1.0, gamma=1.0, eps_b: float = 0.05,
-                 epsilon="theorem1", integrator: str = "rk4", qp="auto", bisect_iters: int = 40, domain=None):
+                 epsilon="theorem1", integrator: str = "rk4", qp="auto", bisect_iters: int = 40, domain=None,
+                 check_backup_set: bool = True):
         if not (0 < eps_b < 1):
             raise ValueError(f"eps_b must be in (0, 1), got {eps_b}")
         self.alpha, self.beta, self.gamma = class_k(alpha), class_k(beta), class_k(gamma)
         self.eps_b = float(eps_b)
         self.bisect_iters = int(bisect_iters)
-        setup_backup_problem(self, system, safety, backup, backup_set, horizon, dt, integrator, domain)
+        setup_backup_problem(self, system, safety, backup, backup_set, horizon, dt, integrator, domain,
+                             check_backup_set, invariant=False)  # S_b only has to be reached (Sec. IV)
         if self.backup_set.num_constraints != 1:
             raise ValueError("the finite-time filter needs a backup set given by ONE function h_b (Sec. IV-A)")
         self.margins = tightening(system, self.safety, backup, epsilon, self.dt, domain)
         self.epsilon = self.margins.eps
+        if qp == "auto":  # the event and transversality rows need the QP inside the compiled call
+            qp = "interval" if system.m == 1 else "qpax"
         if not get_backend(qp, system.m).in_jax:
             raise ValueError("FiniteTimeFilter needs an in-JAX QP backend: qp='interval' (m = 1) or 'qpax'")
         self._init_qp(qp, system.m)
@@ -157,18 +161,30 @@ class FiniteTimeFilter(QPFilter):
         hb_end = jnp.where(in_bs, hb[0], jnp.where(reached, jnp.min(h_b(x_bar)), hb[-1]))
         extra = (jnp.where(in_bs, 0.0, jnp.where(reached, T_b, jnp.inf)), jnp.where(active_ft, cos_val, 1.0),
                  in_bs, reached, hb_end)
+        # every state the certificate uses (up to the event; all of them when not reached) must be finite
+        states_used = jnp.where(in_bs, k[:-1] == 0, jnp.where(reached, k[:-1] < k_star, True))
+        finite = (jnp.all(jnp.isfinite(xs) | ~states_used[:, None]) & jnp.all(jnp.isfinite(hb) | ~states_used)
+                  & (in_bs | ~reached | (jnp.all(jnp.isfinite(x_bar)) & jnp.all(jnp.isfinite(V_bar))
+                                         & jnp.all(jnp.isfinite(tb)) & jnp.isfinite(cos_val)
+                                         & jnp.all(jnp.isfinite(dcos)))))
+        ub0 = self.backup(x0)
         return Assembly(H=jnp.eye(m), c=-u_des, A=A, l=l, lb=jnp.asarray(s.u_min), ub=jnp.asarray(s.u_max),
-                        u_fallback=s.clip(self.backup(x0)), h_min=h_min, h_backup_end=extra[4]), extra
+                        u_fallback=s.clip(ub0), h_min=h_min, h_backup_end=extra[4],
+                        finite=finite & jnp.all(jnp.isfinite(ub0))), extra
 
     def _step(self, x0, u_des):
         asm, (T_b, cos_val, in_bs, reached, hb_end) = self._assemble(x0, u_des)
+        prep = prepare(asm, self.system.m)
+        asm = prep.asm
         sol = self.qp.solve(asm.H, asm.c, asm.A, asm.l, asm.lb, asm.ub)
-        u, status, slack, n_active, _ = _finish(jnp, asm, sol.u, sol.status, self.system.m)
+        u, status, slack, n_active, _ = _finish(jnp, prep, sol.u, sol.status, self.system.m)
+        nonfinite = ~asm.finite | (status == FilterStatus.FALLBACK_NONFINITE)  # data fault first: it says the most
         not_reached = ~in_bs & ~reached
         lost = ~in_bs & reached & ~(cos_val >= self.eps_b)
         status = jnp.where(not_reached, FilterStatus.FALLBACK_NOT_REACHED,
                            jnp.where(lost, FilterStatus.FALLBACK_TRANSVERSALITY, status))
-        u = jnp.where(not_reached | lost, asm.u_fallback, u)
+        status = jnp.where(nonfinite, FilterStatus.FALLBACK_NONFINITE, status)
+        u = jnp.where(not_reached | lost | nonfinite, into_box(jnp, asm.u_fallback, asm.lb, asm.ub), u)
         resid = jnp.abs(asm.l - jnp.sum(asm.A * u, axis=1)) <= 1e-6
         n_rows = asm.A.shape[0] - 2
         info = FiniteTimeInfo(

@@ -3,18 +3,19 @@
 from __future__ import annotations
 
 import numbers
+import warnings
 from typing import Callable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..analysis import Margins, _steps, integration_error, sample_set, theorem1_margins
+from ..analysis import Margins, _steps, check_domain, integration_error, sample_set, theorem1_margins
 from ..flow import INTEGRATORS, check_interpolate, rollout_observe
 from ..qp import interval_relaxed_solve
 from ..sets import Box, Set, as_set
 from ..systems import ControlAffine, matvec
-from .base import Assembly, FilterStatus, QPFilter, class_k
+from .base import Assembly, FilterStatus, QPFilter, class_k, into_box
 
 
 def _check_backup_law(system: ControlAffine, backup, safety: Set, domain) -> None:
@@ -36,6 +37,47 @@ def _check_backup_law(system: ControlAffine, backup, safety: Set, domain) -> Non
             "needs a smooth law into U (Assumption 2): wrap it with safefilter.saturate(law, system) "
             "or use LinearBackup(...).saturated(system)"
         )
+    kink = _slope_jump(backup, X)
+    if kink is not None:
+        warnings.warn(
+            f"the backup law is not smooth: its slope jumps by about {kink[0]:.3g} near x = "
+            f"{np.round(kink[1], 4).tolist()} (a hard clip or a ReLU?). The sensitivity ODE (19) and the "
+            "Theorem 1 margins assume a smooth (C^1) law: use safefilter.saturate(law, system) or "
+            "LinearBackup(...).saturated(system)", UserWarning, stacklevel=4)
+
+
+def _slope_jump(law, X: np.ndarray, lines: int = 64, points: int = 257, refine: int = 8, seed: int = 11):
+    """Largest slope jump of ``law`` found along random lines through the samples X, or None if smooth.
+
+    Second differences |u(s+h) - 2u(s) + u(s-h)| / h^2 converge for a C^2 law
+    as h shrinks, but grow like 1/h across a kink (a hard clip): the line's
+    worst point is re-sampled ``refine`` times finer, and a ratio above half
+    of ``refine`` marks a kink. Returns (jump, state) for the worst line.
+    """
+    rng = np.random.default_rng(seed)
+    span = X.max(0) - X.min(0)
+    starts = X[rng.integers(0, len(X), lines)]
+    dirs = rng.standard_normal((lines, X.shape[1])) * span
+    s = np.linspace(-0.5, 0.5, points)
+    h = s[1] - s[0]
+    ev = jax.jit(jax.vmap(jax.vmap(law)))
+
+    def curvature(S, step):  # (L, K) line parameters -> (L, K - 2) max second difference over inputs
+        U = np.asarray(ev(jnp.asarray(starts[:, None, :] + S[:, :, None] * dirs[:, None, :])))
+        return np.max(np.abs(U[:, 2:] - 2 * U[:, 1:-1] + U[:, :-2]), axis=-1) / step**2, np.ptp(U)
+
+    coarse, u_range = curvature(np.broadcast_to(s, (lines, points)), h)
+    worst = s[1:-1][np.argmax(coarse, axis=1)]
+    fine_s = worst[:, None] + np.linspace(-2 * h, 2 * h, 4 * refine + 1)[None]
+    fine = curvature(fine_s, h / refine)[0]
+    ratio = fine.max(1) / np.maximum(coarse.max(1), 1e-300)
+    jump = fine.max(1) * h / refine  # ~ the slope change across the kink, per unit of the line parameter
+    kinked = (ratio > refine / 2) & (jump > 1e-3 * max(u_range, 1e-9))
+    if not kinked.any():
+        return None
+    i = int(np.argmax(np.where(kinked, jump, -np.inf)))
+    j = int(np.argmax(fine[i])) + 1
+    return float(jump[i] / np.linalg.norm(dirs[i])), starts[i] + fine_s[i, j] * dirs[i]
 
 
 def _check_backup_set(backup_set: Set, safety: Set, n: int, domain=None) -> None:
@@ -60,9 +102,35 @@ def _check_backup_set(backup_set: Set, safety: Set, n: int, domain=None) -> None
         )
 
 
+def _check_backup_set_sound(system: ControlAffine, backup, backup_set: Set, safety: Set, horizon: float, dt: float,
+                            domain, invariant: bool) -> None:
+    """ValueError unless sampled points of S_b (boundary included) lie in the safety set and, with
+    ``invariant``, rollouts of u_b from them stay in S_b over the horizon (backup.check_backup_set_invariance)."""
+    from ..backup import check_backup_set_in_safety, check_backup_set_invariance
+
+    opt_out = " (check_backup_set=False skips this check, if you know better)"
+    cont = check_backup_set_in_safety(backup_set, safety, domain=domain)
+    if not cont.inside:
+        raise ValueError(
+            f"the backup set reaches outside the safety set: at x = {np.round(cont.worst_state, 6).tolist()} "
+            f"of S_b, min_i h_i = {cont.min_h:.3g} < 0; the backup set must be a subset of the safety set{opt_out}")
+    if invariant:
+        rep = check_backup_set_invariance(system, backup, backup_set, horizon, min(dt, 0.01), domain=domain)
+        if not rep.invariant:
+            raise ValueError(
+                f"the backup set is not forward invariant under the backup law: the rollout from "
+                f"x = {np.round(rep.worst_state, 6).tolist()} reaches h_b = {rep.min_hb:.3g} < 0 at "
+                f"t = {rep.worst_time:g} s ({rep}){opt_out}")
+
+
 def setup_backup_problem(filt, system: ControlAffine, safety, backup, backup_set, horizon: float, dt: float,
-                         integrator: str, domain) -> None:
-    """Validate and store what every backup-rollout filter needs (implicit, finite-time, blending)."""
+                         integrator: str, domain, check_backup_set: bool = True, invariant: bool = True) -> None:
+    """Validate and store what every backup-rollout filter needs (implicit, finite-time, blending).
+
+    ``check_backup_set``: sample S_b and refuse it unless it lies in the safety
+    set and (``invariant``; not for the finite-time filter, whose S_b need only
+    be reached) is forward invariant under the backup law over the horizon.
+    """
     filt.system = system
     filt.safety = as_set(safety, system.n)
     filt.backup_set = as_set(backup_set, system.n)
@@ -72,8 +140,11 @@ def setup_backup_problem(filt, system: ControlAffine, safety, backup, backup_set
     if integrator not in INTEGRATORS:
         raise ValueError(f"unknown integrator {integrator!r}; choose one of {INTEGRATORS}")
     filt.integrator = integrator
+    domain = check_domain(filt.safety, domain)
     _check_backup_law(system, backup, filt.safety, domain)
     _check_backup_set(filt.backup_set, filt.safety, system.n, domain)
+    if check_backup_set:
+        _check_backup_set_sound(system, backup, filt.backup_set, filt.safety, filt.horizon, filt.dt, domain, invariant)
     filt._f_cl = system.closed_loop(backup)
 
 
@@ -86,7 +157,11 @@ def tightening(system: ControlAffine, safety: Set, backup, epsilon, eta: float, 
                 f"epsilon must be 'theorem1', 'theorem1-lipschitz', a number or an array, got {epsilon!r}")
         kind = "rate" if epsilon == "theorem1" else "lipschitz"
         return theorem1_margins(system, safety, backup, eta, kind=kind, domain=domain)
-    eps = np.broadcast_to(np.asarray(epsilon, dtype=np.float64), (n_s,)).copy()
+    eps = np.asarray(epsilon, dtype=np.float64)
+    if eps.shape not in ((), (1,), (n_s,)):
+        raise ValueError(f"epsilon must be a number or one value per safety function ({n_s} of them), "
+                         f"got shape {eps.shape}")
+    eps = np.broadcast_to(eps, (n_s,)).copy()
     if np.any(eps < 0) or not np.all(np.isfinite(eps)):
         raise ValueError(f"epsilon must be finite and >= 0, got {epsilon}")
     return Margins(eps, np.full(n_s, np.nan), float("nan"), eta, False, 0)
@@ -105,6 +180,8 @@ def _interval_rows(obs):
     lo = jnp.where((a > 0) & ~tiny, ratio, -jnp.inf)
     hi = jnp.where((a < 0) & ~tiny, ratio, jnp.inf)
     bad = jnp.where(tiny, jnp.maximum(l - 1e-12 * (1.0 + jnp.abs(l)), 0.0), 0.0)
+    # a non-finite row is not "no constraint": it marks the whole QP (NaN survives the max-fold)
+    bad = jnp.where(jnp.isfinite(h) & jnp.isfinite(a) & jnp.isfinite(l), bad, jnp.nan)
     return h, lo, hi, bad
 
 
@@ -122,7 +199,8 @@ def _paired_interval_rows(h_lo, h_hi, a, l_lo, l_hi):
     hi = jnp.where(tiny, jnp.inf, jnp.where(pos, p2, p1))
     worst = jnp.maximum(l_lo, l_hi)
     bad = jnp.where(tiny, jnp.maximum(worst - 1e-12 * (1.0 + jnp.abs(worst)), 0.0), 0.0)
-    return jnp.minimum(h_lo, h_hi), lo, hi, bad
+    ok = jnp.isfinite(h_lo) & jnp.isfinite(h_hi) & jnp.isfinite(a) & jnp.isfinite(l_lo) & jnp.isfinite(l_hi)
+    return jnp.minimum(h_lo, h_hi), lo, hi, jnp.where(ok, bad, jnp.nan)
 
 
 def _interval_fold(acc, rows):
@@ -181,21 +259,30 @@ class ImplicitFilter(QPFilter):
     added to every (21) row (rows scaled to unit norm, so s is in input
     units), used when s <= ``max_slack`` (status RELAXED). Relaxation gives up
     the guarantee by s: it is reported, never hidden.
+
+    At construction the backup set is sampled (boundary included): it must lie
+    in the safety set and rollouts of u_b from it must stay in it over the
+    horizon, else ValueError (``check_backup_set=False`` skips this). A
+    backup law that is not smooth (a hard clip) is warned about.
+    ``filt.compile()`` compiles before a control loop starts.
     """
 
     def __init__(self, system: ControlAffine, safety: Set | Callable, backup: Callable, backup_set: Set | Callable,
                  horizon: float, dt: float, *, alpha=1.0, alpha_b=None, epsilon="theorem1",
                  integrator: str = "rk4", stride: int = 1, interpolate: int = 1, qp="auto",
                  relax: float | None = None, max_slack: float = np.inf, integration_margin: bool | None = None,
-                 domain=None):
+                 domain=None, check_backup_set: bool = True):
         if isinstance(stride, bool) or not isinstance(stride, numbers.Integral):
             raise ValueError(f"stride must be a positive integer, got {stride!r}")
         self.alpha = class_k(alpha)
         self.alpha_b = class_k(alpha if alpha_b is None else alpha_b)
         if relax is not None and not (np.isfinite(relax) and relax > 0):
             raise ValueError(f"relax must be a positive weight M or None, got {relax}")
+        if isinstance(max_slack, bool) or not isinstance(max_slack, numbers.Real) or not max_slack >= 0:
+            raise ValueError(f"max_slack must be a number >= 0 (np.inf: any finite slack), got {max_slack!r}")
         self.relax, self.max_slack = relax, float(max_slack)
-        setup_backup_problem(self, system, safety, backup, backup_set, horizon, dt, integrator, domain)
+        setup_backup_problem(self, system, safety, backup, backup_set, horizon, dt, integrator, domain,
+                             check_backup_set)
         stride = int(stride)
         if stride < 1 or self.steps % stride:
             raise ValueError(f"stride must be a positive divisor of the {self.steps} rollout steps, got {stride}")
@@ -258,14 +345,17 @@ class ImplicitFilter(QPFilter):
             _, lo, hi, bad = (op(p, q) for op, p, q in zip(_FOLD_OPS, *folded))
             # the whole of (21) as the equivalent rows u >= lo, -u >= -hi, 0 u >= (infeasible ? bad : -1)
             A = jnp.array([[1.0], [-1.0], [0.0]])
-            l = jnp.stack([jnp.maximum(lo, lb[0]), -jnp.minimum(hi, ub[0]), jnp.where(bad > 0, bad, -1.0)])
+            l = jnp.stack([jnp.maximum(lo, lb[0]), -jnp.minimum(hi, ub[0]),
+                           jnp.where((bad > 0) | jnp.isnan(bad), bad, -1.0)])
         else:
             h, a, l = obs
             A = jnp.concatenate([a.reshape(-1, s.m), term[1]], 0)
             l = jnp.concatenate([l.reshape(-1), term[2]])
+        # NaN/inf in a state persists to x_T (each RK step adds to it), so the end of the rollout tells
+        finite = jnp.all(jnp.isfinite(xT)) & jnp.all(jnp.isfinite(VT)) & jnp.all(jnp.isfinite(ub0))
         return Assembly(
             H=jnp.eye(s.m), c=-u_des, A=A, l=l, lb=lb, ub=ub,
-            u_fallback=s.clip(ub0), h_min=jnp.min(h), h_backup_end=jnp.min(hb),
+            u_fallback=s.clip(ub0), h_min=jnp.min(h), h_backup_end=jnp.min(hb), finite=finite,
         )
 
     def _step(self, x0, u_des):
@@ -275,42 +365,33 @@ class ImplicitFilter(QPFilter):
         # dedicated finish keeps the compiled call to a handful of ops.
         asm = self._assemble(x0, u_des)
         lo, hi, bad = asm.l[0], -asm.l[1], asm.l[2]
-        finite = jnp.isfinite(lo) & jnp.isfinite(hi) & jnp.isfinite(bad)
+        finite = (jnp.isfinite(lo) & jnp.isfinite(hi) & jnp.isfinite(bad) & asm.finite
+                  & ~jnp.isnan(asm.h_min) & ~jnp.isnan(asm.h_backup_end))
         feasible = finite & (bad < 0) & (lo <= hi)
         u_qp = jnp.clip(u_des, lo, hi)
         u = jnp.where(feasible, u_qp, asm.u_fallback)
-        u = jnp.clip(jnp.where(jnp.isfinite(u), u, 0.5 * (asm.lb + asm.ub)), asm.lb, asm.ub)
+        u = into_box(jnp, u, asm.lb, asm.ub)
         status = jnp.where(feasible, FilterStatus.OK,
                            jnp.where(finite, FilterStatus.FALLBACK_INFEASIBLE, FilterStatus.FALLBACK_NONFINITE))
         n_active = jnp.where(feasible, (u_qp[0] == lo).astype(jnp.int32) + (u_qp[0] == hi), 0)
         return u, self._info(jnp, asm, status, 0.0, n_active, 0)
 
-    @staticmethod
-    def _unit_rows(xp, A, l):
-        """Rows scaled to unit norm, so the slack is in input units (rows with A_i = 0 unscaled)."""
-        nrm = xp.sqrt(xp.sum(A * A, axis=1))
-        sc = xp.where(nrm > 1e-12, nrm, 1.0)
-        return A / sc[:, None], l / sc
-
-    def _relaxed(self, asm):
+    def _relaxed(self, prep):
         if self.relax is None:
             return None
-        A, l = self._unit_rows(jnp, asm.A, asm.l)
+        asm, A, l = prep.asm, prep.A_unit, prep.l_unit
         if self.system.m == 1:
             z, slack = interval_relaxed_solve(A[:, 0], l, asm.lb, asm.ub, -asm.c, self.relax)
         else:
             sol = self.qp.solve(*self._relaxed_qp(jnp, asm._replace(A=A, l=l)))
-            z, slack = sol.u[:-1], sol.u[-1]
-            slack = jnp.where(sol.status == 0, slack, jnp.inf)
-        return z, slack, slack <= self.max_slack
+            z, slack = sol.u[:-1], jnp.where(sol.status == 0, sol.u[-1], jnp.inf)  # failed solve: never RELAXED
+        return z, slack
 
-    def _host_relaxed(self, asm):
+    def _host_relaxed(self, prep):
         if self.relax is None:
             return None
-        A, l = self._unit_rows(np, asm.A, asm.l)
-        sol = self.qp.solve(*self._relaxed_qp(np, asm._replace(A=A, l=l)))
-        slack = sol.u[-1] if sol.status == 0 else np.inf
-        return np.asarray(sol.u[:-1]), slack, slack <= self.max_slack
+        sol = self._host_qp(*self._relaxed_qp(np, prep.asm._replace(A=prep.A_unit, l=prep.l_unit)))
+        return sol.u[:-1], (sol.u[-1] if sol.status == 0 else np.inf)  # failed solve: never RELAXED
 
     def _relaxed_qp(self, xp, asm):
         """min |u - u_des|^2 + M s^2 s.t. a_i u + s >= l_i (unit rows), u in U, s >= 0: all of (21) softened."""

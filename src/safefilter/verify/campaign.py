@@ -33,6 +33,7 @@ import numpy as np
 
 from ..filters.base import FilterStatus
 from ..flow import rk_step
+from ..sim import check_finite_float, check_nonnegative_float, check_positive_float, check_positive_int, check_steps
 from ..systems import ControlAffine
 
 ADVERSARIES = ("max", "min", "bangbang", "cem")
@@ -315,6 +316,25 @@ class CampaignResult:
 # ----------------------------------------------------------------------------- campaign
 
 
+def check_adversaries(adversaries) -> tuple:
+    """The adversaries as a tuple of distinct known names (a string is read as a comma list)."""
+    if isinstance(adversaries, str):
+        adversaries = [a.strip() for a in adversaries.split(",") if a.strip()]
+    try:
+        adversaries = tuple(adversaries)
+    except TypeError:
+        raise ValueError(f"adversaries must be a sequence of names from {ADVERSARIES}, got {adversaries!r}") from None
+    if not adversaries:
+        raise ValueError(f"adversaries is empty: name at least one of {ADVERSARIES}")
+    for a in adversaries:
+        if a not in ADVERSARIES:
+            raise ValueError(f"unknown adversary {a!r}; choose from {ADVERSARIES}")
+    dup = sorted({a for a in adversaries if adversaries.count(a) > 1})
+    if dup:
+        raise ValueError(f"adversaries lists {', '.join(dup)} more than once")
+    return adversaries
+
+
 def run_campaign(app, *, trials: int = 1024, duration: float = 3.0, dt: float | None = None,
                  adversaries=ADVERSARIES, mismatch: float = 0.0, noise: float = 0.0, delay: bool = False,
                  chunk: int = 256, seed: int = 0, progress: bool = True, tol: float = 1e-6,
@@ -332,21 +352,44 @@ def run_campaign(app, *, trials: int = 1024, duration: float = 3.0, dt: float | 
     is the trial's command. ``out``: folder for worst.npz, campaign.png and campaign.json.
     """
     t_start = time.perf_counter()
+    # arguments first (cheap), before the setup builds its filter
+    trials = check_positive_int("trials", trials)
+    duration = check_positive_float("duration", duration)
+    if dt is not None:
+        dt = check_positive_float("dt", dt)
+    adversaries = check_adversaries(adversaries)
+    if trials < len(adversaries):
+        raise ValueError(f"need at least one trial per adversary ({len(adversaries)}), got {trials}")
+    mismatch = check_nonnegative_float("mismatch", mismatch)
+    if mismatch >= 1:
+        raise ValueError(f"mismatch must be in [0, 1) (plant parameters scaled by 1 +/- mismatch), got {mismatch!r}")
+    noise = check_nonnegative_float("noise", noise)
+    chunk = check_positive_int("chunk", chunk)
+    if seed is not None:
+        seed = check_positive_int("seed", seed, minimum=0)
+    tol = check_finite_float("tol", tol)
+    segments = check_positive_int("segments", segments)
+    cem_population = check_positive_int("cem_population", cem_population)
+    cem_iterations = check_positive_int("cem_iterations", cem_iterations)
+    cem_elite = check_positive_float("cem_elite", cem_elite)
+    if cem_elite > 1:
+        raise ValueError(f"cem_elite must be a fraction in (0, 1], got {cem_elite!r}")
+    try:
+        hold_lo, hold_hi = bangbang_hold
+    except (TypeError, ValueError):
+        raise ValueError(f"bangbang_hold must be a pair (min, max) of hold times [s], got {bangbang_hold!r}") from None
+    hold_lo = check_positive_float("bangbang_hold[0]", hold_lo)
+    hold_hi = check_positive_float("bangbang_hold[1]", hold_hi)
+    if hold_lo > hold_hi:
+        raise ValueError(f"bangbang_hold must be (min, max) with min <= max, got {bangbang_hold!r}")
+    bangbang_hold = (hold_lo, hold_hi)
+    substeps = check_positive_int("substeps", substeps)
+
     setup = as_setup(app, **(setup_kw or {}))
     sysm = setup.system
     n, m = sysm.n, sysm.m
     dt = float(setup.filt.dt if dt is None else dt)
-    steps = int(round(duration / dt))
-    if steps < 1:
-        raise ValueError(f"duration {duration} must be at least one step dt = {dt}")
-    adversaries = tuple(adversaries)
-    for a in adversaries:
-        if a not in ADVERSARIES:
-            raise ValueError(f"unknown adversary {a!r}; choose from {ADVERSARIES}")
-    if trials < len(adversaries):
-        raise ValueError(f"need at least one trial per adversary ({len(adversaries)}), got {trials}")
-    if mismatch < 0 or noise < 0:
-        raise ValueError("mismatch and noise must be >= 0")
+    steps = check_steps(duration, dt)
     if mismatch > 0 and setup.n_params == 0:
         raise ValueError("this setup has no plant parameters to perturb (mismatch needs plant and n_params)")
     chunk = int(max(1, min(chunk, trials * (cem_population if "cem" in adversaries else 1))))

@@ -3,31 +3,75 @@
 from __future__ import annotations
 
 import argparse
+import inspect
 from pathlib import Path
+
+from ..cli import (checked, finite_float, nonnegative_float, nonnegative_int, positive_float, positive_int,
+                   unit_fraction, whole_steps)
+from .campaign import check_adversaries
+
+
+def adversary_list(text: str) -> tuple:
+    """A comma list of distinct adversaries from max,min,bangbang,cem (at least one)."""
+    try:
+        return check_adversaries(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def add_parser(sub) -> argparse.ArgumentParser:
     """Add `verify` to an argparse subparsers object."""
     p = sub.add_parser("verify", help="verification campaign: adversarial closed loops inside the SBI")
     p.add_argument("app", choices=["pendulum", "segway"], help="application")
-    p.add_argument("--trials", type=int, default=1024, help="trials, split over the adversaries (default 1024)")
-    p.add_argument("--duration", type=float, default=3.0, help="simulated time per trial [s] (default 3)")
-    p.add_argument("--dt", type=float, default=None, help="control period [s] (default: the filter's step)")
-    p.add_argument("--horizon", type=float, default=None, help="backup horizon T (default: the app's)")
-    p.add_argument("--interpolate", type=int, default=1,
+    p.add_argument("--trials", type=positive_int, default=1024,
+                   help="trials, split over the adversaries (default 1024)")
+    p.add_argument("--duration", type=positive_float, default=3.0, help="simulated time per trial [s] (default 3)")
+    p.add_argument("--dt", type=positive_float, default=None, help="control period [s] (default: the filter's step)")
+    p.add_argument("--horizon", type=positive_float, default=None, help="backup horizon T (default: the app's)")
+    p.add_argument("--interpolate", type=positive_int, default=1,
                    help="filter RK steps of this many control periods, Hermite-interpolated between (default 1)")
-    p.add_argument("--adversaries", default="max,min,bangbang,cem", help="comma list of max,min,bangbang,cem")
-    p.add_argument("--mismatch", type=float, default=0.0, help="plant parameters scaled by 1 +/- this")
-    p.add_argument("--noise", type=float, default=0.0, help="measurement-noise std (state units)")
+    p.add_argument("--adversaries", type=adversary_list, default="max,min,bangbang,cem",
+                   help="comma list of max,min,bangbang,cem")
+    p.add_argument("--mismatch", type=unit_fraction, default=0.0,
+                   help="plant parameters scaled by 1 +/- this, in [0, 1)")
+    p.add_argument("--noise", type=nonnegative_float, default=0.0, help="measurement-noise std (state units)")
     p.add_argument("--delay", action="store_true", help="one-step actuation delay")
-    p.add_argument("--chunk", type=int, default=256, help="simulations per compiled batch (default 256)")
-    p.add_argument("--cem-population", type=int, default=16)
-    p.add_argument("--cem-iterations", type=int, default=3)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--tol", type=float, default=1e-6, help="violation tolerance on min h (default 1e-6)")
+    p.add_argument("--chunk", type=positive_int, default=256, help="simulations per compiled batch (default 256)")
+    p.add_argument("--cem-population", type=positive_int, default=16)
+    p.add_argument("--cem-iterations", type=positive_int, default=3)
+    p.add_argument("--seed", type=nonnegative_int, default=0)
+    p.add_argument("--tol", type=finite_float, default=1e-6, help="violation tolerance on min h (default 1e-6)")
     p.add_argument("--out", default="out/verify", help="output folder (default out/verify)")
-    p.set_defaults(func=cmd_verify)
+    p.set_defaults(func=checked(cmd_verify, p, check_verify_args))
     return p
+
+
+def _setup_default(app: str, name: str) -> float:
+    """The app setup's default horizon / filter step (pendulum_setup, segway_setup signatures)."""
+    from . import campaign
+
+    fn = {"pendulum": campaign.pendulum_setup, "segway": campaign.segway_setup}[app]
+    return float(inspect.signature(fn).parameters[name].default)
+
+
+def check_verify_args(args) -> None:
+    """Cross-option checks before the campaign builds anything: --horizon a whole number of filter steps,
+    --interpolate dividing them, --duration a whole number of control periods (--dt)."""
+    filter_dt = _setup_default(args.app, "dt")
+    horizon = _setup_default(args.app, "horizon") if args.horizon is None else args.horizon
+    what = "--horizon" if args.horizon is not None else f"the {args.app} horizon"
+    whole_steps(horizon, filter_dt, what, f"the {args.app} filter's dt")
+    steps = round(horizon / filter_dt)
+    if steps % args.interpolate:
+        raise argparse.ArgumentTypeError(
+            f"--interpolate {args.interpolate} must divide the {steps} filter steps of the horizon {horizon:g}")
+    dt = filter_dt if args.dt is None else args.dt
+    dt_what = "--dt" if args.dt is not None else f"the {args.app} filter's dt"
+    whole_steps(args.duration, dt, "--duration", dt_what)
+    n_adv = len(adversary_list(args.adversaries) if isinstance(args.adversaries, str) else args.adversaries)
+    if args.trials < n_adv:
+        raise argparse.ArgumentTypeError(f"--trials {args.trials} is fewer than the {n_adv} adversaries "
+                                         "(at least one trial per adversary)")
 
 
 def cmd_verify(args) -> int:
@@ -38,8 +82,9 @@ def cmd_verify(args) -> int:
     setup_kw = {} if args.horizon is None else {"horizon": args.horizon}
     if args.interpolate != 1:
         setup_kw["interpolate"] = args.interpolate
+    adversaries = adversary_list(args.adversaries) if isinstance(args.adversaries, str) else tuple(args.adversaries)
     res = run_campaign(args.app, trials=args.trials, duration=args.duration, dt=args.dt,
-                       adversaries=tuple(a.strip() for a in args.adversaries.split(",") if a.strip()),
+                       adversaries=adversaries,
                        mismatch=args.mismatch, noise=args.noise, delay=args.delay, chunk=args.chunk,
                        seed=args.seed, tol=args.tol, cem_population=args.cem_population,
                        cem_iterations=args.cem_iterations, out=out, setup_kw=setup_kw)
