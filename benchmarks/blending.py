@@ -7,7 +7,7 @@
 2. Cost against the state dimension: a chain of n integrators x' = A x + B u
    (x_i' = x_{i+1}, x_n' = u, |u| <= 1), backup u_b = sat(-K x) with K the LQR
    gain (Q = I, R = 1), safety set the box |x_i| <= 2, backup set from
-   safefilter.lyapunov_backup_set; T = 1, dt = 0.01.
+   safefilter.lyapunov_backup_set with V the LQR cost-to-go; T = 1, dt = 0.01.
 
 Medians over ``--calls`` calls after warm-up, each call on a different random
 state, all filters timed in the same process. Prints Markdown tables.
@@ -52,7 +52,8 @@ def chain(n: int, u_max: float = 1.0, box: float = 2.0):
                               u_min=[-u_max], u_max=[u_max], n=n, name=f"chain{n}")
     safety = sf.Box(-box * np.ones(n), box * np.ones(n))
     backup = sf.LinearBackup(K).saturated(system)
-    backup_set, _ = sf.lyapunov_backup_set(system, backup, safety, np.zeros(n))
+    # V = the LQR cost-to-go (Q + K^T R K): with Q = I alone the verified level shrinks to 4e-4 (n = 8), 6e-8 (n = 16)
+    backup_set, _ = sf.lyapunov_backup_set(system, backup, safety, np.zeros(n), Q=np.eye(n) + K.T @ K)
     return system, safety, backup, backup_set
 
 

@@ -165,7 +165,7 @@ def test_huge_u_des_is_solved_not_failed(qp):
     """daqp: FALLBACK_INFEASIBLE on trivially feasible QPs; qpax: u = 0 with status OK at 1e50."""
     filt = _filter2(qp=qp)
     x = np.array([0.0, 0.0])
-    for target in (1e20, 1e50):
+    for target in (1e20, 1e50, 1e308):
         u, info = filt(x, np.array([target, 0.0]))  # the answer is [1 - eps, 0] (the t = 0 row binds)
         assert info.status == int(FilterStatus.OK), (qp, target)
         np.testing.assert_allclose(u, [0.98, 0.0], atol=1e-7)

@@ -14,8 +14,10 @@ _apply_xla_tuning()  # before anything initialises a JAX backend; speed only, op
 from ._config import ensure_x64, sync_dispatch, xla_tuning_status  # noqa: E402
 from .analysis import (Margins, SafeBackwardImage, SBIValues, SBRSValues, grid_2d, safe_backward_image,  # noqa: E402
                        safe_backward_reachable_set, theorem1_margins)
-from .backup import (LinearBackup, LyapunovReport, SaturatedBackup, lyapunov_backup_set,  # noqa: E402
-                     saturate, smooth_saturation)
+from .backup import (InvarianceReport, LinearBackup, LyapunovReport, SaturatedBackup,  # noqa: E402
+                     UnverifiedBackupSetWarning, check_backup_set_in_safety, check_backup_set_invariance,
+                     lyapunov_backup_set, saturate, smooth_saturation)
+from .problem import BackupProblem  # noqa: E402
 from .filters import (BlendingFilter, ExplicitCBFFilter, FaultTolerant, FilterInfo, FilterStatus, FiniteTimeFilter, FiniteTimeInfo,  # noqa: E402
                       ImplicitFilter, RelaxedCBFFilter)
 from .sets import Box, Ellipsoid, FunctionSet, Intersection, Set, as_set  # noqa: E402
@@ -30,6 +32,8 @@ __version__ = "0.1.0"
 __all__ = [
     "ControlAffine", "Set", "Box", "Ellipsoid", "FunctionSet", "Intersection", "as_set",
     "LinearBackup", "SaturatedBackup", "saturate", "smooth_saturation", "lyapunov_backup_set", "LyapunovReport",
+    "UnverifiedBackupSetWarning", "check_backup_set_invariance", "check_backup_set_in_safety", "InvarianceReport",
+    "BackupProblem",
     "ExplicitCBFFilter", "RelaxedCBFFilter", "ImplicitFilter", "FilterInfo", "FilterStatus",
     "FiniteTimeFilter", "FiniteTimeInfo", "BlendingFilter", "FaultTolerant", "safe_backward_reachable_set", "SBRSValues",
     "safe_backward_image", "SafeBackwardImage", "SBIValues", "grid_2d", "theorem1_margins", "Margins",

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._config import ensure_x64
-from .flow import check_interpolate, dense_step, integrate, rollout_observe
+from .flow import check_interpolate, dense_step, integrate, rollout_observe, time_to_safety
 from .sets import Set, as_set
 from .systems import ControlAffine
 
@@ -316,7 +316,6 @@ def safe_backward_reachable_set(system: ControlAffine, safety, backup: Callable,
                                 dt: float, grid, *, eps_b: float = 0.05, method: str = "rk4", chunk: int = 256,
                                 bisect_iters: int = 40, progress: bool = False) -> SBRSValues:
     """Evaluate the safe backward reachable set (32) of Sec. IV at every state of ``grid`` (..., n)."""
-    from .filters.finite_time import time_to_safety
 
     ensure_x64()
     safety = as_set(safety, system.n)

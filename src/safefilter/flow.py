@@ -217,3 +217,33 @@ def rollout_observe(f_cl: Callable, x0: Array, directions: Array, dt: float, ste
 
     (zT, _), obs = jax.lax.scan(body, (z0, F0), None, length=steps // (c * stride))
     return jax.tree.map(lambda a, b: jnp.concatenate([a[:1], b.reshape((-1,) + b.shape[2:])], 0), first, obs), zT
+
+
+def time_to_safety(f_cl: Callable, h_b: Callable, x0, directions, dt: float, steps: int, method: str = "rk4",
+                   bisect_iters: int = 40):
+    """Rollout with sensitivities and the first crossing of h_b = 0 from below.
+
+    Returns (xs, Vs, hb_k, T_b, reached, x_bar, V_bar, k_star): ``k_star`` is the
+    first step index with h_b >= 0 (crossing in (t_{k*-1}, t_{k*}]).
+    """
+    xs, Vs = rollout(f_cl, x0, directions, dt, steps, method)
+    hb = jax.vmap(lambda x: jnp.min(h_b(x)))(xs)
+    after = hb[1:] >= 0
+    reached = jnp.any(after) & (hb[0] < 0)
+    k_star = jnp.argmax(after) + 1  # first index >= 1 with h_b >= 0
+    z_prev = (xs[k_star - 1], Vs[k_star - 1])
+    F = variational_field(f_cl)
+
+    def g(tau):
+        return jnp.min(h_b(rk_step(F, z_prev, tau, method)[0]))
+
+    def body(_, br):
+        lo, hi = br
+        mid = 0.5 * (lo + hi)
+        up = g(mid) >= 0
+        return jnp.where(up, lo, mid), jnp.where(up, mid, hi)
+
+    _, hi = jax.lax.fori_loop(0, bisect_iters, body, (0.0, dt))
+    x_bar, V_bar = rk_step(F, z_prev, hi, method)
+    T_b = (k_star - 1) * dt + hi
+    return xs, Vs, hb, T_b, reached, x_bar, V_bar, k_star

@@ -104,10 +104,16 @@ def cap_target(xp, asm: Assembly, m: int) -> Assembly:
     lo, hi = asm.lb[:m], asm.ub[:m]
     mid = 0.5 * (lo + hi)
     d = -asm.c[:m] - mid
-    dist = xp.sqrt(xp.sum(d * d))
+    pre = xp.where(xp.max(xp.abs(d)) > 1e150, 1e-150, 1.0)  # keeps 1 / big normal (XLA flushes subnormals)
+    d = d * pre
+    big = xp.max(xp.abs(d))
+    unit = d / xp.where(big > 0, big, 1.0)  # no overflow for targets up to 1e308
+    big = big / pre
+    norm = xp.sqrt(xp.sum(unit * unit))
     R = TARGET_CAP * xp.maximum(xp.sqrt(xp.sum((hi - lo) ** 2)), 1e-12)
-    shrink = xp.where(dist > R, R / xp.where(dist > R, dist, 1.0), 1.0)
-    return asm._replace(c=xp.concatenate([-(mid + d * shrink), asm.c[m:]]))
+    far = big * norm > R
+    target = xp.where(far, mid + unit * (R / xp.where(far, norm, 1.0)), -asm.c[:m])
+    return asm._replace(c=xp.concatenate([-target, asm.c[m:]]))
 
 
 def into_box(xp, u, lo, hi):

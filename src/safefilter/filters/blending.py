@@ -17,10 +17,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..analysis import sbi_value_fn
+from ..problem import BackupProblem, UsesBackupProblem
 from ..sets import Set
 from ..systems import ControlAffine
 from .base import CompiledFilter, FilterInfo, FilterStatus, into_box
-from .implicit import setup_backup_problem
 
 Array = jax.Array
 
@@ -63,7 +63,7 @@ def _check_switching(fn: Callable) -> None:
                          f"dhdt={D.ravel()[i]:g}) = {vals[i]!r}")
 
 
-class BlendingFilter(CompiledFilter):
+class BlendingFilter(UsesBackupProblem, CompiledFilter):
     """Scalable implicit safety filter (Sec. VI): blend u_b into u_des by the SBI value.
 
     Each call rolls the backup law out from x for ``horizon`` seconds
@@ -132,8 +132,8 @@ class BlendingFilter(CompiledFilter):
         self.delta = _positive(delta, "delta")
         self.switching = switching
         self._lambda, self._uses_rate = self._switching_fn(switching)
-        setup_backup_problem(self, system, safety, backup, backup_set, horizon, dt, integrator, domain,
-                             check_backup_set)
+        self.problem = BackupProblem(system, safety, backup, backup_set, horizon, dt, integrator=integrator,
+                                     domain=domain, check_backup_set=check_backup_set)
         self.values = sbi_value_fn(self._f_cl, self.safety, self.backup_set, self.dt, self.steps, self.integrator,
                                    interpolate)  # interpolate: RK steps of c dt, h checked every dt (flow.dense_step)
         self._compile()

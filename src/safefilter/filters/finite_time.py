@@ -31,12 +31,12 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ..flow import rk_step, rollout, variational_field
+from ..flow import time_to_safety
+from ..problem import BackupProblem, UsesBackupProblem
 from ..qp import get_backend
 from ..sets import Set
 from ..systems import ControlAffine
-from .base import Assembly, FilterStatus, QPFilter, _finish, class_k, into_box, prepare
-from .implicit import setup_backup_problem, tightening
+from .base import Assembly, FilterInfo, FilterStatus, QPFilter, _finish, class_k, into_box, prepare
 
 
 class FiniteTimeInfo(NamedTuple):
@@ -56,42 +56,11 @@ class FiniteTimeInfo(NamedTuple):
     active_transversality: jax.Array  # (35c) active (bool)
     in_backup_set: jax.Array
 
-    @property
-    def status_name(self) -> str:
-        return FilterStatus(int(self.status)).name
+    status_name = FilterInfo.status_name
+    fell_back = FilterInfo.fell_back
 
 
-def time_to_safety(f_cl: Callable, h_b: Callable, x0, directions, dt: float, steps: int, method: str = "rk4",
-                   bisect_iters: int = 40):
-    """Rollout with sensitivities and the first crossing of h_b = 0 from below.
-
-    Returns (xs, Vs, hb_k, T_b, reached, x_bar, V_bar, k_star): ``k_star`` is the
-    first step index with h_b >= 0 (crossing in (t_{k*-1}, t_{k*}]).
-    """
-    xs, Vs = rollout(f_cl, x0, directions, dt, steps, method)
-    hb = jax.vmap(lambda x: jnp.min(h_b(x)))(xs)
-    after = hb[1:] >= 0
-    reached = jnp.any(after) & (hb[0] < 0)
-    k_star = jnp.argmax(after) + 1  # first index >= 1 with h_b >= 0
-    z_prev = (xs[k_star - 1], Vs[k_star - 1])
-    F = variational_field(f_cl)
-
-    def g(tau):
-        return jnp.min(h_b(rk_step(F, z_prev, tau, method)[0]))
-
-    def body(_, br):
-        lo, hi = br
-        mid = 0.5 * (lo + hi)
-        up = g(mid) >= 0
-        return jnp.where(up, lo, mid), jnp.where(up, mid, hi)
-
-    _, hi = jax.lax.fori_loop(0, bisect_iters, body, (0.0, dt))
-    x_bar, V_bar = rk_step(F, z_prev, hi, method)
-    T_b = (k_star - 1) * dt + hi
-    return xs, Vs, hb, T_b, reached, x_bar, V_bar, k_star
-
-
-class FiniteTimeFilter(QPFilter):
+class FiniteTimeFilter(UsesBackupProblem, QPFilter):
     """Time-to-safety filter (Sec. IV): keep x in the safe backward reachable set (32).
 
     Same call contract as the other filters; ``info`` is a FiniteTimeInfo.
@@ -107,11 +76,12 @@ class FiniteTimeFilter(QPFilter):
         self.alpha, self.beta, self.gamma = class_k(alpha), class_k(beta), class_k(gamma)
         self.eps_b = float(eps_b)
         self.bisect_iters = int(bisect_iters)
-        setup_backup_problem(self, system, safety, backup, backup_set, horizon, dt, integrator, domain,
-                             check_backup_set, invariant=False)  # S_b only has to be reached (Sec. IV)
+        self.problem = BackupProblem(system, safety, backup, backup_set, horizon, dt, integrator=integrator,
+                                     domain=domain, check_backup_set=check_backup_set,
+                                     invariant=False)  # S_b only has to be reached (Sec. IV)
         if self.backup_set.num_constraints != 1:
             raise ValueError("the finite-time filter needs a backup set given by ONE function h_b (Sec. IV-A)")
-        self.margins = tightening(system, self.safety, backup, epsilon, self.dt, domain)
+        self.margins = self.problem.margins(epsilon, self.dt)
         self.epsilon = self.margins.eps
         if qp == "auto":  # the event and transversality rows need the QP inside the compiled call
             qp = "interval" if system.m == 1 else "qpax"

@@ -3,168 +3,19 @@
 from __future__ import annotations
 
 import numbers
-import warnings
 from typing import Callable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..analysis import Margins, _steps, check_domain, integration_error, sample_set, theorem1_margins
-from ..flow import INTEGRATORS, check_interpolate, rollout_observe
+from ..analysis import integration_error
+from ..flow import check_interpolate, rollout_observe
+from ..problem import BackupProblem, UsesBackupProblem
 from ..qp import interval_relaxed_solve
-from ..sets import Box, Set, as_set
+from ..sets import Box, Set
 from ..systems import ControlAffine, matvec
 from .base import Assembly, FilterStatus, QPFilter, class_k, into_box
-
-
-def _check_backup_law(system: ControlAffine, backup, safety: Set, domain) -> None:
-    if not callable(backup):
-        raise TypeError("backup must be a callable x -> u (e.g. LinearBackup(K).saturated(system))")
-    try:
-        shape = jax.eval_shape(backup, jax.ShapeDtypeStruct((system.n,), jnp.float64)).shape
-    except Exception as e:
-        raise ValueError(f"backup law failed on a state of shape ({system.n},): {e}") from e
-    if shape != (system.m,):
-        raise ValueError(f"backup law must return shape ({system.m},), got {shape}")
-    X = sample_set(safety, 2000, domain=domain, seed=7)
-    U = np.asarray(jax.vmap(backup)(jnp.asarray(X)))
-    if not np.all(np.isfinite(U)):
-        raise ValueError("backup law returned NaN/inf on states of the safety set")
-    if np.any(U < system.u_min - 1e-9) or np.any(U > system.u_max + 1e-9):
-        raise ValueError(
-            "backup law leaves the input box U on states of the safety set; the implicit filter "
-            "needs a smooth law into U (Assumption 2): wrap it with safefilter.saturate(law, system) "
-            "or use LinearBackup(...).saturated(system)"
-        )
-    kink = _slope_jump(backup, X)
-    if kink is not None:
-        warnings.warn(
-            f"the backup law is not smooth: its slope jumps by about {kink[0]:.3g} near x = "
-            f"{np.round(kink[1], 4).tolist()} (a hard clip or a ReLU?). The sensitivity ODE (19) and the "
-            "Theorem 1 margins assume a smooth (C^1) law: use safefilter.saturate(law, system) or "
-            "LinearBackup(...).saturated(system)", UserWarning, stacklevel=4)
-
-
-def _slope_jump(law, X: np.ndarray, lines: int = 64, points: int = 257, refine: int = 8, seed: int = 11):
-    """Largest slope jump of ``law`` found along random lines through the samples X, or None if smooth.
-
-    Second differences |u(s+h) - 2u(s) + u(s-h)| / h^2 converge for a C^2 law
-    as h shrinks, but grow like 1/h across a kink (a hard clip): the line's
-    worst point is re-sampled ``refine`` times finer, and a ratio above half
-    of ``refine`` marks a kink. Returns (jump, state) for the worst line.
-    """
-    rng = np.random.default_rng(seed)
-    span = X.max(0) - X.min(0)
-    starts = X[rng.integers(0, len(X), lines)]
-    dirs = rng.standard_normal((lines, X.shape[1])) * span
-    s = np.linspace(-0.5, 0.5, points)
-    h = s[1] - s[0]
-    ev = jax.jit(jax.vmap(jax.vmap(law)))
-
-    def curvature(S, step):  # (L, K) line parameters -> (L, K - 2) max second difference over inputs
-        U = np.asarray(ev(jnp.asarray(starts[:, None, :] + S[:, :, None] * dirs[:, None, :])))
-        return np.max(np.abs(U[:, 2:] - 2 * U[:, 1:-1] + U[:, :-2]), axis=-1) / step**2, np.ptp(U)
-
-    coarse, u_range = curvature(np.broadcast_to(s, (lines, points)), h)
-    worst = s[1:-1][np.argmax(coarse, axis=1)]
-    fine_s = worst[:, None] + np.linspace(-2 * h, 2 * h, 4 * refine + 1)[None]
-    fine = curvature(fine_s, h / refine)[0]
-    ratio = fine.max(1) / np.maximum(coarse.max(1), 1e-300)
-    jump = fine.max(1) * h / refine  # ~ the slope change across the kink, per unit of the line parameter
-    kinked = (ratio > refine / 2) & (jump > 1e-3 * max(u_range, 1e-9))
-    if not kinked.any():
-        return None
-    i = int(np.argmax(np.where(kinked, jump, -np.inf)))
-    j = int(np.argmax(fine[i])) + 1
-    return float(jump[i] / np.linalg.norm(dirs[i])), starts[i] + fine_s[i, j] * dirs[i]
-
-
-def _check_backup_set(backup_set: Set, safety: Set, n: int, domain=None) -> None:
-    """Error if no sampled point lies in both sets (S_b must sit inside the safety set)."""
-    (blo, bhi), (slo, shi) = backup_set.bounds(), safety.bounds()
-    lo, hi = np.maximum(blo, slo), np.minimum(bhi, shi)
-    if domain is not None:
-        lo, hi = np.maximum(lo, domain[0]), np.minimum(hi, domain[1])
-    # unbounded directions: sample a window of +-10 around what is bounded
-    lo = np.where(np.isfinite(lo), lo, np.minimum(hi, 0.0) - 10.0)
-    hi = np.where(np.isfinite(hi), hi, np.maximum(lo, 0.0) + 10.0)
-    if np.any(lo > hi):
-        raise ValueError("the backup set does not intersect the safety set (their bounding boxes are disjoint)")
-    rng = np.random.default_rng(3)
-    pts = [0.5 * (lo + hi), lo + (hi - lo) * rng.random((4096, n))]
-    X = jnp.asarray(np.vstack([np.atleast_2d(p) for p in pts]))
-    both = jax.vmap(lambda x: (jnp.min(backup_set.h(x)) >= 0) & (jnp.min(safety.h(x)) >= 0))(X)
-    if not bool(jnp.any(both)):
-        raise ValueError(
-            "the backup set does not intersect the safety set (no sampled state lies in both); "
-            "the backup set must be a subset of the safety set"
-        )
-
-
-def _check_backup_set_sound(system: ControlAffine, backup, backup_set: Set, safety: Set, horizon: float, dt: float,
-                            domain, invariant: bool) -> None:
-    """ValueError unless sampled points of S_b (boundary included) lie in the safety set and, with
-    ``invariant``, rollouts of u_b from them stay in S_b over the horizon (backup.check_backup_set_invariance)."""
-    from ..backup import check_backup_set_in_safety, check_backup_set_invariance
-
-    opt_out = " (check_backup_set=False skips this check, if you know better)"
-    cont = check_backup_set_in_safety(backup_set, safety, domain=domain)
-    if not cont.inside:
-        raise ValueError(
-            f"the backup set reaches outside the safety set: at x = {np.round(cont.worst_state, 6).tolist()} "
-            f"of S_b, min_i h_i = {cont.min_h:.3g} < 0; the backup set must be a subset of the safety set{opt_out}")
-    if invariant:
-        rep = check_backup_set_invariance(system, backup, backup_set, horizon, min(dt, 0.01), domain=domain)
-        if not rep.invariant:
-            raise ValueError(
-                f"the backup set is not forward invariant under the backup law: the rollout from "
-                f"x = {np.round(rep.worst_state, 6).tolist()} reaches h_b = {rep.min_hb:.3g} < 0 at "
-                f"t = {rep.worst_time:g} s ({rep}){opt_out}")
-
-
-def setup_backup_problem(filt, system: ControlAffine, safety, backup, backup_set, horizon: float, dt: float,
-                         integrator: str, domain, check_backup_set: bool = True, invariant: bool = True) -> None:
-    """Validate and store what every backup-rollout filter needs (implicit, finite-time, blending).
-
-    ``check_backup_set``: sample S_b and refuse it unless it lies in the safety
-    set and (``invariant``; not for the finite-time filter, whose S_b need only
-    be reached) is forward invariant under the backup law over the horizon.
-    """
-    filt.system = system
-    filt.safety = as_set(safety, system.n)
-    filt.backup_set = as_set(backup_set, system.n)
-    filt.backup = backup
-    filt.steps = _steps(horizon, dt)
-    filt.horizon, filt.dt = float(horizon), float(dt)
-    if integrator not in INTEGRATORS:
-        raise ValueError(f"unknown integrator {integrator!r}; choose one of {INTEGRATORS}")
-    filt.integrator = integrator
-    domain = check_domain(filt.safety, domain)
-    _check_backup_law(system, backup, filt.safety, domain)
-    _check_backup_set(filt.backup_set, filt.safety, system.n, domain)
-    if check_backup_set:
-        _check_backup_set_sound(system, backup, filt.backup_set, filt.safety, filt.horizon, filt.dt, domain, invariant)
-    filt._f_cl = system.closed_loop(backup)
-
-
-def tightening(system: ControlAffine, safety: Set, backup, epsilon, eta: float, domain) -> Margins:
-    """epsilon = 'theorem1' (rate bound), 'theorem1-lipschitz' (paper's bound), or given numbers."""
-    n_s = safety.num_constraints
-    if isinstance(epsilon, str):
-        if epsilon not in ("theorem1", "theorem1-lipschitz"):
-            raise ValueError(
-                f"epsilon must be 'theorem1', 'theorem1-lipschitz', a number or an array, got {epsilon!r}")
-        kind = "rate" if epsilon == "theorem1" else "lipschitz"
-        return theorem1_margins(system, safety, backup, eta, kind=kind, domain=domain)
-    eps = np.asarray(epsilon, dtype=np.float64)
-    if eps.shape not in ((), (1,), (n_s,)):
-        raise ValueError(f"epsilon must be a number or one value per safety function ({n_s} of them), "
-                         f"got shape {eps.shape}")
-    eps = np.broadcast_to(eps, (n_s,)).copy()
-    if np.any(eps < 0) or not np.all(np.isfinite(eps)):
-        raise ValueError(f"epsilon must be finite and >= 0, got {epsilon}")
-    return Margins(eps, np.full(n_s, np.nan), float("nan"), eta, False, 0)
 
 
 def _interval_rows(obs):
@@ -230,7 +81,7 @@ def _box_pairs(safety: Set, eps: np.ndarray):
     return safety._ilo, safety.lower[safety._ilo], safety.upper[safety._ilo], eps[:k], eps[k:]
 
 
-class ImplicitFilter(QPFilter):
+class ImplicitFilter(UsesBackupProblem, QPFilter):
     """Implicit safety filter: QP (10) over the sub-regulation map of the SBI S_T.
 
     At each call the backup law is rolled out from x0 for ``horizon`` seconds
@@ -281,14 +132,14 @@ class ImplicitFilter(QPFilter):
         if isinstance(max_slack, bool) or not isinstance(max_slack, numbers.Real) or not max_slack >= 0:
             raise ValueError(f"max_slack must be a number >= 0 (np.inf: any finite slack), got {max_slack!r}")
         self.relax, self.max_slack = relax, float(max_slack)
-        setup_backup_problem(self, system, safety, backup, backup_set, horizon, dt, integrator, domain,
-                             check_backup_set)
+        self.problem = BackupProblem(system, safety, backup, backup_set, horizon, dt, integrator=integrator,
+                                     domain=domain, check_backup_set=check_backup_set)
         stride = int(stride)
         if stride < 1 or self.steps % stride:
             raise ValueError(f"stride must be a positive divisor of the {self.steps} rollout steps, got {stride}")
         self.stride = stride
         self.interpolate = check_interpolate(interpolate, self.steps, stride)
-        self.margins = tightening(system, self.safety, backup, epsilon, stride * self.dt, domain)
+        self.margins = self.problem.margins(epsilon, stride * self.dt)
         if integration_margin is None:  # auto: with the Theorem 1 margins, whenever the rollout is not fine RK4
             integration_margin = isinstance(epsilon, str) and (self.interpolate > 1 or integrator != "rk4")
         if integration_margin:

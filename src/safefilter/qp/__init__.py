@@ -18,7 +18,8 @@ Every result is checked by the filter against the constraints (residual
 test), so "max iterations" or "inaccurate" is never taken as success.
 """
 
-from .base import QPResult, QPStatus, QPBackend, get_backend, BACKENDS
+from .core import QPResult, QPStatus, QPBackend
+from .base import get_backend, BACKENDS
 from .interval import interval_solve, interval_relaxed_solve
 
 __all__ = [

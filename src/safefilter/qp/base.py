@@ -1,42 +1,14 @@
-"""The QP backend interface and the host/in-JAX solvers."""
+"""The host and in-JAX QP solvers behind the interface of qp/core.py, and the backend registry."""
 
 from __future__ import annotations
 
-import enum
-from typing import NamedTuple
-
-import jax
 import jax.numpy as jnp
 import numpy as np
 
-Array = jax.Array
+from .core import QPBackend, QPResult, QPStatus
+from .interval import interval_solve
 
 _INF = 1e30  # stands for +inf in host solver bounds
-
-
-class QPStatus(enum.IntEnum):
-    SOLVED = 0
-    INFEASIBLE = 1
-    FAILED = 2  # max iterations, numerical trouble, solver error
-
-
-class QPResult(NamedTuple):
-    u: Array  # (m,)
-    status: Array  # int, a QPStatus
-    iterations: Array  # int
-
-
-class QPBackend:
-    """A QP solver. ``in_jax`` backends are traceable (jit/vmap); others run on the host."""
-
-    name: str = "?"
-    in_jax: bool = False
-
-    def solve(self, H, c, A, l, lb, ub) -> QPResult:  # pragma: no cover - abstract
-        raise NotImplementedError
-
-    def __repr__(self):
-        return f"<QP backend {self.name}>"
 
 
 class DaqpBackend(QPBackend):
@@ -163,8 +135,6 @@ class IntervalBackend(QPBackend):
     in_jax = True
 
     def solve(self, H, c, A, l, lb, ub) -> QPResult:
-        from .interval import interval_solve
-
         if H.shape != (1, 1):
             raise ValueError("the 'interval' backend solves one-variable QPs only (m == 1)")
         return interval_solve(A[:, 0], l, lb, ub, -c / H[0, 0])

@@ -9,7 +9,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .base import QPResult, QPStatus
+from .core import QPResult, QPStatus
 
 Array = jax.Array
 

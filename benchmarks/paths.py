@@ -1,0 +1,77 @@
+"""Single-call latency of every filter path (fold, interpolated, host QP, in-JAX QP, relaxed) and the
+pendulum filter's build time, as one line of JSON.
+
+Run it on two checkouts in alternation to see what a change costs, e.g. the
+answer checks of issue #10 against the commit before them:
+
+    git worktree add /tmp/before 7f1e07c
+    for i in 1 2 3; do
+      PYTHONPATH=/tmp/before/src taskset -c 0 .venv/bin/python benchmarks/paths.py --label before
+      taskset -c 0 .venv/bin/python benchmarks/paths.py --label after
+    done
+
+Medians over --calls calls at random states of the safety box (after a
+warm-up); the machine is shared, so compare only lines of the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import safefilter as sf  # first: applies the XLA CPU option before JAX initialises
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from safefilter.apps import pendulum  # noqa: E402
+
+
+def _zero(x):
+    return jnp.zeros(2)
+
+
+def _eye(x):
+    return jnp.eye(2)
+
+
+def median_us(filt, X, U, calls: int) -> float:
+    for i in range(100):
+        filt(X[i % len(X)], U[i % len(U)])
+    ts = np.empty(calls)
+    for i in range(calls):
+        t0 = time.perf_counter()
+        filt(X[i % len(X)], U[i % len(U)])
+        ts[i] = time.perf_counter() - t0
+    return round(float(np.median(ts)) * 1e6, 1)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--label", default="this checkout")
+    ap.add_argument("--calls", type=int, default=2000)
+    args = ap.parse_args()
+    rng = np.random.default_rng(0)
+    p = pendulum.make((3.0, 3.0))
+    X1, U1 = rng.uniform(-3, 3, (2000, 2)), rng.uniform(-1.5, 1.5, (2000, 1))
+    sys2 = sf.ControlAffine(_zero, _eye, [-1.0, -1.0], [1.0, 1.0], n=2)
+    backup2 = sf.LinearBackup(np.eye(2)).saturated(sys2)
+    X2, U2 = rng.uniform(-0.95, 0.95, (2000, 2)), rng.uniform(-1.0, 1.0, (2000, 2))
+    pend = {"fold": {}, "interpolate=10": {"interpolate": 10}, "daqp (host)": {"qp": "daqp"},
+            "relaxed (in JAX)": {"relax": 100.0}}
+    row = {"label": args.label}
+    t0 = time.perf_counter()
+    p.filter(horizon=1.0, dt=0.01)  # Theorem 1 margins and every construction check, no compile
+    row["pendulum build s (margins + checks)"] = round(time.perf_counter() - t0, 2)
+    for name, kw in pend.items():
+        row[f"pendulum {name}"] = median_us(p.filter(horizon=1.0, dt=0.01, epsilon=0.02, **kw), X1, U1, args.calls)
+    for name, kw in {"daqp (host)": {"qp": "daqp"}, "qpax (in JAX)": {"qp": "qpax"}}.items():
+        filt = sf.ImplicitFilter(sys2, sf.Box([-1.0, -1.0], [1.0, 1.0]), backup2, sf.Ellipsoid(np.eye(2), 0.25),
+                                 1.0, 0.05, epsilon=0.02, **kw)
+        row[f"2-input integrator {name}"] = median_us(filt, X2, U2, args.calls)
+    print(json.dumps(row))
+
+
+if __name__ == "__main__":
+    main()
