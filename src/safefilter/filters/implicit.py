@@ -5,7 +5,6 @@ from __future__ import annotations
 import numbers
 from typing import Callable
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
