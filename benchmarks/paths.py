@@ -11,7 +11,9 @@ answer checks of issue #10 against the commit before them:
     done
 
 Medians over --calls calls at random states of the safety box (after a
-warm-up); the machine is shared, so compare only lines of the same run.
+warm-up), with the fallback rate and mean intervention |u - u_des| of the same
+calls beside them (a faster path that falls back more is a trade-off); the
+machine is shared, so compare only lines of the same run.
 """
 
 from __future__ import annotations
@@ -36,15 +38,20 @@ def _eye(x):
     return jnp.eye(2)
 
 
-def median_us(filt, X, U, calls: int) -> float:
+def measure(filt, X, U, calls: int) -> dict:
+    """Median us per call, and over the same calls the fallback fraction and mean |u - u_des| (intervention)."""
     for i in range(100):
         filt(X[i % len(X)], U[i % len(U)])
-    ts = np.empty(calls)
+    ts, fell, dev = np.empty(calls), np.empty(calls), np.empty(calls)
     for i in range(calls):
+        x, ud = X[i % len(X)], U[i % len(U)]
         t0 = time.perf_counter()
-        filt(X[i % len(X)], U[i % len(U)])
+        u, info = filt(x, ud)
         ts[i] = time.perf_counter() - t0
-    return round(float(np.median(ts)) * 1e6, 1)
+        fell[i] = int(info.status) >= 2  # FALLBACK_* (the same codes before and after #10)
+        dev[i] = np.abs(u - ud).sum()
+    return {"median us": round(float(np.median(ts)) * 1e6, 1), "fallback %": round(100 * fell.mean(), 2),
+            "mean |u - u_des|": round(float(dev.mean()), 4)}
 
 
 def main() -> None:
@@ -65,11 +72,12 @@ def main() -> None:
     p.filter(horizon=1.0, dt=0.01)  # Theorem 1 margins and every construction check, no compile
     row["pendulum build s (margins + checks)"] = round(time.perf_counter() - t0, 2)
     for name, kw in pend.items():
-        row[f"pendulum {name}"] = median_us(p.filter(horizon=1.0, dt=0.01, epsilon=0.02, **kw), X1, U1, args.calls)
-    for name, kw in {"daqp (host)": {"qp": "daqp"}, "qpax (in JAX)": {"qp": "qpax"}}.items():
+        row[f"pendulum {name}"] = measure(p.filter(horizon=1.0, dt=0.01, epsilon=0.02, **kw), X1, U1, args.calls)
+    for name, kw in {"daqp (host)": {"qp": "daqp"}, "qpax (in JAX)": {"qp": "qpax"},
+                     "qpax relaxed (in JAX)": {"qp": "qpax", "relax": 100.0}}.items():
         filt = sf.ImplicitFilter(sys2, sf.Box([-1.0, -1.0], [1.0, 1.0]), backup2, sf.Ellipsoid(np.eye(2), 0.25),
                                  1.0, 0.05, epsilon=0.02, **kw)
-        row[f"2-input integrator {name}"] = median_us(filt, X2, U2, args.calls)
+        row[f"2-input integrator {name}"] = measure(filt, X2, U2, args.calls)
     print(json.dumps(row))
 
 

@@ -340,6 +340,8 @@ class QPFilter(CompiledFilter):
     # -- pure JAX path ------------------------------------------------------
     max_slack: float = np.inf  # relaxed answers with a larger slack are rejected (filters that relax set it)
 
+    relaxes: bool = False  # whether _relaxed / _host_relaxed solve a relaxed QP
+
     def _relaxed(self, prep: Prepared):
         """(z, slack) of the relaxed QP on the unit rows, or None when the filter does not relax."""
         return None
@@ -348,11 +350,16 @@ class QPFilter(CompiledFilter):
         m = self.system.m
         prep = prepare(self._assemble(x, u_des), m)
         asm = prep.asm
-        sol = self.qp.solve(asm.H, asm.c, asm.A, asm.l, asm.lb, asm.ub)
-        # the box-clipped target is the exact answer whenever it meets every row: take it
-        z = jnp.where(prep.z_box_ok, prep.z_box, sol.u)
-        qs = jnp.where(prep.z_box_ok, QPStatus.SOLVED, sol.status)
-        u, status, slack, n_active, z = _finish(jnp, prep, z, qs, m, self._relaxed(prep), self.max_slack)
+        # the box-clipped target is the exact answer whenever it meets every row: no solve then (for one
+        # state; under vmap lax.cond runs both branches and selects)
+        sol = jax.lax.cond(prep.z_box_ok, lambda: QPResult(prep.z_box, jnp.int32(QPStatus.SOLVED), jnp.int32(0)),
+                           lambda: _as_result(self.qp.solve(asm.H, asm.c, asm.A, asm.l, asm.lb, asm.ub)))
+        relaxed = None
+        if self.relaxes:  # the relaxed QP is solved only when the hard answer is not usable (as on the host)
+            hard_ok = (sol.status == QPStatus.SOLVED) & _feasible(jnp, asm, prep.scale, sol.u)
+            relaxed = jax.lax.cond(hard_ok, lambda: (jnp.zeros_like(asm.c), jnp.asarray(jnp.inf)),
+                                   lambda: tuple(jnp.asarray(v, jnp.float64) for v in self._relaxed(prep)))
+        u, status, slack, n_active, z = _finish(jnp, prep, sol.u, sol.status, m, relaxed, self.max_slack)
         return u, self._info(jnp, asm, status, self._slack(status, slack, z), n_active, sol.iterations)
 
     def _slack(self, status, slack, z):
@@ -381,7 +388,8 @@ class QPFilter(CompiledFilter):
                 sol = QPResult(prep.z_box, QPStatus.SOLVED, 0)
             else:  # unit rows: host solvers misjudge rows like 1e-10 u >= 5e-11
                 sol = self._host_qp(asm.H, asm.c, prep.A_unit, prep.l_unit, asm.lb, asm.ub)
-            relaxed = None if sol.status == QPStatus.SOLVED else self._host_relaxed(prep)
+            hard_ok = sol.status == QPStatus.SOLVED and _feasible(np, asm, prep.scale, sol.u)
+            relaxed = None if hard_ok else self._host_relaxed(prep)  # solved only when the hard answer is not usable
             u, status, slack, n_active, z = _finish(np, prep, sol.u, sol.status, m, relaxed, self.max_slack)
         slack = np.asarray(self._slack(status, slack, z))
         return u, self._info(np, asm, status, slack, n_active, sol.iterations)
@@ -393,6 +401,12 @@ class QPFilter(CompiledFilter):
             return QPResult(np.asarray(sol.u, dtype=np.float64).reshape(c.shape), sol.status, sol.iterations)
         except Exception:
             return QPResult(np.zeros(c.shape), QPStatus.FAILED, 0)
+
+
+def _as_result(sol: QPResult) -> QPResult:
+    """A backend's result with fixed dtypes (float64 answer, int32 status and iterations), as lax.cond needs."""
+    return QPResult(jnp.asarray(sol.u, jnp.float64), jnp.asarray(sol.status, jnp.int32),
+                    jnp.asarray(sol.iterations, jnp.int32))
 
 
 def _rebuild(cls, args, kwargs):

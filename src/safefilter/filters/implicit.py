@@ -226,6 +226,10 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
         n_active = jnp.where(feasible, (u_qp[0] == lo).astype(jnp.int32) + (u_qp[0] == hi), 0)
         return u, self._info(jnp, asm, status, 0.0, n_active, 0)
 
+    @property
+    def relaxes(self) -> bool:
+        return self.relax is not None
+
     def _relaxed(self, prep):
         if self.relax is None:
             return None
