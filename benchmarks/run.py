@@ -126,7 +126,7 @@ def profile(filt, x, ud, n=3000):
     xj = jnp.asarray(x)
     D = s.g(xj)  # the filter propagates the m directions Q g(x0)
     c = filt.interpolate
-    roll = jax.jit(lambda x0: rollout(filt._f_cl, x0, D, c * filt.dt, filt.steps // c, filt.integrator).Vs[-1])
+    roll = jax.jit(lambda x0: rollout(filt.problem.bind().f_cl, x0, D, c * filt.dt, filt.steps // c, filt.integrator).Vs[-1])
     xu = np.concatenate([x, ud])
 
     def loop(fn):

@@ -87,7 +87,7 @@ def test_valid_callable_is_used_with_the_rate(pend, filters):
     u, info = f(x, ud)
     e = np.exp(-2.0 * max(float(H), 0.0))
     lam = float(np.clip(e * (1.0 + 0.1 * float(dH)) - 0.1 * float(dH), 0.0, 1.0))
-    assert 0.0 < lam < 1.0 and info.slack == pytest.approx(lam, abs=1e-12)
+    assert 0.0 < lam < 1.0 and info.extra.weight == pytest.approx(lam, abs=1e-12)
     assert u[0] == pytest.approx(lam * info.u_backup[0] + (1 - lam) * ud[0], abs=1e-12)
 
 
@@ -103,23 +103,23 @@ def test_equals_u_des_where_h_is_large(pend, filters, box_values):
     for x in far[::max(1, len(far) // 40)]:
         ud = rng.uniform(-1.5, 1.5, 1)
         u, info = filters["ramp6"](x, ud)
-        assert info.status == FilterStatus.OK and info.slack == 0.0 and u[0] == ud[0]
+        assert info.status == FilterStatus.OK and info.extra.weight == 0.0 and u[0] == ud[0]
         u0, i0 = d0(x, ud)
-        assert u0[0] == u[0] and i0.slack == 0.0
+        assert u0[0] == u[0] and i0.extra.weight == 0.0
     u, info = filters["ramp6"](far[0], np.array([7.0]))  # u_des outside U is clipped, not passed through
     assert u[0] == 1.5
 
 
 @pytest.mark.parametrize("sw", SWITCHINGS)
 def test_backup_law_where_h_is_not_positive(pend, filters, box_values, sw):
-    """Outside the SBI (h <= 0): u = u_b(x) exactly, lambda (info.slack) = 1, whatever u_des."""
+    """Outside the SBI (h <= 0): u = u_b(x) exactly, lambda (info.extra.weight) = 1, whatever u_des."""
     G, H, _, _ = box_values
     out = G[H <= 0.0]
     assert len(out) > 100
     rng = np.random.default_rng(5)
     for x in out[::max(1, len(out) // 30)]:
         u, info = filters[sw](x, rng.uniform(-3, 3, 1))
-        assert info.status == FilterStatus.OK and info.slack == 1.0
+        assert info.status == FilterStatus.OK and info.extra.weight == 1.0
         assert u[0] == info.u_backup[0]  # bit for bit the backup input the filter evaluated
         assert u[0] == pytest.approx(_backup(pend, x)[0], abs=1e-12)  # = u_b(x) evaluated outside jit (ulp-level)
 
@@ -135,7 +135,7 @@ def test_blend_formula_and_info_fields(pend, filters, box_values, sw):
         u, info = f(G[i], ud)
         assert info.h_min == pytest.approx(hs[i], abs=1e-12) and info.h_backup_end == pytest.approx(hb[i], abs=1e-12)
         assert info.n_active == 0 and info.qp_iterations == 0 and info.status == FilterStatus.OK
-        lam = info.slack
+        lam = info.extra.weight
         assert 0.0 <= lam <= 1.0
         if sw == "ramp6":
             assert lam == pytest.approx((1 - H[i]) ** 6, rel=1e-9)
@@ -152,8 +152,8 @@ def test_damped_rate_is_the_time_derivative_of_h(pend, filters):
     assert H0 >= 1.0  # so lam = 0 and lambda = sat(-zeta dh/dt)
     eps = 1e-6
     fd = (float(f._h_scaled(x + eps * v)[0]) - float(f._h_scaled(x - eps * v)[0])) / (2 * eps)
-    assert fd < -0.5 and info.slack < 1.0
-    assert info.slack == pytest.approx(-f.zeta * fd, rel=1e-5)
+    assert fd < -0.5 and info.extra.weight < 1.0
+    assert info.extra.weight == pytest.approx(-f.zeta * fd, rel=1e-5)
 
 
 def test_step_is_pure_jax_and_matches_the_call(pend, filters):
@@ -164,7 +164,7 @@ def test_step_is_pure_jax_and_matches_the_call(pend, filters):
     for k in range(20):
         u, info = f(X[k], U[k])
         assert u[0] == pytest.approx(float(ub[k, 0]), abs=1e-13)
-        assert info.slack == pytest.approx(float(ib.slack[k]), abs=1e-13) and info.status == int(ib.status[k])
+        assert info.extra.weight == pytest.approx(float(ib.extra.weight[k]), abs=1e-13) and info.status == int(ib.status[k])
     f([0.1, 0.2], 0.3)  # lists and a scalar u_des
     assert f._compiled._cache_size() == 1
     x0, Useq = np.array([1.0, -0.5]), np.full((1, 150, 1), 0.8)
@@ -179,7 +179,7 @@ def test_nonfinite_rollout_falls_back_to_the_backup_law():
     backup = sf.LinearBackup([[2.0]]).saturated(s)
     f = BlendingFilter(s, sf.Box([-10.0], [10.0]), backup, sf.Box([-0.2], [0.2]), 1.0, 0.01, switching="damped")
     u, info = f(np.array([5.0]), np.array([1.0]))
-    assert info.status == FilterStatus.FALLBACK_NONFINITE and info.fell_back and info.slack == 1.0
+    assert info.status == FilterStatus.FALLBACK_NONFINITE and info.fell_back and info.extra.weight == 1.0
     assert u[0] == pytest.approx(float(backup(jnp.array([5.0]))[0]), abs=1e-15) and -1.0 <= u[0] < 0
     u, info = f(np.array([0.05]), np.array([0.3]))  # near the origin all is finite
     assert info.status == FilterStatus.OK and np.isfinite(info.h_min)
@@ -274,7 +274,7 @@ def test_more_invasive_than_qp_near_the_sbi_boundary(pend, filters, qp, adversar
     uq, iq = jax.jit(jax.vmap(qp.step))(X, U)
     db = np.abs(np.asarray(ub - U))[:, 0]
     dq = np.abs(np.asarray(uq - U))[:, 0]
-    lam, ok = np.asarray(ib.slack), np.asarray(iq.status) == FilterStatus.OK
+    lam, ok = np.asarray(ib.extra.weight), np.asarray(iq.status) == FilterStatus.OK
     edge, near = (lam >= 0.999) & ok, (lam >= 0.5) & ok
     assert edge.sum() > 20 and near.sum() > 200
     assert np.all(db[edge] >= dq[edge] - 1e-9)
@@ -316,6 +316,6 @@ def test_interpolated_rollout_gives_the_same_blend(pend, switching):
                              interpolate=10)
     rng = np.random.default_rng(2)
     out = [(fine(x, u), fast(x, u)) for x, u in zip(rng.uniform(-3, 3, (100, 2)), rng.uniform(-1.5, 1.5, (100, 1)))]
-    lam = np.array([a[1].slack for a, _ in out])
+    lam = np.array([a[1].extra.weight for a, _ in out])
     assert np.sum((lam > 0) & (lam < 1)) > 30  # most states really blend
     assert max(abs(a[0][0] - b[0][0]) for a, b in out) < 1e-4  # measured 1.2e-5 (ramp6), 3.5e-5 (damped)

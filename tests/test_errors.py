@@ -278,7 +278,7 @@ def test_cbf_filters_bounded_and_satisfy_barrier_condition(pend, kind):
         statuses.append(st)
         if st == FilterStatus.OK:
             # explicit: alpha = 1 (default class-K gain); relaxed: the gain a chosen by QP (11)
-            gain = 1.0 if kind == "explicit" else float(info.slack)
+            gain = 1.0 if kind == "explicit" else float(info.extra.barrier_gain)
             assert gain >= 0.0
             margin = _barrier_margin(system, CBF_SAFETY, x, u, gain)
             assert margin >= -1e-7, (kind, x, ud, u, gain, margin)

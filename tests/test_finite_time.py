@@ -81,14 +81,14 @@ def test_sbi_is_nearly_empty_but_the_reachable_set_is_not(ft):
 def test_not_reached_falls_back_to_the_backup_law(ft, filt):
     x = np.array([-1.5, -1.0])  # heading over the edge too fast to be saved
     u, info = filt(x, np.array([0.0]))
-    assert info.status == sf.FilterStatus.FALLBACK_NOT_REACHED and np.isinf(info.time_to_safety)
+    assert info.status == sf.FilterStatus.FALLBACK_NOT_REACHED and np.isinf(info.extra.time_to_safety)
     assert u[0] == pytest.approx(float(ft.backup(jnp.asarray(x))[0]))
 
 
 def test_in_the_backup_set_u_des_passes_subject_to_safety(filt):
     x = np.array([np.pi / 2, 0.0])
     u, info = filt(x, np.array([-0.5]))
-    assert bool(info.in_backup_set) and info.time_to_safety == 0
+    assert bool(info.extra.in_backup_set) and info.extra.time_to_safety == 0
     assert info.status == sf.FilterStatus.OK and u[0] == pytest.approx(-0.5)
     u, info = filt(np.array([np.pi / 2, 1.0]), np.array([1.5]))  # would leave |theta_dot| <= pi/3
     assert u[0] < 1.5 - 1e-3

@@ -13,7 +13,7 @@ def _reference_interval(filt, x0, u_des):
     """clip(u_des, lo, hi) from rows (21) built the textbook way: Q(t_k) [f(x0), g(x0)] (m + 1 directions)."""
     s, x0 = filt.system, jnp.asarray(x0)
     D = jnp.concatenate([s.f(x0)[:, None], s.g(x0)], 1)
-    r = rollout(filt._f_cl, x0, D, filt.dt, filt.steps, filt.integrator)
+    r = rollout(filt.problem.bind().f_cl, x0, D, filt.dt, filt.steps, filt.integrator)
     J = jax.vmap(filt.safety.jacobian)(r.xs)  # (N + 1, N_s, n)
     h = jax.vmap(filt.safety.h)(r.xs)
     dh = jnp.einsum("kin,knd->kid", J, r.Vs)

@@ -266,7 +266,7 @@ def test_finite_time_auto_backend_with_two_inputs():
     filt = sf.FiniteTimeFilter(SYS2, SAFE2, BACKUP2, hb, 2.0, 0.05, epsilon=0.02)
     assert filt.qp.name == "qpax"
     u, info = filt(np.array([0.8, 0.0]), np.array([0.0, 0.0]))
-    assert info.status == int(FilterStatus.OK) and np.isfinite(info.time_to_safety)
+    assert info.status == int(FilterStatus.OK) and np.isfinite(info.extra.time_to_safety)
 
 
 def test_filters_pickle_and_rebuild():

@@ -18,9 +18,11 @@ from .backup import (InvarianceReport, LinearBackup, LyapunovReport, SaturatedBa
                      UnverifiedBackupSetWarning, check_backup_set_in_safety, check_backup_set_invariance,
                      lyapunov_backup_set, saturate, smooth_saturation)
 from .problem import BackupProblem  # noqa: E402
-from .filters import (BlendingFilter, ExplicitCBFFilter, FaultTolerant, FilterInfo, FilterStatus, FiniteTimeFilter, FiniteTimeInfo,  # noqa: E402
-                      ImplicitFilter, RelaxedCBFFilter)
-from .sets import Box, Ellipsoid, FunctionSet, Intersection, Set, as_set  # noqa: E402
+from .filters import (BlendingExtra, BlendingFilter, ExplicitCBFFilter, FaultTolerant, FilterInfo,  # noqa: E402
+                      FilterStatus, FiniteTimeExtra, FiniteTimeFilter, ImplicitFilter, RelaxedCBFExtra,
+                      RelaxedCBFFilter)
+from .rollouts import DisturbanceVertices, ExactClosedLoop, NominalRollout  # noqa: E402
+from .sets import Box, Ellipsoid, Embedded, FunctionSet, Intersection, Set, as_set  # noqa: E402
 from .sim import SimResult, simulate, simulate_batch  # noqa: E402
 from . import verify  # noqa: E402,F401
 from .verify import CampaignResult, replay, run_campaign  # noqa: E402
@@ -30,12 +32,12 @@ from . import optimal  # noqa: E402,F401  (Sec. V; CasADi/equinox/optax/Ray impo
 __version__ = "0.1.0"
 
 __all__ = [
-    "ControlAffine", "Set", "Box", "Ellipsoid", "FunctionSet", "Intersection", "as_set",
+    "ControlAffine", "Set", "Box", "Ellipsoid", "FunctionSet", "Intersection", "Embedded", "as_set",
     "LinearBackup", "SaturatedBackup", "saturate", "smooth_saturation", "lyapunov_backup_set", "LyapunovReport",
     "UnverifiedBackupSetWarning", "check_backup_set_invariance", "check_backup_set_in_safety", "InvarianceReport",
-    "BackupProblem",
-    "ExplicitCBFFilter", "RelaxedCBFFilter", "ImplicitFilter", "FilterInfo", "FilterStatus",
-    "FiniteTimeFilter", "FiniteTimeInfo", "BlendingFilter", "FaultTolerant", "safe_backward_reachable_set", "SBRSValues",
+    "BackupProblem", "NominalRollout", "ExactClosedLoop", "DisturbanceVertices",
+    "ExplicitCBFFilter", "RelaxedCBFFilter", "RelaxedCBFExtra", "ImplicitFilter", "FilterInfo", "FilterStatus",
+    "FiniteTimeFilter", "FiniteTimeExtra", "BlendingFilter", "BlendingExtra", "FaultTolerant", "safe_backward_reachable_set", "SBRSValues",
     "safe_backward_image", "SafeBackwardImage", "SBIValues", "grid_2d", "theorem1_margins", "Margins",
     "simulate", "simulate_batch", "SimResult", "ensure_x64", "xla_tuning_status", "sync_dispatch", "optimal",
     "verify", "run_campaign", "replay", "CampaignResult",

@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.linalg
 
+from .params import bind, is_parametric
 from .sets import Ellipsoid, Set
 from .systems import ControlAffine, matvec
 
@@ -71,6 +72,14 @@ class SaturatedBackup:
 
     def __call__(self, x: Array) -> Array:
         return smooth_saturation(self.law(x), self.lo, self.hi)
+
+    @property
+    def parametric(self) -> bool:
+        """Whether the wrapped law takes per-call parameters (x, p)."""
+        return is_parametric(self.law)
+
+    def bind(self, p) -> "SaturatedBackup":
+        return SaturatedBackup(bind(self.law, p), self.lo, self.hi) if self.parametric else self
 
 
 def saturate(law: Callable[[Array], Array], system: ControlAffine) -> SaturatedBackup:

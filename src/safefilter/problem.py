@@ -4,15 +4,17 @@ validated once and shared by every backup-rollout filter; the Theorem 1 tighteni
 from __future__ import annotations
 
 import warnings
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .analysis import Margins, _steps, check_domain, sample_set, theorem1_margins
+from .analysis import Margins, _steps, check_domain, integration_error, sample_set, theorem1_margins
 from .backup import check_backup_set_in_safety, check_backup_set_invariance
 from .flow import INTEGRATORS
+from .params import ParamSpec, bind, is_parametric, param_spec
+from .rollouts import NominalRollout, shifted
 from .sets import Set, as_set
 from .systems import ControlAffine
 
@@ -120,43 +122,176 @@ def _check_backup_set_sound(system: ControlAffine, backup, backup_set: Set, safe
                 f"t = {rep.worst_time:g} s ({rep}){opt_out}")
 
 
+class Bound(NamedTuple):
+    """The backup problem for one value of the per-call parameters p: everything a rollout needs."""
+
+    system: ControlAffine
+    safety: Set
+    backup: Callable
+    backup_set: Set
+    f_cl: Callable  # the closed loop the rollout integrates (rollout strategy)
+    vertices: np.ndarray | None  # (V, n) disturbance vertices, or None
+
+    def scenarios(self):
+        """(system, f_cl) for each vertex (the system with f + d_j), or the nominal pair: what checks cover."""
+        if self.vertices is None:
+            return [(self.system, self.f_cl)]
+        f_cl = self.f_cl
+        return [(shifted(self.system, d), (lambda x, d=jnp.asarray(d): f_cl(x) + d)) for d in self.vertices]
+
+
 class BackupProblem:
     """What every backup-rollout filter needs, validated once: paper Sec. III-B.
 
     The system (1), the safety set S (4), the backup law u_b (smooth, into U:
     Assumption 2), the backup set S_b, the horizon T and the step dt of the
-    rollout grid (``steps`` = T / dt), the integrator, and the sampling
-    ``domain`` of the margins. Construction checks the backup law (shape,
-    finite and inside U on S, smooth: a kink is warned about) and, with
-    ``check_backup_set``, samples S_b: it must lie in S and (``invariant``;
-    the finite-time filter's S_b need only be reached, Sec. IV) stay invariant
-    under u_b over the horizon. Shared by the implicit, finite-time and
-    blending filters (``filt.problem``).
+    rollout grid (``steps`` = T / dt), the integrator, the ``rollout``
+    strategy (rollouts.py: nominal f + g u_b, an exact closed loop, or
+    disturbance vertices), and the sampling ``domain`` of the margins.
+
+    ``params``: an example pytree of per-call parameters (params.py); any of
+    f, g, the sets, the backup law and an exact closed loop may take (x, p).
+    Every check and margin is computed for the example and, with
+    ``param_range=(lower, upper)`` (pytrees like the example), for its corners
+    and for random values in between; calls with p outside that range are
+    refused (the margins were not computed for them).
+
+    Construction checks the backup law (shape, finite and inside U on S,
+    smooth: a kink is warned about) and, with ``check_backup_set``, samples
+    S_b: it must lie in S and (``invariant``; the finite-time filter's S_b need
+    only be reached, Sec. IV) stay invariant under u_b over the horizon, at
+    every disturbance vertex and every parameter sample. Shared by the
+    implicit, finite-time and blending filters (``filt.problem``).
     """
 
     def __init__(self, system: ControlAffine, safety: Set | Callable, backup: Callable, backup_set: Set | Callable,
                  horizon: float, dt: float, *, integrator: str = "rk4", domain=None, check_backup_set: bool = True,
-                 invariant: bool = True):
+                 invariant: bool = True, params=None, param_range=None, rollout: NominalRollout | None = None):
         if integrator not in INTEGRATORS:
             raise ValueError(f"unknown integrator {integrator!r}; choose one of {INTEGRATORS}")
+        if rollout is None:
+            rollout = NominalRollout()
+        if not isinstance(rollout, NominalRollout):
+            raise TypeError(f"rollout must be a safefilter rollout strategy (NominalRollout, ExactClosedLoop, "
+                            f"DisturbanceVertices), got {type(rollout).__name__}")
         self.system = system
         self.safety = as_set(safety, system.n)
         self.backup_set = as_set(backup_set, system.n)
         self.backup = backup
+        self.rollout = rollout
+        self.params = param_spec(params)
+        self.param_range = None if param_range is None else ParamRange(self.params, param_range)
+        uses = [name for name, obj in (("the system", system), ("the safety set", self.safety),
+                                       ("the backup law", backup), ("the backup set", self.backup_set),
+                                       ("the exact closed loop", getattr(rollout, "f_cl", None)),
+                                       ("the exact closed loop", getattr(getattr(rollout, "base", None), "f_cl", None)))
+                if obj is not None and is_parametric(obj)]
+        if uses and self.params is None:
+            raise ValueError(f"{uses[0]} takes per-call parameters (x, p): give the filter params=<an example "
+                             "pytree of them>")
         self.steps = _steps(horizon, dt)
         self.horizon, self.dt = float(horizon), float(dt)
         self.integrator = integrator
         self.domain = check_domain(self.safety, domain)
-        _check_backup_law(system, backup, self.safety, self.domain)
-        _check_backup_set(self.backup_set, self.safety, system.n, self.domain)
-        if check_backup_set:
-            _check_backup_set_sound(system, backup, self.backup_set, self.safety, self.horizon, self.dt,
-                                    self.domain, invariant)
-        self.f_cl = system.closed_loop(backup)  # f + g u_b, the backup closed loop
+        self._fixed = None if self.params else self._bind(None)
+        for b in self.samples():
+            if b.system is not system:
+                b.system.check()
+            _check_backup_law(b.system, b.backup, b.safety, self.domain)
+            _check_backup_set(b.backup_set, b.safety, system.n, self.domain)
+            states = sample_set(b.safety, 256, domain=self.domain, seed=5)
+            rollout.check(b.system, b.backup, b.f_cl, states)
+            if check_backup_set:
+                for sys_j, _ in b.scenarios():
+                    _check_backup_set_sound(sys_j, b.backup, b.backup_set, b.safety, self.horizon, self.dt,
+                                            self.domain, invariant)
+
+    @property
+    def vertices(self) -> np.ndarray | None:
+        """(V, n) disturbance vertices of the rollout strategy, or None."""
+        return self.rollout.vertices
+
+    def _bind(self, p) -> Bound:
+        system, backup = bind(self.system, p), bind(self.backup, p)
+        return Bound(system, self.safety.bind(p), backup, self.backup_set.bind(p),
+                     self.rollout.closed_loop(system, backup, p), self.rollout.vertices)
+
+    def bind(self, p=None) -> Bound:
+        """The problem for parameters p (traced inside a filter call; None without parameters)."""
+        return self._fixed if self._fixed is not None else self._bind(p)
+
+    def samples(self) -> list[Bound]:
+        """The problem at each parameter value the checks and margins cover (the example, the range's samples)."""
+        if self.params is None:
+            return [self._fixed]
+        values = [self.params.example] + ([] if self.param_range is None else self.param_range.samples())
+        return [self._bind(p) for p in values]
+
+    def check_params(self, p):
+        """p checked against the example (structure, shapes) and the declared range; as NumPy leaves."""
+        p = self.params.check(p)
+        if self.param_range is not None:
+            self.param_range.check(p)
+        return p
 
     def margins(self, epsilon, eta: float) -> Margins:
-        """Theorem 1 tightening for constraint times eta apart (see ``tightening``)."""
-        return tightening(self.system, self.safety, self.backup, epsilon, eta, self.domain)
+        """Theorem 1 tightening for constraint times eta apart (see ``tightening``): the largest over every
+        parameter sample and disturbance vertex."""
+        out = None
+        for b in self.samples():
+            for sys_j, _ in b.scenarios():
+                m = tightening(sys_j, b.safety, b.backup, epsilon, eta, self.domain)
+                out = m if out is None else _worst_margins(out, m)
+        return out
+
+    def integration_error(self, interpolate: int) -> np.ndarray:
+        """analysis.integration_error, the largest over parameter samples and disturbance vertices."""
+        return np.max([integration_error(sys_j, b.safety, b.backup, self.horizon, self.dt, self.integrator,
+                                         interpolate, domain=self.domain)
+                       for b in self.samples() for sys_j, _ in b.scenarios()], axis=0)
+
+
+def _worst_margins(a: Margins, b: Margins) -> Margins:
+    """Elementwise the larger of two tightenings (and of the bounds behind them)."""
+    mx = lambda u, v: None if u is None else np.maximum(u, v)  # noqa: E731
+    return a._replace(eps=np.maximum(a.eps, b.eps), L_h=mx(a.L_h, b.L_h), L_phi=max(a.L_phi, b.L_phi),
+                      rate=mx(a.rate, b.rate), samples=a.samples + b.samples,
+                      lipschitz_exact=a.lipschitz_exact and b.lipschitz_exact)
+
+
+class ParamRange:
+    """A declared box of parameter values (lower, upper pytrees like the example), sampled and enforced."""
+
+    def __init__(self, spec: ParamSpec | None, bounds, samples: int = 6, seed: int = 0):
+        if spec is None:
+            raise ValueError("param_range needs params=<an example> too")
+        try:
+            lo, hi = bounds
+        except (TypeError, ValueError):
+            raise ValueError("param_range must be a pair (lower, upper) of pytrees like params") from None
+        self.lo, self.hi = spec.check(lo), spec.check(hi)
+        pairs = list(zip(jax.tree.leaves(self.lo), jax.tree.leaves(self.hi)))
+        if any(np.any(a > b) for a, b in pairs):
+            raise ValueError("param_range: lower > upper in some entry")
+        ex = jax.tree.leaves(spec.example)
+        if any(np.any(e < a) or np.any(e > b) for e, (a, b) in zip(ex, pairs)):
+            raise ValueError("the params example lies outside param_range")
+        self.spec, self.count, self.seed = spec, int(samples), seed
+
+    def samples(self) -> list:
+        """lower, upper and ``samples`` uniform draws in between (leaves of integer dtype rounded)."""
+        rng = np.random.default_rng(self.seed)
+        out = [self.lo, self.hi]
+        for _ in range(self.count):
+            out.append(jax.tree.map(lambda a, b: (a + (b - a) * rng.random(np.shape(a))).astype(np.asarray(a).dtype),
+                                    self.lo, self.hi))
+        return out
+
+    def check(self, p) -> None:
+        for i, (v, a, b) in enumerate(zip(jax.tree.leaves(p), jax.tree.leaves(self.lo), jax.tree.leaves(self.hi))):
+            if np.any(v < a) or np.any(v > b):
+                raise ValueError(f"params leaf {i} lies outside the declared param_range (the margins and checks "
+                                 f"cover [{np.min(a)}, {np.max(b)}] there): got {v}")
 
 
 class UsesBackupProblem:
@@ -171,7 +306,6 @@ class UsesBackupProblem:
     dt = property(lambda self: self.problem.dt)
     steps = property(lambda self: self.problem.steps)
     integrator = property(lambda self: self.problem.integrator)
-    _f_cl = property(lambda self: self.problem.f_cl)
 
 
 def tightening(system: ControlAffine, safety: Set, backup, epsilon, eta: float, domain) -> Margins:

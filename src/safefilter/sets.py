@@ -14,6 +14,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .params import bind, takes_params
+
 Array = jax.Array
 
 
@@ -65,6 +67,16 @@ class Set:
 
     def __and__(self, other: "Set") -> "Intersection":
         return Intersection(self, other)
+
+    parametric: bool = False  # h takes per-call parameters (bind(p) first)
+
+    def bind(self, p) -> "Set":
+        """The set for parameters p (params.py); a set without parameters is returned as is."""
+        return self
+
+    def on(self, coords: Sequence[int], n: int) -> "Embedded":
+        """This set as a set of R^n that constrains only the coordinates ``coords`` (e.g. not time)."""
+        return Embedded(self, coords, n)
 
 
 class Box(Set):
@@ -150,24 +162,47 @@ class Ellipsoid(Set):
 
 
 class FunctionSet(Set):
-    """Any smooth callable h: (n,) -> scalar or (N,) as a set {h >= 0}."""
+    """Any smooth callable h: (n,) -> scalar or (N,) as a set {h >= 0}.
+
+    ``h(x, p)`` (two positional arguments) makes a parametric set: it is
+    evaluated for the per-call parameters p of the filter that uses it
+    (``bind(p)``; see params.py), and its shape is checked then.
+    """
 
     def __init__(self, h: Callable[[Array], Array], n: int, *, bounds=None, lipschitz=None):
         if not callable(h):
             raise TypeError("FunctionSet: h must be callable")
         self.n = int(n)
         self._h = h
+        self.parametric = takes_params(h)
+        self._bounds = None if bounds is None else tuple(np.asarray(b, dtype=np.float64) for b in bounds)
+        self._lip = None if lipschitz is None else np.asarray(lipschitz, float)
+        if not self.parametric:
+            self._check_shape()
+
+    def _check_shape(self) -> None:
         try:
             shape = jax.eval_shape(self.h, jax.ShapeDtypeStruct((self.n,), jnp.float64)).shape
         except Exception as e:
             raise ValueError(f"FunctionSet: h failed on a state of shape ({self.n},): {e}") from e
         if len(shape) != 1:
             raise ValueError(f"FunctionSet: h must return a scalar or a 1-D array, got shape {shape}")
-        self._bounds = None if bounds is None else tuple(np.asarray(b, dtype=np.float64) for b in bounds)
-        self._lip = None if lipschitz is None else np.broadcast_to(np.asarray(lipschitz, float), shape).copy()
+        if self._lip is not None:
+            self._lip = np.broadcast_to(self._lip, shape).copy()
 
     def h(self, x):
+        if self.parametric:
+            raise TypeError("this FunctionSet's h takes (x, p): evaluate set.bind(p).h(x), or give the filter "
+                            "params=... so that it binds them")
         return jnp.atleast_1d(self._h(x))
+
+    def bind(self, p) -> "FunctionSet":
+        if not self.parametric:
+            return self
+        out = object.__new__(FunctionSet)
+        out.n, out._h, out.parametric = self.n, bind(self._h, p), False
+        out._bounds, out._lip = self._bounds, self._lip
+        return out
 
     def bounds(self):
         return super().bounds() if self._bounds is None else (self._bounds[0].copy(), self._bounds[1].copy())
@@ -188,9 +223,13 @@ class Intersection(Set):
             raise ValueError(f"Intersection: sets have different state dimensions {sorted(ns)}")
         self.n = ns.pop()
         self.sets = sets
+        self.parametric = any(s.parametric for s in sets)
 
     def h(self, x):
         return jnp.concatenate([s.h(x) for s in self.sets])
+
+    def bind(self, p) -> "Intersection":
+        return Intersection(*(s.bind(p) for s in self.sets)) if self.parametric else self
 
     def bounds(self):
         los, his = zip(*(s.bounds() for s in self.sets))
@@ -205,6 +244,50 @@ class Intersection(Set):
         if any(p is None for p in parts):
             return None
         return np.vstack([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+
+
+class Embedded(Set):
+    """A set of the coordinates ``coords`` of R^n: h(x) = inner.h(x[coords]) (``inner.on(coords, n)``).
+
+    What a state augmented with time (t' = 1, paper eq. (51)) needs: a safety
+    or backup set that does not constrain t. Bounds are infinite outside
+    ``coords``; Lipschitz constants and affinity carry over.
+    """
+
+    def __init__(self, inner: Set, coords: Sequence[int], n: int):
+        idx = np.asarray(coords)
+        if idx.ndim != 1 or idx.dtype.kind not in "iu" or idx.size != inner.n:
+            raise ValueError(f"coords must be {inner.n} integer indices (the inner set's dimension), got {coords!r}")
+        if np.any(idx < 0) or np.any(idx >= n) or np.unique(idx).size != idx.size:
+            raise ValueError(f"coords must be distinct indices in 0..{n - 1}, got {idx.tolist()}")
+        self.inner, self.coords, self.n = inner, idx, int(n)
+        self.parametric = inner.parametric
+
+    def h(self, x):
+        return self.inner.h(x[self.coords])
+
+    def bind(self, p) -> "Embedded":
+        return Embedded(self.inner.bind(p), self.coords, self.n) if self.parametric else self
+
+    def bounds(self):
+        lo, hi = np.full(self.n, -np.inf), np.full(self.n, np.inf)
+        ilo, ihi = self.inner.bounds()
+        lo[self.coords], hi[self.coords] = ilo, ihi
+        return lo, hi
+
+    def lipschitz(self):
+        return self.inner.lipschitz()
+
+    def affine(self):
+        aff = self.inner.affine()
+        if aff is None:
+            return None
+        C = np.zeros((aff[0].shape[0], self.n))
+        C[:, self.coords] = aff[0]
+        return C, aff[1]
+
+    def __repr__(self):
+        return f"{self.inner!r}.on({self.coords.tolist()}, n={self.n})"
 
 
 def as_set(obj, n: int) -> Set:

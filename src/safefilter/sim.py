@@ -167,7 +167,8 @@ def _nominal_fn(nominal, m: int, steps: int):
 
 
 def simulate(system: ControlAffine, controller, x0, duration: float, dt: float, *, nominal=None,
-             plant: ControlAffine | None = None, substeps: int = 4, progress: bool = False) -> SimResult:
+             plant: ControlAffine | None = None, substeps: int = 4, progress: bool = False,
+             params=None) -> SimResult:
     """Simulate ``duration`` seconds with the filter called every ``dt`` (zero-order hold).
 
     ``controller``: a filter (``u, info = controller(x, u_des)``) or None for
@@ -175,6 +176,8 @@ def simulate(system: ControlAffine, controller, x0, duration: float, dt: float, 
     (t, x) -> u_des, an (N, m) input sequence, or None (zeros). ``plant``:
     the system integrated (default ``system``; pass a perturbed model for
     mismatch). The plant is integrated with RK4 at ``substeps`` steps per dt.
+    ``params``: the filter's per-call parameters, the same at every step, or
+    a callable t -> params (e.g. a moving obstacle).
     """
     steps = check_steps(duration, dt)
     dt = float(dt)
@@ -195,7 +198,8 @@ def simulate(system: ControlAffine, controller, x0, duration: float, dt: float, 
         if controller is None:
             u = jnp.clip(u_des, system.u_min, system.u_max)
         else:
-            u, info = controller(x, u_des)
+            p = params(t) if callable(params) else params
+            u, info = controller(x, u_des) if p is None else controller(x, u_des, params=p)
             infos.append(info)
         x = step(x, u)
         xs.append(np.asarray(x))
@@ -206,12 +210,13 @@ def simulate(system: ControlAffine, controller, x0, duration: float, dt: float, 
 
 
 def simulate_batch(system: ControlAffine, filt, x0s, u_des, dt: float, *, plant: ControlAffine | None = None,
-                   substeps: int = 4) -> SimResult:
+                   substeps: int = 4, params=None) -> SimResult:
     """Many closed loops at once: vmap over initial states of the scanned simulation.
 
     ``u_des``: (B, N, m) nominal input sequences (one per initial state).
     Needs a filter with an in-JAX QP backend (``filt.step`` is not None).
-    No validation inside: the batch is checked once up front.
+    No validation inside: the batch is checked once up front. ``params``: the
+    filter's per-call parameters, the same for every step and trial.
     """
     if getattr(filt, "step", None) is None:
         raise ValueError("simulate_batch needs a filter with an in-JAX QP backend (qp='interval' or 'qpax')")
@@ -227,10 +232,14 @@ def simulate_batch(system: ControlAffine, filt, x0s, u_des, dt: float, *, plant:
     if not (np.all(np.isfinite(x0s)) and np.all(np.isfinite(u_des))):
         raise ValueError("x0s or u_des contain NaN/inf")
     h = dt / substeps
+    spec = getattr(filt, "param_spec", None)
+    if (spec is None) != (params is None):
+        raise ValueError("params must be given exactly when the filter was built with params=...")
+    p = None if params is None else filt._check_params(params)
 
     def one(x0, uds):
         def body(x, ud):
-            u, info = filt.step(x, ud)
+            u, info = filt.step(x, ud) if p is None else filt.step(x, ud, p)
 
             def sub(z, _):
                 return rk_step(lambda s: plant.dynamics(s, u), z, h, "rk4"), None

@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._config import ensure_x64
+from .params import bind, takes_params
 
 Array = jax.Array
 
@@ -99,13 +100,36 @@ class _Column:
         return jnp.reshape(self.g(x), (self.n, 1))
 
 
+def _check_dynamics(f, g, n: int, m: int, note: str):
+    """Shape-check f (n,) -> (n,) and g (n,) -> (n, m) (or (n,) when m == 1) by abstract evaluation; returns g,
+    wrapped to (n, 1) for a one-input g of shape (n,)."""
+    x_spec = jax.ShapeDtypeStruct((n,), jnp.float64)
+    try:
+        f_shape = jax.eval_shape(f, x_spec).shape
+    except Exception as e:
+        raise ValueError(f"f(x) failed on a state of shape ({n},): {e}") from e
+    if f_shape != (n,):
+        raise ValueError(f"f(x) must return shape ({n},), got {f_shape}")
+    try:
+        g_shape = jax.eval_shape(g, x_spec).shape
+    except Exception as e:
+        raise ValueError(f"g(x) failed on a state of shape ({n},){note}: {e}") from e
+    if g_shape == (n,) and m == 1:
+        return _Column(g, n)
+    if g_shape != (n, m):
+        raise ValueError(f"g(x) must return shape (n, m) = ({n}, {m}) (m from u_min), got {g_shape}{note}")
+    return g
+
+
 @dataclass(frozen=True, eq=False, init=False)
 class ControlAffine:
     """x' = f(x) + g(x) u with the input box u_min <= u <= u_max (eq. (1)).
 
     ``f(x)`` returns shape (n,), ``g(x)`` shape (n, m) (or (n,) when m == 1).
     Both must be written with ``jax.numpy`` so that Jacobians come from autodiff.
-    Shapes are checked eagerly at construction.
+    Shapes are checked eagerly at construction. ``f(x, p)`` / ``g(x, p)`` take
+    per-call parameters p (params.py): pass ``n``; shapes are checked when a
+    filter binds its example parameters.
     """
 
     f: Callable[[Array], Array]
@@ -114,6 +138,7 @@ class ControlAffine:
     u_max: np.ndarray
     n: int = field(default=0)
     name: str = "system"
+    parametric: bool = False  # f or g takes (x, p): bind(p) gives the system for parameters p
 
     def __init__(self, f, g, u_min, u_max, *, n: int | None = None, name: str = "system"):
         ensure_x64()
@@ -134,8 +159,12 @@ class ControlAffine:
             i = int(bad[0])
             raise ValueError(f"u_min > u_max for input {i}: {u_min[i]} > {u_max[i]}")
         m = u_min.shape[0]
+        parametric = takes_params(f) or takes_params(g)
         note = ""
         if n is None:
+            if parametric:
+                raise ValueError("f or g takes parameters (x, p): pass the state dimension n=... (it cannot be "
+                                 "inferred without p)")
             n, note = _probe_state_dim(f, g, m)
         else:
             if isinstance(n, (bool, np.bool_)) or not isinstance(n, numbers.Integral):
@@ -143,29 +172,49 @@ class ControlAffine:
             n = int(n)
         if n <= 0:
             raise ValueError(f"state dimension n must be positive, got {n}")
-        x_spec = jax.ShapeDtypeStruct((n,), jnp.float64)
-        try:
-            f_shape = jax.eval_shape(f, x_spec).shape
-        except Exception as e:
-            raise ValueError(f"f(x) failed on a state of shape ({n},): {e}") from e
-        if f_shape != (n,):
-            raise ValueError(f"f(x) must return shape ({n},), got {f_shape}")
-        try:
-            g_shape = jax.eval_shape(g, x_spec).shape
-        except Exception as e:
-            raise ValueError(f"g(x) failed on a state of shape ({n},){note}: {e}") from e
-        if g_shape == (n,) and m == 1:
-            g = _Column(g, n)
-        elif g_shape != (n, m):
-            raise ValueError(
-                f"g(x) must return shape (n, m) = ({n}, {m}) (m from u_min), got {g_shape}{note}"
-            )
+        if not parametric:  # a parametric system is checked once bound to the filter's example params
+            g = _check_dynamics(f, g, n, m, note)
         object.__setattr__(self, "f", f)
         object.__setattr__(self, "g", g)
         object.__setattr__(self, "u_min", u_min)
         object.__setattr__(self, "u_max", u_max)
         object.__setattr__(self, "n", n)
         object.__setattr__(self, "name", name)
+        object.__setattr__(self, "parametric", parametric)
+
+    def bind(self, p) -> "ControlAffine":
+        """The system for parameters p (f(x, p), g(x, p) with p filled in; see params.py); self if none."""
+        if not self.parametric:
+            return self
+        n, m = self.n, self.m
+        g = bind(self.g, p)
+        return self._replace(f=bind(self.f, p), g=lambda x: jnp.reshape(g(x), (n, m)), parametric=False)
+
+    def check(self) -> "ControlAffine":
+        """Shape-check f and g on a state (for a bound parametric system); returns self."""
+        _check_dynamics(self.f, self.g, self.n, self.m, "")
+        return self
+
+    def _replace(self, **fields) -> "ControlAffine":
+        out = object.__new__(ControlAffine)
+        for k in ("f", "g", "u_min", "u_max", "n", "name", "parametric"):
+            object.__setattr__(out, k, fields.get(k, getattr(self, k)))
+        return out
+
+    def with_time(self) -> "ControlAffine":
+        """The system on the augmented state [x, t] with t' = 1 (paper eq. (51)): time-varying sets as sets of it.
+
+        f and g receive the original state x (and p when they take it); use
+        ``Set.on(range(n), n + 1)`` for sets that do not depend on t.
+        """
+        n, m, f, g = self.n, self.m, self.f, self.g
+        if self.parametric:
+            fa = lambda z, p: jnp.concatenate([bind(f, p)(z[:n]), jnp.ones(1)])  # noqa: E731
+            ga = lambda z, p: jnp.concatenate([jnp.reshape(bind(g, p)(z[:n]), (n, m)), jnp.zeros((1, m))])  # noqa: E731
+        else:
+            fa = lambda z: jnp.concatenate([f(z[:n]), jnp.ones(1)])  # noqa: E731
+            ga = lambda z: jnp.concatenate([g(z[:n]), jnp.zeros((1, m))])  # noqa: E731
+        return ControlAffine(fa, ga, self.u_min, self.u_max, n=n + 1, name=f"{self.name} with time")
 
     @property
     def m(self) -> int:

@@ -69,7 +69,7 @@ def _summary(p: Pendulum, res) -> dict:
         "min_margin_to_box": margin,
         "mean_abs_u": float(np.mean(np.abs(u))),
         "total_variation_u": float(np.mean(np.sum(np.abs(np.diff(u, axis=1)), axis=1))),  # per run
-        "mean_lambda": float(np.mean(res.info.slack)),
+        "mean_lambda": float(np.mean(res.info.extra.weight)),
         "fallbacks": int(np.sum(res.info.status != 0)),
     }
 

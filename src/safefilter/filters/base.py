@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._config import ensure_x64, warn_if_untuned
+from ..params import ParamSpec
 from ..qp import QPResult, QPStatus, get_backend
 from ..systems import ControlAffine
 
@@ -35,15 +36,20 @@ class FilterStatus(enum.IntEnum):
 
 
 class FilterInfo(NamedTuple):
-    """Diagnostics of one filter call (a pytree: batches stack along axis 0)."""
+    """Diagnostics of one filter call (a pytree: batches stack along axis 0); the same fields for every filter.
+
+    ``extra`` holds what only one filter computes, as a named record
+    (FiniteTimeExtra, BlendingExtra, RelaxedCBFExtra; ``()`` for the others).
+    """
 
     status: Array  # FilterStatus as int32
-    slack: Array  # relaxation used (0 unless RELAXED)
+    slack: Array  # how far the returned input may violate the hard constraint rows, in input units: 0 unless RELAXED
     h_min: Array  # min over the backup rollout of h_i (eq. 17); explicit filters: min_i h_i(x)
     h_backup_end: Array  # h_b(x_T) at the end of the rollout (eq. 14); +inf for explicit filters
     n_active: Array  # constraints active at the returned u: QP rows and input bounds
     qp_iterations: Array  # solver iterations (0 for the closed-form interval solve)
     u_backup: Array  # u_b(x), the fallback input
+    extra: tuple = ()  # the filter's own diagnostics (a NamedTuple), () when it has none
 
     @property
     def status_name(self) -> str:
@@ -227,7 +233,7 @@ class Packer:
     call therefore returns one packed vector, unpacked in NumPy.
     """
 
-    def __init__(self, fn, *example_args):
+    def __init__(self, fn, *example_args):  # noqa: D107
         out = jax.eval_shape(fn, *example_args)
         leaves, self.treedef = jax.tree.flatten(out)
         self.shapes = [l.shape for l in leaves]
@@ -250,13 +256,15 @@ class Packer:
 class CompiledFilter:
     """One compiled, packed entry point around a pure step, and the NumPy call contract.
 
-    Subclasses define ``_step(x, u_des) -> (u, info)`` (pure JAX) and call
-    ``_compile()``; ``step`` is then that pure function, for your own
-    jit/vmap/scan. A subclass that cannot run fully in JAX passes
-    ``host_stage`` (the pure part) and implements ``_host_solve``.
+    Subclasses define ``_step(x, u_des, p) -> (u, info)`` (pure JAX; p the
+    per-call parameters, None without) and call ``_compile()``; ``step`` is
+    then that pure function, for your own jit/vmap/scan. A subclass that
+    cannot run fully in JAX passes ``host_stage`` (the pure part) and
+    implements ``_host_solve``.
     """
 
     system: ControlAffine
+    param_spec: ParamSpec | None = None  # the example's structure (params.py); None: no per-call parameters
 
     def _compile(self, host_stage=None):
         ensure_x64()
@@ -266,13 +274,18 @@ class CompiledFilter:
         self._host = host_stage is not None
         stage = self._step if host_stage is None else host_stage
         self.step = None if self._host else self._step
-        fn = lambda xu: stage(xu[:n], xu[n:])  # noqa: E731
-        self._packer = Packer(fn, xu)
+        fn = lambda xu, p: stage(xu[:n], xu[n:], p)  # noqa: E731
+        example = None if self.param_spec is None else self.param_spec.example
+        self._packer = Packer(fn, xu, example)
         self._fast_unpack = not self._host and self._packer.treedef == jax.tree.structure(
-            (jnp.zeros(m), FilterInfo(*([0] * len(FilterInfo._fields)))))
+            (jnp.zeros(m), FilterInfo(*([0] * 7))))
         # packed outputs, then a flag for non-finite input (checked inside the call: cheaper than in NumPy)
-        self._compiled = jax.jit(lambda xu: jnp.concatenate(
-            [Packer.pack(fn(xu)), jnp.where(jnp.all(jnp.isfinite(xu)), 0.0, 1.0)[None]]))
+        packed = lambda xu, p: jnp.concatenate(  # noqa: E731
+            [Packer.pack(fn(xu, p)), jnp.where(jnp.all(jnp.isfinite(xu)), 0.0, 1.0)[None]])
+        if self.param_spec is None:
+            self._compiled = jax.jit(lambda xu: packed(xu, None))
+        else:
+            self._compiled = jax.jit(packed)
 
     def __new__(cls, *args, **kwargs):
         obj = super().__new__(cls)
@@ -294,16 +307,31 @@ class CompiledFilter:
 
         The first call otherwise takes 0.3-5 s; call this before a control loop starts.
         """
-        self._compiled(np.zeros(self._n + self._m))
+        z = np.zeros(self._n + self._m)
+        self._compiled(z) if self.param_spec is None else self._compiled(z, self.param_spec.example)
         return self
 
-    def __call__(self, x, u_des):
-        """u, info = filt(x, u_des): NumPy in, NumPy out. ValueError on bad shapes or NaN/inf."""
+    def _check_params(self, params):
+        """params as the compiled call takes them; ValueError when missing, unexpected or malformed."""
+        if self.param_spec is None:
+            if params is not None:
+                raise ValueError("this filter was built without params=..., so it takes no per-call parameters")
+            return None
+        if params is None:
+            raise ValueError("this filter was built with params=...: call it as filt(x, u_des, params=p)")
+        problem = getattr(self, "problem", None)
+        return problem.check_params(params) if problem is not None else self.param_spec.check(params)
+
+    def __call__(self, x, u_des, params=None):
+        """u, info = filt(x, u_des[, params=p]): NumPy in, NumPy out. ValueError on bad shapes, NaN/inf or params."""
         xu = _fast_join(x, u_des, self._n, self._m)
         if xu is None:  # wrong shape or dtype: let the detailed checks say what
             self._check_inputs(x, u_des)
         try:
-            out = np.asarray(self._compiled(xu))
+            if self.param_spec is None and params is None:
+                out = np.asarray(self._compiled(xu))
+            else:
+                out = np.asarray(self._compiled(xu, self._check_params(params)))
         except (TypeError, ValueError) as e:
             if not jax.config.jax_enable_x64:
                 raise RuntimeError(
@@ -325,7 +353,7 @@ class CompiledFilter:
 
 
 class QPFilter(CompiledFilter):
-    """Base of the QP filters: subclasses define ``_assemble(x, u_des) -> Assembly``.
+    """Base of the QP filters: subclasses define ``_assemble(x, u_des, p) -> Assembly``.
 
     With an in-JAX QP backend the whole call (assembly, QP, checks, fallback)
     is one compiled function and ``step`` its pure form; with a host backend
@@ -335,7 +363,8 @@ class QPFilter(CompiledFilter):
 
     def _init_qp(self, qp, num_vars: int):
         self.qp = get_backend(qp, num_vars)
-        self._compile(None if self.qp.in_jax else lambda x, u_des: prepare(self._assemble(x, u_des), self.system.m))
+        self._compile(None if self.qp.in_jax else
+                      lambda x, u_des, p: prepare(self._assemble(x, u_des, p), self.system.m))
 
     # -- pure JAX path ------------------------------------------------------
     max_slack: float = np.inf  # relaxed answers with a larger slack are rejected (filters that relax set it)
@@ -346,9 +375,9 @@ class QPFilter(CompiledFilter):
         """(z, slack) of the relaxed QP on the unit rows, or None when the filter does not relax."""
         return None
 
-    def _step(self, x: Array, u_des: Array):
+    def _step(self, x: Array, u_des: Array, p=None):
         m = self.system.m
-        prep = prepare(self._assemble(x, u_des), m)
+        prep = prepare(self._assemble(x, u_des, p), m)
         asm = prep.asm
         # the box-clipped target is the exact answer whenever it meets every row: no solve then (for one
         # state; under vmap lax.cond runs both branches and selects)
@@ -360,13 +389,13 @@ class QPFilter(CompiledFilter):
             relaxed = jax.lax.cond(hard_ok, lambda: (jnp.zeros_like(asm.c), jnp.asarray(jnp.inf)),
                                    lambda: tuple(jnp.asarray(v, jnp.float64) for v in self._relaxed(prep)))
         u, status, slack, n_active, z = _finish(jnp, prep, sol.u, sol.status, m, relaxed, self.max_slack)
-        return u, self._info(jnp, asm, status, self._slack(status, slack, z), n_active, sol.iterations)
+        return u, self._info(jnp, asm, status, slack, n_active, sol.iterations, self._extra(jnp, status, z))
 
-    def _slack(self, status, slack, z):
-        """What info.slack reports (subclasses with a relaxation variable override)."""
-        return slack
+    def _extra(self, xp, status, z):
+        """info.extra: the filter's own diagnostics from the answer z (subclasses override)."""
+        return ()
 
-    def _info(self, xp, asm, status, slack, n_active, iters):
+    def _info(self, xp, asm, status, slack, n_active, iters, extra=()):
         return FilterInfo(
             status=xp.asarray(status, xp.int32),
             slack=xp.asarray(slack, xp.float64),
@@ -375,6 +404,7 @@ class QPFilter(CompiledFilter):
             n_active=xp.asarray(n_active, xp.int32),
             qp_iterations=xp.asarray(iters, xp.int32),
             u_backup=asm.u_fallback,
+            extra=extra,
         )
 
     # -- host path ----------------------------------------------------------
@@ -391,8 +421,7 @@ class QPFilter(CompiledFilter):
             hard_ok = sol.status == QPStatus.SOLVED and _feasible(np, asm, prep.scale, sol.u)
             relaxed = None if hard_ok else self._host_relaxed(prep)  # solved only when the hard answer is not usable
             u, status, slack, n_active, z = _finish(np, prep, sol.u, sol.status, m, relaxed, self.max_slack)
-        slack = np.asarray(self._slack(status, slack, z))
-        return u, self._info(np, asm, status, slack, n_active, sol.iterations)
+        return u, self._info(np, asm, status, slack, n_active, sol.iterations, self._extra(np, status, z))
 
     def _host_qp(self, H, c, A, l, lb, ub) -> QPResult:
         """The host solver; a solver that raises or answers garbage shapes is a failed solve (never propagates)."""

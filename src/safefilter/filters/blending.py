@@ -10,14 +10,16 @@ on the SBI boundary.
 from __future__ import annotations
 
 import numbers
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ..analysis import sbi_value_fn
+from ..flow import check_interpolate
 from ..problem import BackupProblem, UsesBackupProblem
+from ..rollouts import NominalRollout, over_vertices
 from ..sets import Set
 from ..systems import ControlAffine
 from .base import CompiledFilter, FilterInfo, FilterStatus, into_box
@@ -30,6 +32,14 @@ SWITCHINGS = ("ramp6", "damped", "exp")
 # values in [-tol, 1 + tol]; the filter then forces lambda = 1 at h <= 0 exactly.
 _SWITCH_TOL = 1e-9
 _PROBE_RATES = (-100.0, -10.0, -1.0, -0.1, 0.0, 0.1, 1.0, 10.0, 100.0)
+
+
+class BlendingExtra(NamedTuple):
+    """info.extra of the blending filter."""
+
+    weight: Array  # lambda, the weight on u_b in (44) (1 under fallback and outside the SBI)
+    h: Array  # the normalised SBI value min(h_{S_T} / scale, h_b / scale_b) (may be negative)
+    dhdt: Array  # its rate along f(x) + g(x) clip(u_des) (0 when the switching does not use it)
 
 
 def _positive(value, what: str) -> float:
@@ -112,18 +122,23 @@ class BlendingFilter(UsesBackupProblem, CompiledFilter):
 
     Call contract as the QP filters: ``u, info = filt(x, u_des)`` (NumPy,
     ValueError on bad shapes or NaN/inf), ``filt.step`` the pure JAX function
-    (for jit/vmap/scan, ``safefilter.simulate_batch``). ``info`` fields:
+    (for jit/vmap/scan, ``safefilter.simulate_batch``); ``params``,
+    ``param_range`` and ``rollout`` as for ImplicitFilter (with disturbance
+    vertices h is the least over the vertices' rollouts). ``info`` fields:
     status OK, or FALLBACK_NONFINITE when the rollout (or the rate) is
-    non-finite (then u = u_b(x) clipped into U); **slack carries lambda, the
-    weight on u_b** (1 under fallback); h_min = h_{S_T}(x) (17) and
-    h_backup_end = h_b(phi_T(x)) (14), both unnormalised; n_active = 0,
-    qp_iterations = 0; u_backup = u_b(x) clipped into U.
+    non-finite (then u = u_b(x) clipped into U); slack = 0 (nothing is
+    relaxed); h_min = h_{S_T}(x) (17) and h_backup_end = h_b(phi_T(x)) (14),
+    both unnormalised; n_active = 0, qp_iterations = 0; u_backup = u_b(x)
+    clipped into U; ``info.extra`` a BlendingExtra: **weight** lambda on u_b
+    (1 under fallback), the normalised h and its rate dh/dt (0 when the
+    switching does not use it).
     """
 
     def __init__(self, system: ControlAffine, safety: Set | Callable, backup: Callable, backup_set: Set | Callable,
                  horizon: float, dt: float, *, switching="ramp6", scale: float = 1.0, scale_b: float | None = None,
                  zeta: float = 0.3, delta: float = 1.0, integrator: str = "rk4", interpolate: int = 1,
-                 domain=None, check_backup_set: bool = True):
+                 domain=None, check_backup_set: bool = True, params=None, param_range=None,
+                 rollout: NominalRollout | None = None):
         self.scale = _positive(scale, "scale")
         self.scale_b = self.scale if scale_b is None else _positive(scale_b, "scale_b")
         if isinstance(zeta, bool) or not isinstance(zeta, numbers.Real) or not np.isfinite(zeta) or zeta < 0:
@@ -133,10 +148,19 @@ class BlendingFilter(UsesBackupProblem, CompiledFilter):
         self.switching = switching
         self._lambda, self._uses_rate = self._switching_fn(switching)
         self.problem = BackupProblem(system, safety, backup, backup_set, horizon, dt, integrator=integrator,
-                                     domain=domain, check_backup_set=check_backup_set)
-        self.values = sbi_value_fn(self._f_cl, self.safety, self.backup_set, self.dt, self.steps, self.integrator,
-                                   interpolate)  # interpolate: RK steps of c dt, h checked every dt (flow.dense_step)
+                                     domain=domain, check_backup_set=check_backup_set, params=params,
+                                     param_range=param_range, rollout=rollout)
+        self.param_spec = self.problem.params
+        self.interpolate = check_interpolate(interpolate, self.steps)  # RK steps of c dt, h checked every dt
         self._compile()
+
+    def values(self, x0, p=None):
+        """(h_{S_T}(x0) (17), h_b(phi_T(x0)) (14)), unnormalised: the least over disturbance vertices."""
+        pb = self.problem.bind(p)
+        one = lambda f_cl: sbi_value_fn(f_cl, pb.safety, pb.backup_set, self.dt, self.steps,  # noqa: E731
+                                        self.integrator, self.interpolate)(x0)
+        hs, hb = over_vertices(one, pb.f_cl, pb.vertices)
+        return jnp.min(hs), jnp.min(hb)
 
     def _switching_fn(self, switching):
         """(lambda(h, dhdt), whether it needs dh/dt)."""
@@ -159,18 +183,19 @@ class BlendingFilter(UsesBackupProblem, CompiledFilter):
             return (lambda h, d: jnp.exp(-3.0 * h / delta)), False  # (67): 1 - lambda_perf
         raise ValueError(f"switching must be one of {SWITCHINGS} or a callable (h, dhdt) -> lambda, got {switching!r}")
 
-    def _h_scaled(self, x0):
-        hs, hb = self.values(x0)
+    def _h_scaled(self, x0, p=None):
+        hs, hb = self.values(x0, p)
         return jnp.minimum(hs / self.scale, hb / self.scale_b), hs, hb
 
-    def _step(self, x, u_des):
-        s = self.system
+    def _step(self, x, u_des, p=None):
+        pb = self.problem.bind(p)
+        s = pb.system
         ud = s.clip(u_des)
-        ub = s.clip(self.backup(x))
+        ub = s.clip(pb.backup(x))
         if self._uses_rate:  # one tangent direction f(x) + g(x) u_des through the rollout
-            (H, hs, hb), (dH, _, _) = jax.jvp(self._h_scaled, (x,), (s.dynamics(x, ud),))
+            (H, hs, hb), (dH, _, _) = jax.jvp(lambda y: self._h_scaled(y, p), (x,), (s.dynamics(x, ud),))
         else:
-            (H, hs, hb), dH = self._h_scaled(x), jnp.zeros(())
+            (H, hs, hb), dH = self._h_scaled(x, p), jnp.zeros(())
         h = jnp.maximum(H, 0.0)
         lam = jnp.clip(self._lambda(h, dH), 0.0, 1.0)
         finite = jnp.isfinite(H) & jnp.isfinite(dH) & jnp.isfinite(lam) & jnp.all(jnp.isfinite(ub))
@@ -179,6 +204,7 @@ class BlendingFilter(UsesBackupProblem, CompiledFilter):
         u = into_box(jnp, u, jnp.asarray(s.u_min), jnp.asarray(s.u_max))
         status = jnp.where(finite, FilterStatus.OK, FilterStatus.FALLBACK_NONFINITE)
         return u, FilterInfo(
-            status=jnp.asarray(status, jnp.int32), slack=lam, h_min=hs, h_backup_end=hb,
+            status=jnp.asarray(status, jnp.int32), slack=jnp.zeros(()), h_min=hs, h_backup_end=hb,
             n_active=jnp.int32(0), qp_iterations=jnp.int32(0), u_backup=ub,
+            extra=BlendingExtra(weight=lam, h=H, dhdt=dH),
         )

@@ -2,24 +2,54 @@
 
 from __future__ import annotations
 
-from typing import Callable
+from typing import Callable, NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..params import bind, is_parametric, param_spec
 from ..sets import Set, as_set
 from ..systems import ControlAffine
 from .base import Assembly, QPFilter, class_k
 
 
-def _fallback_law(system: ControlAffine, backup):
+class RelaxedCBFExtra(NamedTuple):
+    """info.extra of the relaxed CBF filter (11)."""
+
+    barrier_gain: jax.Array  # the gain a chosen by QP (11) (0 under fallback)
+
+
+def _fallback(system: ControlAffine, backup, x, p):
+    """u_b(x) clipped into U, or the centre of U without a backup law."""
     if backup is None:
-        mid = 0.5 * (system.u_min + system.u_max)
-        return lambda x: jnp.asarray(mid)
-    return lambda x: system.clip(backup(x))
+        return jnp.asarray(0.5 * (system.u_min + system.u_max))
+    return system.clip(bind(backup, p)(x))
 
 
-class ExplicitCBFFilter(QPFilter):
+class _ExplicitBase(QPFilter):
+    """What both CBF-QP filters share: the set, the per-call parameters, the Lie derivatives at x."""
+
+    def _setup(self, system: ControlAffine, safety, backup, params) -> None:
+        self.system = system
+        self.safety = as_set(safety, system.n)
+        self.backup = backup
+        self.param_spec = param_spec(params)
+        if self.param_spec is None and any(is_parametric(o) for o in (system, self.safety, backup) if o is not None):
+            raise ValueError("the system, safety set or backup law takes per-call parameters (x, p): give the "
+                             "filter params=<an example pytree of them>")
+        if self.param_spec is not None:  # shapes of the parametric parts, for the example
+            bind(system, self.param_spec.example).check()
+            self.safety.bind(self.param_spec.example).num_constraints
+
+    def _lie(self, x, p):
+        """(h, L_f h, L_g h) at x for parameters p."""
+        s, safety = bind(self.system, p), self.safety.bind(p)
+        h, J = safety.h(x), safety.jacobian(x)  # (N,), (N, n)
+        return h, J @ s.f(x), J @ s.g(x)
+
+
+class ExplicitCBFFilter(_ExplicitBase):
     """min |u - u_des|^2 s.t. L_f h_i + L_g h_i u + alpha(h_i) >= 0 (8), u in U: QP (10).
 
     ``safety`` must be a control invariant set for the guarantee. On an
@@ -27,50 +57,42 @@ class ExplicitCBFFilter(QPFilter):
     else the centre of U, and info.status says so.
     """
 
-    def __init__(self, system: ControlAffine, safety: Set | Callable, *, alpha=1.0, backup=None, qp="auto"):
-        self.system = system
-        self.safety = as_set(safety, system.n)
+    def __init__(self, system: ControlAffine, safety: Set | Callable, *, alpha=1.0, backup=None, qp="auto",
+                 params=None):
+        self._setup(system, safety, backup, params)
         self.alpha = class_k(alpha)
-        self._fallback = _fallback_law(system, backup)
         self._init_qp(qp, system.m)
 
-    def _assemble(self, x, u_des):
+    def _assemble(self, x, u_des, p=None):
         s = self.system
-        h = self.safety.h(x)
-        J = self.safety.jacobian(x)  # (N, n)
-        Lf = J @ s.f(x)
-        Lg = J @ s.g(x)
+        h, Lf, Lg = self._lie(x, p)
         return Assembly(
             H=jnp.eye(s.m), c=-u_des, A=Lg, l=-(Lf + self.alpha(h)),
             lb=jnp.asarray(s.u_min), ub=jnp.asarray(s.u_max),
-            u_fallback=self._fallback(x), h_min=jnp.min(h), h_backup_end=jnp.asarray(jnp.inf),
+            u_fallback=_fallback(s, self.backup, x, p), h_min=jnp.min(h), h_backup_end=jnp.asarray(jnp.inf),
         )
 
 
-class RelaxedCBFFilter(QPFilter):
+class RelaxedCBFFilter(_ExplicitBase):
     """QP (11): min |u - u_des|^2 + M a^2 s.t. L_f h_i + L_g h_i u + a h_i >= 0, a >= 0, u in U.
 
     The barrier gain a is a decision variable, so the QP stays feasible
     wherever the sub-tangentiality condition can be met; the chosen gain is
-    reported in ``info.slack``. Decision variables: m + 1 (default solver daqp).
+    reported in ``info.extra.barrier_gain`` (info.slack stays 0: the rows of
+    (11) hold exactly). Decision variables: m + 1 (default solver daqp).
     """
 
     def __init__(self, system: ControlAffine, safety: Set | Callable, *, M: float = 100.0,
-                 backup=None, qp="auto", a_max: float = 1e6):
+                 backup=None, qp="auto", a_max: float = 1e6, params=None):
         if not np.isfinite(M) or M <= 0:
             raise ValueError(f"relaxation weight M must be positive, got {M}")
-        self.system = system
-        self.safety = as_set(safety, system.n)
+        self._setup(system, safety, backup, params)
         self.M, self.a_max = float(M), float(a_max)
-        self._fallback = _fallback_law(system, backup)
         self._init_qp(qp, system.m + 1)
 
-    def _assemble(self, x, u_des):
+    def _assemble(self, x, u_des, p=None):
         s = self.system
-        h = self.safety.h(x)
-        J = self.safety.jacobian(x)
-        Lf = J @ s.f(x)
-        Lg = J @ s.g(x)
+        h, Lf, Lg = self._lie(x, p)
         m = s.m
         H = jnp.diag(jnp.concatenate([jnp.ones(m), jnp.full(1, self.M)]))
         return Assembly(
@@ -78,9 +100,8 @@ class RelaxedCBFFilter(QPFilter):
             A=jnp.concatenate([Lg, h[:, None]], 1), l=-Lf,
             lb=jnp.concatenate([jnp.asarray(s.u_min), jnp.zeros(1)]),
             ub=jnp.concatenate([jnp.asarray(s.u_max), jnp.full(1, self.a_max)]),
-            u_fallback=self._fallback(x), h_min=jnp.min(h), h_backup_end=jnp.asarray(jnp.inf),
+            u_fallback=_fallback(s, self.backup, x, p), h_min=jnp.min(h), h_backup_end=jnp.asarray(jnp.inf),
         )
 
-    def _slack(self, status, slack, z):
-        # the barrier gain a chosen by QP (11) is this filter's relaxation
-        return jnp.where(status == 0, z[self.system.m], 0.0)
+    def _extra(self, xp, status, z):
+        return RelaxedCBFExtra(xp.where(status == 0, z[self.system.m], 0.0))

@@ -34,21 +34,15 @@ import jax.numpy as jnp
 from ..flow import time_to_safety
 from ..problem import BackupProblem, UsesBackupProblem
 from ..qp import get_backend
+from ..rollouts import DisturbanceVertices, NominalRollout
 from ..sets import Set
 from ..systems import ControlAffine
-from .base import Assembly, FilterInfo, FilterStatus, QPFilter, _finish, class_k, into_box, prepare
+from .base import Assembly, FilterStatus, QPFilter, _finish, class_k, into_box, prepare
 
 
-class FiniteTimeInfo(NamedTuple):
-    """FilterInfo's fields plus the time-to-safety diagnostics."""
+class FiniteTimeExtra(NamedTuple):
+    """info.extra of the finite-time filter: the time-to-safety diagnostics."""
 
-    status: jax.Array
-    slack: jax.Array
-    h_min: jax.Array  # min of h_i over the backup rollout up to T_b
-    h_backup_end: jax.Array  # h_b at x_bar (0 when reached) or at x_T
-    n_active: jax.Array
-    qp_iterations: jax.Array
-    u_backup: jax.Array
     time_to_safety: jax.Array  # T_b(x0) (28); 0 in S_b; +inf if not reached within T
     cos_transversality: jax.Array  # cos~(x0) (34); 1 in S_b
     active_safety: jax.Array  # number of active (35a) rows
@@ -56,30 +50,36 @@ class FiniteTimeInfo(NamedTuple):
     active_transversality: jax.Array  # (35c) active (bool)
     in_backup_set: jax.Array
 
-    status_name = FilterInfo.status_name
-    fell_back = FilterInfo.fell_back
-
 
 class FiniteTimeFilter(UsesBackupProblem, QPFilter):
     """Time-to-safety filter (Sec. IV): keep x in the safe backward reachable set (32).
 
-    Same call contract as the other filters; ``info`` is a FiniteTimeInfo.
-    Needs an in-JAX QP backend ('interval' for one input, 'qpax' otherwise).
+    Same call contract as the other filters; ``info.extra`` is a
+    FiniteTimeExtra. Needs an in-JAX QP backend ('interval' for one input,
+    'qpax' otherwise). ``params``/``param_range`` as for ImplicitFilter;
+    ``rollout`` may be an ExactClosedLoop, not disturbance vertices (the event
+    time T_b would differ per vertex).
     """
 
     def __init__(self, system: ControlAffine, safety: Set | Callable, backup: Callable, backup_set: Set | Callable,
                  horizon: float, dt: float, *, alpha=1.0, beta=1.0, gamma=1.0, eps_b: float = 0.05,
                  epsilon="theorem1", integrator: str = "rk4", qp="auto", bisect_iters: int = 40, domain=None,
-                 check_backup_set: bool = True):
+                 check_backup_set: bool = True, params=None, param_range=None,
+                 rollout: NominalRollout | None = None):
         if not (0 < eps_b < 1):
             raise ValueError(f"eps_b must be in (0, 1), got {eps_b}")
         self.alpha, self.beta, self.gamma = class_k(alpha), class_k(beta), class_k(gamma)
         self.eps_b = float(eps_b)
         self.bisect_iters = int(bisect_iters)
+        if isinstance(rollout, DisturbanceVertices):
+            raise ValueError("FiniteTimeFilter does not take disturbance vertices (the time to safety differs per "
+                             "vertex); use ImplicitFilter or BlendingFilter, or rollout=ExactClosedLoop(...)")
         self.problem = BackupProblem(system, safety, backup, backup_set, horizon, dt, integrator=integrator,
-                                     domain=domain, check_backup_set=check_backup_set,
+                                     domain=domain, check_backup_set=check_backup_set, params=params,
+                                     param_range=param_range, rollout=rollout,
                                      invariant=False)  # S_b only has to be reached (Sec. IV)
-        if self.backup_set.num_constraints != 1:
+        self.param_spec = self.problem.params
+        if self.problem.samples()[0].backup_set.num_constraints != 1:
             raise ValueError("the finite-time filter needs a backup set given by ONE function h_b (Sec. IV-A)")
         self.margins = self.problem.margins(epsilon, self.dt)
         self.epsilon = self.margins.eps
@@ -89,37 +89,39 @@ class FiniteTimeFilter(UsesBackupProblem, QPFilter):
             raise ValueError("FiniteTimeFilter needs an in-JAX QP backend: qp='interval' (m = 1) or 'qpax'")
         self._init_qp(qp, system.m)
 
-    def _cos(self, y):
-        gh = jax.grad(lambda z: jnp.min(self.backup_set.h(z)))(y)
-        fy = self._f_cl(y)
-        return jnp.sum(gh * fy) / (jnp.linalg.norm(gh) * jnp.linalg.norm(fy) + 1e-300)
-
-    def _assemble(self, x0, u_des):
-        s = self.system
+    def _assemble(self, x0, u_des, p=None):
+        pb = self.problem.bind(p)
+        s, f_cl = pb.system, pb.f_cl
         m = s.m
         f0, g0 = s.f(x0), s.g(x0)
         D = jnp.concatenate([f0[:, None], g0], 1)  # (n, 1 + m)
-        h_b = self.backup_set.h
+        h_b = pb.backup_set.h
+
+        def cos(y):
+            gh = jax.grad(lambda z: jnp.min(h_b(z)))(y)
+            fy = f_cl(y)
+            return jnp.sum(gh * fy) / (jnp.linalg.norm(gh) * jnp.linalg.norm(fy) + 1e-300)
+
         xs, Vs, hb, T_b, reached, x_bar, V_bar, k_star = time_to_safety(
-            self._f_cl, h_b, x0, D, self.dt, self.steps, self.integrator, self.bisect_iters)
+            f_cl, h_b, x0, D, self.dt, self.steps, self.integrator, self.bisect_iters)
         in_bs = hb[0] >= 0
         # (35a): safety rows at the rollout steps before the event, and at x_bar
         X = jnp.concatenate([xs, x_bar[None]])
         V = jnp.concatenate([Vs, V_bar[None]])
         k = jnp.arange(self.steps + 2)
         use = jnp.where(in_bs, k == 0, (k < k_star) | (k == self.steps + 1))
-        h = jax.vmap(self.safety.h)(X)  # (K, N_s)
-        J = jax.vmap(self.safety.jacobian)(X)
+        h = jax.vmap(pb.safety.h)(X)  # (K, N_s)
+        J = jax.vmap(pb.safety.jacobian)(X)
         dh = jnp.sum(J[:, :, :, None] * V[:, None, :, :], axis=2)  # (K, N_s, 1 + m)
         a_s = jnp.where(use[:, None, None], dh[:, :, 1:], 0.0).reshape(-1, m)
         l_s = jnp.where(use[:, None], -(dh[:, :, 0] + self.alpha(h - self.epsilon)), -1.0).reshape(-1)
         # (35b): time to safety. grad T_b . [f0, g0] (31)
         ghb = jax.grad(lambda z: jnp.min(h_b(z)))(x_bar)
-        f_bar = self._f_cl(x_bar)
+        f_bar = f_cl(x_bar)
         tb = -(ghb @ V_bar) / jnp.sum(ghb * f_bar)  # (1 + m,)
         # (35c): d cos~ along the total derivative of x_bar: Q_bar v + f_cl(x_bar) (grad T_b . v)
         W = V_bar + f_bar[:, None] * tb[None, :]
-        cos_val, dcos = jax.vmap(lambda w: jax.jvp(self._cos, (x_bar,), (w,)), in_axes=1, out_axes=(None, 0))(W)
+        cos_val, dcos = jax.vmap(lambda w: jax.jvp(cos, (x_bar,), (w,)), in_axes=1, out_axes=(None, 0))(W)
         active_ft = ~in_bs & reached
         a_t = jnp.where(active_ft, -tb[1:], 0.0)
         l_t = jnp.where(active_ft, tb[0] - self.beta(self.horizon - T_b), -1.0)
@@ -137,13 +139,13 @@ class FiniteTimeFilter(UsesBackupProblem, QPFilter):
                   & (in_bs | ~reached | (jnp.all(jnp.isfinite(x_bar)) & jnp.all(jnp.isfinite(V_bar))
                                          & jnp.all(jnp.isfinite(tb)) & jnp.isfinite(cos_val)
                                          & jnp.all(jnp.isfinite(dcos)))))
-        ub0 = self.backup(x0)
+        ub0 = pb.backup(x0)
         return Assembly(H=jnp.eye(m), c=-u_des, A=A, l=l, lb=jnp.asarray(s.u_min), ub=jnp.asarray(s.u_max),
                         u_fallback=s.clip(ub0), h_min=h_min, h_backup_end=extra[4],
                         finite=finite & jnp.all(jnp.isfinite(ub0))), extra
 
-    def _step(self, x0, u_des):
-        asm, (T_b, cos_val, in_bs, reached, hb_end) = self._assemble(x0, u_des)
+    def _step(self, x0, u_des, p=None):
+        asm, (T_b, cos_val, in_bs, reached, hb_end) = self._assemble(x0, u_des, p)
         prep = prepare(asm, self.system.m)
         asm = prep.asm
         sol = self.qp.solve(asm.H, asm.c, asm.A, asm.l, asm.lb, asm.ub)
@@ -157,10 +159,7 @@ class FiniteTimeFilter(UsesBackupProblem, QPFilter):
         u = jnp.where(not_reached | lost | nonfinite, into_box(jnp, asm.u_fallback, asm.lb, asm.ub), u)
         resid = jnp.abs(asm.l - jnp.sum(asm.A * u, axis=1)) <= 1e-6
         n_rows = asm.A.shape[0] - 2
-        info = FiniteTimeInfo(
-            status=jnp.asarray(status, jnp.int32), slack=jnp.asarray(slack, jnp.float64), h_min=asm.h_min,
-            h_backup_end=hb_end, n_active=jnp.asarray(n_active, jnp.int32),
-            qp_iterations=jnp.asarray(sol.iterations, jnp.int32), u_backup=asm.u_fallback,
+        extra = FiniteTimeExtra(
             time_to_safety=T_b, cos_transversality=cos_val, active_safety=jnp.sum(resid[:n_rows]).astype(jnp.int32),
             active_time=resid[n_rows], active_transversality=resid[n_rows + 1], in_backup_set=in_bs)
-        return u, info
+        return u, self._info(jnp, asm._replace(h_backup_end=hb_end), status, slack, n_active, sol.iterations, extra)

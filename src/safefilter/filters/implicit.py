@@ -8,10 +8,10 @@ from typing import Callable
 import jax.numpy as jnp
 import numpy as np
 
-from ..analysis import integration_error
 from ..flow import check_interpolate, rollout_observe
 from ..problem import BackupProblem, UsesBackupProblem
 from ..qp import interval_relaxed_solve
+from ..rollouts import NominalRollout, over_vertices
 from ..sets import Box, Set
 from ..systems import ControlAffine, matvec
 from .base import Assembly, FilterStatus, QPFilter, class_k, into_box
@@ -121,7 +121,8 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
                  horizon: float, dt: float, *, alpha=1.0, alpha_b=None, epsilon="theorem1",
                  integrator: str = "rk4", stride: int = 1, interpolate: int = 1, qp="auto",
                  relax: float | None = None, max_slack: float = np.inf, integration_margin: bool | None = None,
-                 domain=None, check_backup_set: bool = True):
+                 domain=None, check_backup_set: bool = True, params=None, param_range=None,
+                 rollout: NominalRollout | None = None):
         if isinstance(stride, bool) or not isinstance(stride, numbers.Integral):
             raise ValueError(f"stride must be a positive integer, got {stride!r}")
         self.alpha = class_k(alpha)
@@ -132,7 +133,9 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
             raise ValueError(f"max_slack must be a number >= 0 (np.inf: any finite slack), got {max_slack!r}")
         self.relax, self.max_slack = relax, float(max_slack)
         self.problem = BackupProblem(system, safety, backup, backup_set, horizon, dt, integrator=integrator,
-                                     domain=domain, check_backup_set=check_backup_set)
+                                     domain=domain, check_backup_set=check_backup_set, params=params,
+                                     param_range=param_range, rollout=rollout)
+        self.param_spec = self.problem.params
         stride = int(stride)
         if stride < 1 or self.steps % stride:
             raise ValueError(f"stride must be a positive divisor of the {self.steps} rollout steps, got {stride}")
@@ -142,8 +145,7 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
         if integration_margin is None:  # auto: with the Theorem 1 margins, whenever the rollout is not fine RK4
             integration_margin = isinstance(epsilon, str) and (self.interpolate > 1 or integrator != "rk4")
         if integration_margin:
-            err = integration_error(system, self.safety, backup, self.horizon, self.dt, integrator,
-                                    self.interpolate, domain=domain)
+            err = self.problem.integration_error(self.interpolate)
             self.margins = self.margins._replace(eps=self.margins.eps + err, integration=err)
         self.epsilon = self.margins.eps
         # One input, exact solve, no relaxation: fold the rows into the interval as they are produced.
@@ -154,15 +156,19 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
     @property
     def num_constraint_rows(self) -> int:
         """Rows of (21): N_s (N_b + 1) + N_hb, input bounds not counted."""
-        return self.safety.num_constraints * (self.steps // self.stride + 1) + self.backup_set.num_constraints
+        b = self.problem.samples()[0]
+        rows = b.safety.num_constraints * (self.steps // self.stride + 1) + b.backup_set.num_constraints
+        return rows * (1 if b.vertices is None else b.vertices.shape[0])
 
-    def _assemble(self, x0, u_des):
-        s = self.system
-        g0, ub0 = s.g(x0), self.backup(x0)
+    def _assemble(self, x0, u_des, p=None):
+        pb = self.problem.bind(p)
+        s = pb.system
+        g0, ub0 = s.g(x0), pb.backup(x0)
         # Only the m directions g(x0) are propagated: with f(x0) + g(x0) u = f_cl(x0) + g(x0) (u - u_b(x0))
         # and Q(t) f_cl(x0) = f_cl(phi_t(x0)) (differentiate phi_t(phi_s(x0)) = phi_{t+s}(x0) in s),
         #   Q(t) (f(x0) + g(x0) u) = f_cl(x_t) + Q(t) g(x0) (u - u_b(x0)).
-        h_fn, J_fn, f_cl = self.safety.h, self.safety.jacobian, self._f_cl
+        # With disturbance vertices d_j the same holds for each field f_cl + d_j (and f0 + d_j).
+        h_fn, J_fn = pb.safety.h, pb.safety.jacobian
 
         def rows(h, J, dx, V, alpha):  # a u >= l with a = grad h Q g0, l = -(grad h Q f0 + alpha(h))
             a = jnp.sum(J[:, :, None] * V[None], axis=1)  # (N, m); not a dot: XLA CPU calls out for tiny dots
@@ -184,23 +190,27 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
                 return _interval_rows(r) if self._fold else r
 
         reduce = _interval_fold if self._fold else None
-        obs, (xT, VT) = rollout_observe(
-            f_cl, x0, g0, self.dt, self.steps, observe, self.stride, self.integrator, reduce, self.interpolate)
-        hb = self.backup_set.h(xT)
-        term = rows(hb, self.backup_set.jacobian(xT), f_cl(xT), VT, self.alpha_b(hb))  # rows of (21a)
+
+        def roll(f_cl):  # rows of (21b) along the rollout of f_cl, and of (21a) at its end
+            obs, (xT, VT) = rollout_observe(
+                f_cl, x0, g0, self.dt, self.steps, observe, self.stride, self.integrator, reduce, self.interpolate)
+            hb = pb.backup_set.h(xT)
+            return obs, xT, VT, hb, rows(hb, pb.backup_set.jacobian(xT), f_cl(xT), VT, self.alpha_b(hb))
+
+        obs, xT, VT, hb, term = over_vertices(roll, pb.f_cl, pb.vertices)  # vertices on a leading axis
         lb, ub = jnp.asarray(s.u_min), jnp.asarray(s.u_max)
         if self._fold:
             folded = [_interval_total(obs), _interval_total(_interval_rows(term))]
             h = folded[0][0]
-            _, lo, hi, bad = (op(p, q) for op, p, q in zip(_FOLD_OPS, *folded))
+            _, lo, hi, bad = (op(v, w) for op, v, w in zip(_FOLD_OPS, *folded))
             # the whole of (21) as the equivalent rows u >= lo, -u >= -hi, 0 u >= (infeasible ? bad : -1)
             A = jnp.array([[1.0], [-1.0], [0.0]])
             l = jnp.stack([jnp.maximum(lo, lb[0]), -jnp.minimum(hi, ub[0]),
                            jnp.where((bad > 0) | jnp.isnan(bad), bad, -1.0)])
         else:
             h, a, l = obs
-            A = jnp.concatenate([a.reshape(-1, s.m), term[1]], 0)
-            l = jnp.concatenate([l.reshape(-1), term[2]])
+            A = jnp.concatenate([a.reshape(-1, s.m), term[1].reshape(-1, s.m)], 0)
+            l = jnp.concatenate([l.reshape(-1), term[2].reshape(-1)])
         # NaN/inf in a state persists to x_T (each RK step adds to it), so the end of the rollout tells
         finite = jnp.all(jnp.isfinite(xT)) & jnp.all(jnp.isfinite(VT)) & jnp.all(jnp.isfinite(ub0))
         return Assembly(
@@ -208,12 +218,12 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
             u_fallback=s.clip(ub0), h_min=jnp.min(h), h_backup_end=jnp.min(hb), finite=finite,
         )
 
-    def _step(self, x0, u_des):
+    def _step(self, x0, u_des, p=None):
         if not self._fold:
-            return super()._step(x0, u_des)
+            return super()._step(x0, u_des, p)
         # One input, folded rows: the exact QP answer is clip(u_des, lo, hi); a
         # dedicated finish keeps the compiled call to a handful of ops.
-        asm = self._assemble(x0, u_des)
+        asm = self._assemble(x0, u_des, p)
         lo, hi, bad = asm.l[0], -asm.l[1], asm.l[2]
         finite = (jnp.isfinite(lo) & jnp.isfinite(hi) & jnp.isfinite(bad) & asm.finite
                   & ~jnp.isnan(asm.h_min) & ~jnp.isnan(asm.h_backup_end))
