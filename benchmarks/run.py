@@ -248,7 +248,7 @@ def main():
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     res = {"machine": machine(), "versions": versions(), "xla_tuning": sf.xla_tuning_status(),
-           "sync_dispatch": sf.sync_dispatch(), "cases": {},
+           "filter_dispatch": sf.filter_dispatch(), "cases": {},
            "cases_interp": {}}
     p = pendulum.make((3.0, 3.0))
     dt = 0.01
@@ -324,7 +324,7 @@ def report(res) -> str:
          "(the same pendulum T = 1 call measured 40-43 us in some processes and 50-55 us in others, same",
          "code, same hour); ratios against baselines measured in the same run are the stable figures.", "",
          f"Machine: {res['machine']}  ", f"Versions: {res['versions']}  ",
-         f"XLA CPU loop option: {res['xla_tuning']}  ", f"Synchronous CPU dispatch: {res['sync_dispatch']}  ", f"Peak RSS of the run: {res['peak_rss_MiB']:.0f} MiB", "",
+         f"XLA CPU loop option: {res['xla_tuning']}  ", f"Filter call dispatch: {res['filter_dispatch']}  ", f"Peak RSS of the run: {res['peak_rss_MiB']:.0f} MiB", "",
          "## Pendulum implicit filter, single state (RK4, dt = 0.01, all rollout points kept)", "",
          "| case | rows | median us | p99 us | kHz | first call (compile) s | NumPy/SciPy baseline median us | speed-up | max abs diff vs baseline |",
          "|---|---|---|---|---|---|---|---|---|"]
@@ -333,7 +333,7 @@ def report(res) -> str:
                  f"{r['baseline']['median_us']:.0f} | {_agreement(r)} |")
     L += ["", "Same filter with RK4 steps of 0.1 s and the constraint times in between (every 0.01 s, the same",
           "rows; eps plus the sampled integration error) from the steps' cubic Hermite interpolants (`interpolate=10`);",
-          "last column: the same in a process with JAX's default asynchronous CPU dispatch",
+          "last column: the same with the filter on JAX's default, asynchronous, CPU client",
           "(`SAFEFILTER_SYNC_DISPATCH=0`):", "",
           "| case | median us | p99 us | kHz | first call s | speed-up vs baseline | max abs diff vs baseline | async dispatch median us |",
           "|---|---|---|---|---|---|---|---|"]

@@ -1,4 +1,4 @@
-"""Process-level settings applied at import: the XLA CPU loop option and synchronous CPU dispatch."""
+"""Process-level settings: the XLA CPU loop option (applied at import) and how filter calls dispatch."""
 
 import os
 import subprocess
@@ -6,25 +6,67 @@ import sys
 
 import pytest
 
-PROBE = "import safefilter as sf; print(sf.xla_tuning_status().split()[0], sf.sync_dispatch())"
+# XLA option, process-wide sync dispatch, and how filter calls dispatch (the last builds the private client)
+PROBE = ("import safefilter as sf; print(sf.xla_tuning_status().split()[0], sf.sync_dispatch(), "
+         "sf.filter_dispatch().replace(' ', '_'))")
+ASYNC_OFF = "import jax; jax.config.update('jax_cpu_enable_async_dispatch', False); "
+JAX_FIRST = "import jax.numpy as jnp; jnp.zeros(1).block_until_ready(); "
+# a small implicit filter (no backup-set checks: only the compiled call matters), its outputs bit for bit,
+# and the process-wide dispatch setting after it ran
+FILTER = """
+import numpy as np, jax, safefilter as sf
+from safefilter.apps import pendulum as pd
+s = pd.system()
+b = sf.LinearBackup(np.array([[3.0, 3.0]])).saturated(s)
+f = sf.ImplicitFilter(s, pd.safety_set(), b, sf.Ellipsoid(np.eye(2), 0.05), 1.0, 0.01, epsilon=0.01,
+                      check_backup_set=False)
+outs = []
+for x in ([0.3, 0.1], [1.5, 1.0], [-2.0, 0.5], [3.0, 3.0]):
+    u, info = f(np.array(x), np.array([1.0]))
+    outs.append(np.concatenate([u, [info.status, info.h_min, info.h_backup_end]]))
+print(np.concatenate(outs).tobytes().hex(), sf.sync_dispatch(), sf.filter_dispatch().split()[0],
+      sf.xla_tuning_status().split()[0])
+"""
+OWN = "sync_(own_CPU_client)"
 
 
 def _run(code, **env):
     e = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "SAFEFILTER_XLA_TUNING",
                                                            "SAFEFILTER_SYNC_DISPATCH")}
     out = subprocess.run([sys.executable, "-c", code], env=e | env, capture_output=True, text=True, check=True)
-    return out.stdout.split()
+    return out.stdout.split(), out.stderr
 
 
-@pytest.mark.parametrize("env, expect", [
-    ({}, ["on", "True"]),
-    ({"SAFEFILTER_SYNC_DISPATCH": "0"}, ["on", "False"]),
-    ({"SAFEFILTER_XLA_TUNING": "0"}, ["off", "True"]),
+@pytest.mark.parametrize("code, env, expect", [
+    (PROBE, {}, ["on", "False", OWN]),  # the process keeps JAX's default (async); filters sync on their client
+    (ASYNC_OFF + PROBE, {}, ["on", "True", "sync_(process-wide:_jax_cpu_enable_async_dispatch_is_off)"]),
+    (PROBE, {"SAFEFILTER_SYNC_DISPATCH": "0"}, ["on", "False", "async_(SAFEFILTER_SYNC_DISPATCH=0)"]),
+    (PROBE, {"SAFEFILTER_XLA_TUNING": "0"}, ["off", "False", OWN]),
 ])
-def test_settings_applied_at_import_unless_opted_out(env, expect):
-    assert _run(PROBE, **env) == expect
+def test_settings_at_import_and_opt_outs(code, env, expect):
+    assert _run(code, **env)[0] == expect
 
 
-def test_nothing_changes_when_jax_was_initialised_first():
-    code = "import jax.numpy as jnp; jnp.zeros(1).block_until_ready(); " + PROBE
-    assert _run(code) == ["off", "False"]
+def test_jax_initialised_first_is_left_alone_and_warned():
+    out, err = _run(JAX_FIRST + FILTER)
+    assert out[1:] == ["False", "sync", "off"]
+    assert "XLA CPU loop tuning is off because JAX was initialised before safefilter was imported" in err
+
+
+def test_filter_results_identical_in_every_setting():
+    runs = [_run(FILTER, **env)[0] for env in ({}, {"SAFEFILTER_SYNC_DISPATCH": "0"}, {"SAFEFILTER_XLA_TUNING": "0"})]
+    runs.append(_run(ASYNC_OFF + FILTER)[0])
+    assert [r[1:] for r in runs] == [["False", "sync", "on"], ["False", "async", "on"], ["False", "sync", "off"],
+                                     ["True", "sync", "on"]]
+    assert len({r[0] for r in runs}) == 1
+
+
+def test_filter_call_runs_on_the_private_client_in_this_process(pend):
+    import numpy as np
+
+    import safefilter as sf
+
+    f = pend.filter(1.0, 0.01)
+    out = f._compiled(np.zeros(3))
+    assert sf.filter_dispatch() == "sync (own CPU client)" and not sf.sync_dispatch()
+    assert out.sharding == sf._config.filter_sharding()

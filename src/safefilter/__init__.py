@@ -4,14 +4,14 @@ Implements "A Scalable Safety Critical Control Framework for Nonlinear Systems"
 (Gurriet et al.): explicit/relaxed CBF-QP filters (10)-(11), the implicit
 filter on the safe backward image (21), SBI evaluation (14)-(17) and the
 Theorem 1 tightening. Filter math runs in JAX float64 (see _config.py for the
-float64 and XLA CPU settings and how they are applied).
+float64, XLA CPU and dispatch settings and how they are applied).
 """
 
 from ._config import _apply_xla_tuning
 
 _apply_xla_tuning()  # before anything initialises a JAX backend; speed only, opt out: SAFEFILTER_XLA_TUNING=0
 
-from ._config import ensure_x64, sync_dispatch, xla_tuning_status  # noqa: E402
+from ._config import ensure_x64, filter_dispatch, sync_dispatch, xla_tuning_status  # noqa: E402
 from .analysis import (Margins, SafeBackwardImage, SBIValues, SBRSValues, grid_2d, safe_backward_image,  # noqa: E402
                        safe_backward_reachable_set, theorem1_margins)
 from .backup import (InvarianceReport, LinearBackup, LyapunovReport, SaturatedBackup,  # noqa: E402
@@ -37,6 +37,6 @@ __all__ = [
     "ExplicitCBFFilter", "RelaxedCBFFilter", "ImplicitFilter", "FilterInfo", "FilterStatus",
     "FiniteTimeFilter", "FiniteTimeInfo", "BlendingFilter", "FaultTolerant", "safe_backward_reachable_set", "SBRSValues",
     "safe_backward_image", "SafeBackwardImage", "SBIValues", "grid_2d", "theorem1_margins", "Margins",
-    "simulate", "simulate_batch", "SimResult", "ensure_x64", "xla_tuning_status", "sync_dispatch", "optimal",
+    "simulate", "simulate_batch", "SimResult", "ensure_x64", "xla_tuning_status", "sync_dispatch", "filter_dispatch", "optimal",
     "verify", "run_campaign", "replay", "CampaignResult",
 ]

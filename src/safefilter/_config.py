@@ -1,7 +1,7 @@
-"""Process-level numerics settings: float64 and the XLA CPU loop option.
+"""Process-level numerics settings: float64, the XLA CPU loop option, CPU dispatch.
 
-Two settings matter for this library and both are global to a process, so they
-are handled deliberately here rather than silently:
+These settings matter for this library and all are global to a process, so
+they are handled deliberately here rather than silently:
 
 * **float64.** Filter math (sensitivities, tightening margins of order 1e-3) is
   done in float64. Importing ``safefilter`` does *not* change JAX's config;
@@ -17,13 +17,20 @@ are handled deliberately here rather than silently:
   yet*, ``safefilter`` appends it to ``XLA_FLAGS``. It changes speed only, not
   results. Opt out with ``SAFEFILTER_XLA_TUNING=0``. If JAX was already
   initialised, :func:`xla_tuning_status` reports it and filters warn once.
-* **Synchronous CPU dispatch.** By default JAX runs a CPU computation on a
-  worker thread and the caller waits for it; for a 20-40 us filter call that
-  hand-off costs ~6 us (BENCHMARKS.md: pendulum call 30.5 -> 24.1 us). At import,
-  if no JAX backend is initialised yet, ``safefilter`` sets
-  ``jax_cpu_enable_async_dispatch`` to False (read only when the CPU backend
-  starts). Results are unchanged; your own CPU computations then also run in
-  the calling thread. Opt out with ``SAFEFILTER_SYNC_DISPATCH=0``.
+* **Synchronous filter calls.** By default JAX runs a CPU computation on a
+  worker thread and the caller waits for it; for a 40-80 us filter call that
+  hand-off costs ~8 us (``benchmarks/dispatch.py``: 0 to 18%).
+  ``jax_cpu_enable_async_dispatch = False`` removes it, but it is read once,
+  when the CPU backend starts, and then holds for every JAX computation in
+  the process: a host program's JAX work stops overlapping with its own host
+  work (measured there: a 20 ms matmul dispatched before 10 ms of host I/O
+  takes 1.9x as long). So ``import safefilter`` leaves that setting alone,
+  and filters run their compiled call on a private synchronous CPU client
+  of their own (:func:`filter_sharding`; same results, bit for bit). It uses a JAX
+  internal (``jax._src.lib.xla_client.make_cpu_client``); where that is
+  missing, or the default backend is not the CPU, or with
+  ``SAFEFILTER_SYNC_DISPATCH=0``, filters use JAX's default device as any
+  jitted function does. :func:`filter_dispatch` tells which.
 """
 
 from __future__ import annotations
@@ -46,13 +53,9 @@ def _backends_initialized() -> bool:
 
 
 def _apply_xla_tuning() -> None:
-    """Append the loop option to XLA_FLAGS and make CPU dispatch synchronous, if JAX has not initialised yet."""
+    """At import, if JAX has not initialised yet: append the loop option to XLA_FLAGS."""
     if _backends_initialized():
         return
-    if os.environ.get("SAFEFILTER_SYNC_DISPATCH", "1") != "0":
-        import jax
-
-        jax.config.update("jax_cpu_enable_async_dispatch", False)
     if os.environ.get("SAFEFILTER_XLA_TUNING", "1") == "0":
         return
     flags = os.environ.get("XLA_FLAGS", "")
@@ -68,8 +71,44 @@ def _apply_xla_tuning() -> None:
     _state["applied_by_us"] = True
 
 
+def filter_sharding():
+    """Where filters' compiled calls run: the device of a private synchronous CPU client (made once), or None.
+
+    None (JAX's default device) with SAFEFILTER_SYNC_DISPATCH=0, when the
+    process already dispatches synchronously, when the default backend is not
+    the CPU, or when the JAX internal is missing (see the module docstring).
+    """
+    if "sharding" not in _state:
+        _state["sharding"], _state["dispatch"] = _make_filter_sharding()
+    return _state["sharding"]
+
+
+def _make_filter_sharding():
+    import jax
+
+    if os.environ.get("SAFEFILTER_SYNC_DISPATCH") == "0":
+        return None, "async (SAFEFILTER_SYNC_DISPATCH=0)"
+    if not jax.config.values["jax_cpu_enable_async_dispatch"]:
+        return None, "sync (process-wide: jax_cpu_enable_async_dispatch is off)"
+    if jax.default_backend() != "cpu":
+        return None, f"default device ({jax.default_backend()})"
+    try:
+        from jax._src.lib import xla_client
+
+        client = xla_client.make_cpu_client(asynchronous=False)
+        return jax.sharding.SingleDeviceSharding(client.devices()[0]), "sync (own CPU client)"
+    except Exception as e:  # pragma: no cover - the JAX internal moved
+        return None, f"async (no private CPU client: {type(e).__name__})"
+
+
+def filter_dispatch() -> str:
+    """How filter calls dispatch: 'sync (own CPU client)', or 'async (...)' etc. with why (module docstring)."""
+    filter_sharding()
+    return _state["dispatch"]
+
+
 def sync_dispatch() -> bool:
-    """True if JAX CPU dispatch is synchronous (see the module docstring)."""
+    """True if JAX CPU dispatch is synchronous process-wide (safefilter never sets it; see filter_dispatch)."""
     import jax
 
     return not jax.config.values["jax_cpu_enable_async_dispatch"]

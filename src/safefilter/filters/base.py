@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._config import ensure_x64, warn_if_untuned
+from .._config import ensure_x64, filter_sharding, warn_if_untuned
 from ..qp import QPResult, QPStatus, get_backend
 from ..systems import ControlAffine
 
@@ -270,9 +270,12 @@ class CompiledFilter:
         self._packer = Packer(fn, xu)
         self._fast_unpack = not self._host and self._packer.treedef == jax.tree.structure(
             (jnp.zeros(m), FilterInfo(*([0] * len(FilterInfo._fields)))))
-        # packed outputs, then a flag for non-finite input (checked inside the call: cheaper than in NumPy)
+        # packed outputs, then a flag for non-finite input (checked inside the call: cheaper than in NumPy);
+        # run on the private synchronous CPU client when there is one (_config.filter_sharding)
+        sh = filter_sharding()
         self._compiled = jax.jit(lambda xu: jnp.concatenate(
-            [Packer.pack(fn(xu)), jnp.where(jnp.all(jnp.isfinite(xu)), 0.0, 1.0)[None]]))
+            [Packer.pack(fn(xu)), jnp.where(jnp.all(jnp.isfinite(xu)), 0.0, 1.0)[None]]),
+            **({} if sh is None else {"in_shardings": sh, "out_shardings": sh}))
 
     def __new__(cls, *args, **kwargs):
         obj = super().__new__(cls)
