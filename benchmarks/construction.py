@@ -1,0 +1,198 @@
+"""Construction cost of the app filters, by phase (issue #11, "Construction cost").
+
+    taskset -c 0 .venv/bin/python benchmarks/construction.py [--runs 3] [--profile CASE]
+
+Every run is a fresh process (JAX caches compiles within one), cases
+alternate, and the table gives medians over runs. "build" is make() plus the
+filter constructor (margins and checks included), "compile" the first call.
+Each phase is a timing wrapper around one library function (inclusive time;
+"self" excludes the phases nested in it) and also counts the XLA backend
+compiles and the tracing/lowering time JAX reports while it runs.
+``--profile CASE`` prints the cProfile top functions of one build instead.
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import functools
+import json
+import pstats
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+CASES = ("pendulum", "segway", "pendulum_blending")
+# (module, attribute): the phases, wrapped where the caller looks them up
+PHASES = (
+    ("safefilter.apps.pendulum", "lyapunov_backup_set"),
+    ("safefilter.apps.segway", "lyapunov_backup_set"),
+    ("safefilter.apps.segway", "lqr"),
+    ("safefilter.problem", "_check_backup_law"),
+    ("safefilter.problem", "_slope_jump"),
+    ("safefilter.problem", "_check_backup_set"),
+    ("safefilter.problem", "check_backup_set_in_safety"),
+    ("safefilter.problem", "check_backup_set_invariance"),
+    ("safefilter.problem", "theorem1_margins"),
+    ("safefilter.filters.implicit", "integration_error"),
+    ("safefilter.filters.base.CompiledFilter", "_compile"),
+)
+OTHER = "rest of the build (outside the phases)"
+COMPILE_EVENTS = {"/jax/core/compile/backend_compile_duration": "xla",
+                  "/jax/core/compile/jaxpr_trace_duration": "trace",
+                  "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower"}
+
+
+class Phases:
+    """Inclusive/self seconds, calls and JAX compile work per wrapped function (nesting tracked)."""
+
+    def __init__(self) -> None:
+        self.stack: list[str] = [OTHER]
+        self.stats: dict[str, dict[str, float]] = {}
+        self.compiled: dict[str, dict[str, tuple[int, float]]] = {}  # phase -> jitted function -> (compiles, s)
+
+    def _row(self, name: str) -> dict[str, float]:
+        return self.stats.setdefault(name, {"calls": 0, "incl": 0.0, "self": 0.0, "xla": 0.0, "xla_n": 0,
+                                            "trace": 0.0, "lower": 0.0})
+
+    def wrap(self, name: str, fn: Callable) -> Callable:
+        @functools.wraps(fn)
+        def timed(*args, **kwargs):
+            self.stack.append(name)
+            t0 = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                dt = time.perf_counter() - t0
+                self.stack.pop()
+                row = self._row(name)
+                row["calls"] += 1
+                if name not in self.stack:  # recursion / re-entry counted once
+                    row["incl"] += dt
+                row["self"] += dt
+                if self.stack[-1] != OTHER:
+                    self._row(self.stack[-1])["self"] -= dt
+        return timed
+
+    def on_event(self, event: str, duration: float, fun_name: str = "?", **_) -> None:
+        kind = COMPILE_EVENTS.get(event)
+        if kind:
+            row = self._row(self.stack[-1])
+            row[kind] += duration
+            if kind == "xla":
+                row["xla_n"] += 1
+                n, t = self.compiled.setdefault(self.stack[-1], {}).get(fun_name, (0, 0.0))
+                self.compiled[self.stack[-1]][fun_name] = (n + 1, t + duration)
+
+    def install(self) -> None:
+        import importlib
+
+        import jax
+
+        jax.monitoring.register_event_duration_secs_listener(self.on_event)
+        for mod, attr in PHASES:
+            path = mod.split(".")
+            try:
+                owner = importlib.import_module(mod)
+            except ModuleNotFoundError:  # a class inside a module
+                owner = getattr(importlib.import_module(".".join(path[:-1])), path[-1])
+            setattr(owner, attr, self.wrap(attr, getattr(owner, attr)))
+
+
+def build(case: str):
+    """The filter of one case, built from scratch (make() included)."""
+    from safefilter.apps import pendulum, segway
+
+    if case == "pendulum":
+        return pendulum.make().filter(5.0, 0.01)
+    if case == "segway":
+        return segway.make().filter()
+    from safefilter.apps import pendulum_blending
+
+    return pendulum_blending.blending_filter(pendulum.make())
+
+
+def child(case: str) -> dict:
+    t0 = time.perf_counter()
+    import safefilter  # noqa: F401
+
+    t_import = time.perf_counter() - t0
+    ph = Phases()
+    ph.install()
+    t1 = time.perf_counter()
+    filt = build(case)
+    t_build = time.perf_counter() - t1
+    accounted = sum(r["self"] for r in ph.stats.values())
+    rest = ph._row(OTHER)
+    rest["incl"] = rest["self"] = t_build - accounted
+    ph.stack = ["first call"]
+    t2 = time.perf_counter()
+    filt.compile()
+    t_first = time.perf_counter() - t2
+    ph._row("first call")["incl"] = ph._row("first call")["self"] = t_first
+    return {"import": t_import, "build": t_build, "first_call": t_first, "phases": ph.stats, "compiled": ph.compiled}
+
+
+def profile(case: str, top: int = 30) -> None:
+    """cProfile of one build, then each phase's XLA compiles by jitted function (compiles, seconds)."""
+    import safefilter  # noqa: F401
+
+    ph = Phases()
+    ph.install()
+    pr = cProfile.Profile()
+    pr.enable()
+    build(case)
+    pr.disable()
+    pstats.Stats(pr).sort_stats("cumulative").print_stats(top)
+    for phase, funs in ph.compiled.items():
+        print(f"{phase}: " + ", ".join(f"{f} x{n} ({t:.2f} s)" for f, (n, t) in
+                                       sorted(funs.items(), key=lambda kv: -kv[1][1])))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--cases", nargs="+", default=list(CASES), choices=CASES)
+    ap.add_argument("--child", choices=CASES)
+    ap.add_argument("--profile", choices=CASES)
+    a = ap.parse_args()
+    if a.child:
+        print(json.dumps(child(a.child)))
+        return
+    if a.profile:
+        profile(a.profile)
+        return
+    runs: dict[str, list[dict]] = {c: [] for c in a.cases}
+    for r in range(a.runs):
+        for case in a.cases:
+            out = subprocess.run([sys.executable, "-W", "ignore", __file__, "--child", case], capture_output=True,
+                                 text=True, check=True, cwd=Path(__file__).parent.parent)
+            runs[case].append(json.loads(out.stdout.strip().splitlines()[-1]))
+        print(f"run {r + 1}/{a.runs} done", file=sys.stderr, flush=True)
+    med = lambda xs: float(np.median(xs))  # noqa: E731
+    print(f"Construction, median of {a.runs} fresh processes (s); command: "
+          f"`taskset -c 0 .venv/bin/python benchmarks/construction.py --runs {a.runs}`\n")
+    print("| case | import safefilter | build (make + filter) | first call (compile) |")
+    print("|---|---|---|---|")
+    for case, rs in runs.items():
+        print(f"| {case} | {med([r['import'] for r in rs]):.2f} | {med([r['build'] for r in rs]):.2f} | "
+              f"{med([r['first_call'] for r in rs]):.2f} |")
+    for case, rs in runs.items():
+        names = sorted({k for r in rs for k in r["phases"]}, key=lambda k: -med([r["phases"].get(k, {}).get(
+            "self", 0.0) for r in rs]))
+        print(f"\n{case}: phases (median s; self = without the nested phases; XLA = backend compiles inside,"
+              " trace/lower = JAX tracing and lowering inside)\n")
+        print("| phase | calls | inclusive | self | XLA compiles | XLA compile s | trace s | lower s |")
+        print("|---|---|---|---|---|---|---|---|")
+        for k in names:
+            g = lambda f: med([r["phases"].get(k, {}).get(f, 0.0) for r in rs])  # noqa: E731
+            print(f"| {k} | {g('calls'):.0f} | {g('incl'):.2f} | {g('self'):.2f} | {g('xla_n'):.0f} | "
+                  f"{g('xla'):.2f} | {g('trace'):.2f} | {g('lower'):.2f} |")
+
+
+if __name__ == "__main__":
+    main()
