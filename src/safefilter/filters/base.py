@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._config import ensure_x64, warn_if_untuned
+from .._config import ensure_x64, filter_sharding, warn_if_untuned
 from ..params import ParamSpec
 from ..qp import QPResult, QPStatus, get_backend
 from ..systems import ControlAffine
@@ -279,13 +279,17 @@ class CompiledFilter:
         self._packer = Packer(fn, xu, example)
         self._fast_unpack = not self._host and self._packer.treedef == jax.tree.structure(
             (jnp.zeros(m), FilterInfo(*([0] * 7))))
-        # packed outputs, then a flag for non-finite input (checked inside the call: cheaper than in NumPy)
+        # packed outputs, then a flag for non-finite input (checked inside the call: cheaper than in NumPy);
+        # run on the private synchronous CPU client when there is one (_config.filter_sharding)
         packed = lambda xu, p: jnp.concatenate(  # noqa: E731
             [Packer.pack(fn(xu, p)), jnp.where(jnp.all(jnp.isfinite(xu)), 0.0, 1.0)[None]])
+        sh = filter_sharding()
         if self.param_spec is None:
-            self._compiled = jax.jit(lambda xu: packed(xu, None))
+            where = {} if sh is None else {"in_shardings": sh, "out_shardings": sh}
+            self._compiled = jax.jit(lambda xu: packed(xu, None), **where)
         else:
-            self._compiled = jax.jit(packed)
+            where = {} if sh is None else {"in_shardings": (sh, sh), "out_shardings": sh}
+            self._compiled = jax.jit(packed, **where)
 
     def __new__(cls, *args, **kwargs):
         obj = super().__new__(cls)
