@@ -72,10 +72,43 @@ def sample_set(safety: Set, count: int, *, domain=None, seed: int = 0) -> np.nda
     lo, hi = _sampling_box(safety, domain)
     rng = np.random.default_rng(seed)
     X = lo + (hi - lo) * rng.random((count, lo.shape[0]))
-    inside = np.asarray(jax.vmap(lambda x: jnp.min(safety.h(x)) >= 0)(jnp.asarray(X)))
+    inside = np.asarray(sampled_map(lambda x: jnp.min(safety.h(x)) >= 0, X))
     if not inside.any():
         raise ValueError("no sample of the sampling box lies in the set: is the set empty?")
     return X[inside]
+
+
+CHUNK = 1024  # states per vmapped batch in sampled_map / sampled_max: bounded memory for sets of many components
+
+
+def _chunks(X, chunk: int):
+    """X (B, n) padded with its first row to whole chunks, shaped (B', chunk, n), and B."""
+    X = jnp.asarray(X)
+    total = X.shape[0]
+    chunk = max(1, min(chunk, total))
+    pad = (-total) % chunk
+    if pad:
+        X = jnp.concatenate([X, jnp.broadcast_to(X[:1], (pad,) + X.shape[1:])])
+    return X.reshape((-1, chunk) + X.shape[1:]), total
+
+
+def sampled_map(fn: Callable, X, chunk: int = CHUNK):
+    """fn at every row of X (one compiled call, vmapped in chunks of ``chunk``), stacked."""
+    Xc, total = _chunks(X, chunk)
+    out = jax.jit(lambda Z: jax.lax.map(jax.vmap(fn), Z))(Xc)
+    return jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:])[:total], out)
+
+
+def sampled_max(fn: Callable, X, chunk: int = CHUNK):
+    """max over the rows x of X of fn(x) (a pytree of arrays), in one compiled call; memory of one chunk."""
+    Xc, _ = _chunks(X, chunk)  # padding repeats a real row: the max is unchanged
+
+    def run(Z):
+        top = lambda xs: jax.tree.map(lambda a: jnp.max(a, axis=0), jax.vmap(fn)(xs))  # noqa: E731
+        step = lambda acc, xs: (jax.tree.map(jnp.maximum, acc, top(xs)), None)  # noqa: E731
+        return jax.lax.scan(step, top(Z[0]), Z[1:])[0]
+
+    return jax.tree.map(np.asarray, jax.jit(run)(Xc))
 
 
 class Margins(NamedTuple):
@@ -117,8 +150,7 @@ def max_backup_speed(system: ControlAffine, backup: Callable, safety: Set, *, sa
     """L_phi = sup over the safety set of |f(x) + g(x) u_b(x)|_2, eq. (22), by sampling x factor."""
     X = sample_set(safety, samples, domain=domain, seed=seed)
     f_cl = system.closed_loop(backup)
-    speeds = jax.vmap(lambda x: jnp.linalg.norm(f_cl(x)))(jnp.asarray(X))
-    return float(SAMPLED_SUP_FACTOR * jnp.max(speeds)), X.shape[0]
+    return float(SAMPLED_SUP_FACTOR * sampled_max(lambda x: jnp.linalg.norm(f_cl(x)), X)), X.shape[0]
 
 
 def lipschitz_constants(safety: Set, *, samples: int = 20000, domain=None, seed: int = 0) -> tuple[np.ndarray, bool]:
@@ -127,8 +159,7 @@ def lipschitz_constants(safety: Set, *, samples: int = 20000, domain=None, seed:
     if exact is not None:
         return np.asarray(exact, float), True
     X = sample_set(safety, samples, domain=domain, seed=seed + 1)
-    norms = jax.vmap(lambda x: jnp.linalg.norm(safety.jacobian(x), axis=1))(jnp.asarray(X))
-    return SAMPLED_SUP_FACTOR * np.asarray(jnp.max(norms, axis=0)), False
+    return SAMPLED_SUP_FACTOR * sampled_max(lambda x: jnp.linalg.norm(safety.jacobian(x), axis=1), X), False
 
 
 def theorem1_margins(system: ControlAffine, safety: Set, backup: Callable, eta: float, *, kind: str = "rate",
@@ -140,10 +171,9 @@ def theorem1_margins(system: ControlAffine, safety: Set, backup: Callable, eta: 
     safety = as_set(safety, system.n)
     L_h, exact = lipschitz_constants(safety, samples=samples, domain=domain, seed=seed)
     L_phi, count = max_backup_speed(system, backup, safety, samples=samples, domain=domain, seed=seed)
-    X = jnp.asarray(sample_set(safety, samples, domain=domain, seed=seed))
+    X = sample_set(safety, samples, domain=domain, seed=seed)
     f_cl = system.closed_loop(backup)
-    rates = jax.vmap(lambda x: jnp.abs(safety.jacobian(x) @ f_cl(x)))(X)
-    rate = SAMPLED_SUP_FACTOR * np.asarray(jnp.max(rates, axis=0))
+    rate = SAMPLED_SUP_FACTOR * sampled_max(lambda x: jnp.abs(safety.jacobian(x) @ f_cl(x)), X)
     rate = np.minimum(rate, L_h * L_phi)  # never looser than the paper's bound
     bound = rate if kind == "rate" else L_h * L_phi
     return Margins(bound * eta / 2.0, L_h, L_phi, float(eta), exact, count, rate, kind)
@@ -165,16 +195,19 @@ def integration_error(system: ControlAffine, safety: Set, backup: Callable, hori
     ensure_x64()
     f_cl = system.closed_loop(backup)
     steps = _steps(horizon, dt)
-    X = jnp.asarray(sample_set(safety, samples, domain=domain, seed=seed))
+    X = sample_set(safety, samples, domain=domain, seed=seed)
     D = jnp.zeros((system.n, 1))
-    h = jax.vmap(jax.vmap(safety.h))
-    ref = h(jax.vmap(lambda x: integrate(f_cl, x, dt / 4, 4 * steps, "rk4"))(X)[:, ::4])
-    got = h(jax.vmap(lambda x: rollout_observe(f_cl, x, D, dt, steps, lambda x, V, dx: x, 1, method,
-                                               interpolate=interpolate)[0])(X))
-    stays = np.asarray(jnp.all(jnp.isfinite(ref), axis=(1, 2)) & (jnp.min(ref, axis=(1, 2)) >= 0))
-    if not stays.any():
+
+    def error(x):  # (|h_i(x_k) - h_i(x_ref(t_k))| max over k, whether the reference stays in the safety set)
+        ref = jax.vmap(safety.h)(integrate(f_cl, x, dt / 4, 4 * steps, "rk4")[::4])
+        got = jax.vmap(safety.h)(rollout_observe(f_cl, x, D, dt, steps, lambda x, V, dx: x, 1, method,
+                                                 interpolate=interpolate)[0])
+        stays = jnp.all(jnp.isfinite(ref)) & (jnp.min(ref) >= 0)
+        return jnp.where(stays, jnp.max(jnp.abs(got - ref), axis=0), 0.0), stays
+
+    err, any_stays = sampled_max(error, X, chunk=256)
+    if not any_stays:
         raise ValueError("no sampled state's backup trajectory stays in the safety set: is the SBI empty?")
-    err = np.asarray(jnp.max(jnp.abs(got - ref)[stays], axis=(0, 1)))
     return SAMPLED_SUP_FACTOR * np.where(np.isfinite(err), err, np.inf)
 
 

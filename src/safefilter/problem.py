@@ -10,7 +10,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .analysis import Margins, _steps, check_domain, integration_error, sample_set, theorem1_margins
+from .analysis import (Margins, _steps, check_domain, integration_error, sample_set, sampled_map,
+                       theorem1_margins)
 from .backup import check_backup_set_in_safety, check_backup_set_invariance
 from .flow import INTEGRATORS
 from .params import ParamSpec, bind, is_parametric, param_spec
@@ -29,7 +30,7 @@ def _check_backup_law(system: ControlAffine, backup, safety: Set, domain) -> Non
     if shape != (system.m,):
         raise ValueError(f"backup law must return shape ({system.m},), got {shape}")
     X = sample_set(safety, 2000, domain=domain, seed=7)
-    U = np.asarray(jax.vmap(backup)(jnp.asarray(X)))
+    U = np.asarray(sampled_map(backup, X))
     if not np.all(np.isfinite(U)):
         raise ValueError("backup law returned NaN/inf on states of the safety set")
     if np.any(U < system.u_min - 1e-9) or np.any(U > system.u_max + 1e-9):
@@ -94,9 +95,9 @@ def _check_backup_set(backup_set: Set, safety: Set, n: int, domain=None) -> None
         raise ValueError("the backup set does not intersect the safety set (their bounding boxes are disjoint)")
     rng = np.random.default_rng(3)
     pts = [0.5 * (lo + hi), lo + (hi - lo) * rng.random((4096, n))]
-    X = jnp.asarray(np.vstack([np.atleast_2d(p) for p in pts]))
-    both = jax.vmap(lambda x: (jnp.min(backup_set.h(x)) >= 0) & (jnp.min(safety.h(x)) >= 0))(X)
-    if not bool(jnp.any(both)):
+    X = np.vstack([np.atleast_2d(p) for p in pts])
+    both = sampled_map(lambda x: (jnp.min(backup_set.h(x)) >= 0) & (jnp.min(safety.h(x)) >= 0), X)
+    if not bool(np.any(both)):
         raise ValueError(
             "the backup set does not intersect the safety set (no sampled state lies in both); "
             "the backup set must be a subset of the safety set"
