@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import safefilter as sf
-from safefilter.apps import pendulum_blending as pb
+from safefilter.apps.pendulum import blending as pb
 from safefilter.filters.base import FilterStatus
 from safefilter.filters.blending import BlendingFilter, _check_switching
 

@@ -1,4 +1,5 @@
-"""Architecture: no import cycles among the library's core modules (issue #11)."""
+"""Architecture (issue #11): no import cycles among all modules, apps included; the library reaches apps
+only through the registry."""
 
 import ast
 from pathlib import Path
@@ -6,9 +7,8 @@ from pathlib import Path
 import safefilter
 
 ROOT = Path(safefilter.__file__).parent
-# Apps are still imported by name from the CLI and verify (issue #11 item 4, apps behind a registry): until then
-# the package root, cli, verify and apps form one known cycle. Every other module must be outside any cycle.
-KNOWN = {"safefilter", "safefilter.cli", "safefilter.verify", "safefilter.verify.campaign", "safefilter.verify.cli"}
+#: What a library module (outside safefilter.apps) may import from the apps: the registry (and its package).
+REGISTRY = {"safefilter.apps", "safefilter.apps.registry"}
 
 
 def _modules():
@@ -72,9 +72,19 @@ def test_the_cycle_finder_finds_a_cycle():
     assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [{"a", "b", "c"}]
 
 
-def test_no_import_cycles_among_core_modules():
+def test_no_import_cycles():
     graph = _graph(_modules())
     assert "safefilter.problem" in graph["safefilter.filters.blending"]  # the graph sees relative imports
-    for comp in _cycles(graph):
-        core = {m for m in comp if m not in KNOWN and not m.startswith("safefilter.apps")}
-        assert not core, f"import cycle through {sorted(comp)}"
+    assert "safefilter.apps.pendulum.model" in graph["safefilter.apps.pendulum"]  # ... and the apps' modules
+    assert _cycles(graph) == []
+
+
+def test_library_reaches_apps_only_through_the_registry():
+    graph = _graph(_modules())
+    for m, targets in graph.items():
+        if m.startswith("safefilter.apps"):
+            continue
+        bad = {t for t in targets if t.startswith("safefilter.apps")} - REGISTRY
+        assert not bad, f"{m} imports {sorted(bad)}: look apps up in safefilter.apps.registry instead"
+    assert graph["safefilter.apps"] == set()  # the apps package imports no app (discovery is lazy)
+    assert not {t for t in graph["safefilter.apps.registry"] if t.startswith("safefilter.apps.")}

@@ -14,7 +14,7 @@ import equinox  # noqa: E402,F401
 import optax  # noqa: E402,F401
 
 import safefilter as sf  # noqa: E402
-from safefilter.apps import pendulum_optimal as po  # noqa: E402
+from safefilter.apps.pendulum import optimal as po  # noqa: E402
 from safefilter.flow import rk_step  # noqa: E402
 from safefilter.optimal import (grid_states, load_mlp_backup, save_mlp_backup, solve_dataset,  # noqa: E402
                                 solve_states)

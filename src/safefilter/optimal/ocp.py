@@ -51,22 +51,33 @@ def _casadi():
 # --------------------------------------------------------------------------- models
 # name -> (n, m, f(ca, x, u) -> casadi expression of x'). Models are named (not
 # passed as callables) so that settings stay picklable, hashable and JSON-able.
+# Apps register theirs when their package is imported (the pendulum's is
+# safefilter.apps.pendulum.model.casadi_rhs, the formula of its JAX system).
 
-def _pendulum(ca, x, u):
-    """theta'' = sin(theta) + u, x = [theta, theta_dot] (paper eq. (26))."""
-    return ca.vertcat(x[1], ca.sin(x[0]) + u[0])
-
-
-MODELS: dict[str, tuple[int, int, Callable]] = {"pendulum": (2, 1, _pendulum)}
+MODELS: dict[str, tuple[int, int, Callable]] = {}
 
 
 def register_model(name: str, n: int, m: int, f: Callable) -> None:
     """Add a model ``f(ca, x, u) -> x'`` (CasADi symbolic, ``ca`` is the casadi module).
 
     Register it at import time of a module the workers also import (the
-    process pool uses 'spawn'): the registry is per process.
+    process pool uses 'spawn'): the registry is per process. A model named
+    like an app is found without that: see model_spec.
     """
     MODELS[name] = (int(n), int(m), f)
+
+
+def model_spec(name: str) -> tuple[int, int, Callable]:
+    """(n, m, f) of the model ``name``. A name not registered yet is looked up in the app registry:
+    importing the app registers its model (so spawned workers find it too)."""
+    if name not in MODELS:
+        from ..apps import registry
+
+        if name in registry.names():
+            registry.get(name)
+    if name not in MODELS:
+        raise ValueError(f"unknown OCP model {name!r}; known: {sorted(MODELS)} (see register_model)")
+    return MODELS[name]
 
 
 @dataclass(frozen=True)
@@ -98,9 +109,7 @@ class OCPSettings:
         for name in ("u_max", "x_max", "P", "center", "R", "Q", "guess_K"):
             object.__setattr__(self, name, tup(getattr(self, name)))
         object.__setattr__(self, "extra", tuple((str(k), v) for k, v in self.extra))
-        if self.model not in MODELS:
-            raise ValueError(f"unknown OCP model {self.model!r}; known: {sorted(MODELS)} (see register_model)")
-        n, m, _ = MODELS[self.model]
+        n, m, _ = model_spec(self.model)
         if not (self.horizon > 0 and self.intervals >= 1 and self.substeps >= 1):
             raise ValueError("horizon must be > 0, intervals and substeps >= 1")
         if len(self.u_max) != m or len(self.R) != m:
@@ -114,11 +123,11 @@ class OCPSettings:
 
     @property
     def n(self) -> int:
-        return MODELS[self.model][0]
+        return model_spec(self.model)[0]
 
     @property
     def m(self) -> int:
-        return MODELS[self.model][1]
+        return model_spec(self.model)[1]
 
     @property
     def dt(self) -> float:
@@ -174,7 +183,7 @@ class BackupOCP:
     def __init__(self, settings: OCPSettings):
         ca = _casadi()
         self.settings = s = settings
-        n, m, f = MODELS[s.model]
+        n, m, f = model_spec(s.model)
         self.n, self.m = n, m
         N, M = s.intervals, s.substeps
         h = s.dt / M

@@ -64,16 +64,19 @@ class CampaignSetup:
 
 def sbi_sampler(system, safety, backup, backup_set, horizon: float, dt: float, lower, upper,
                 margin: float = 1e-3, chunk: int = 1024):
-    """Uniform states in the box [lower, upper] accepted when both SBI values (17), (14) exceed ``margin``."""
-    from ..analysis import safe_backward_image
+    """Uniform states in the box [lower, upper] accepted when both SBI values (17), (14) exceed ``margin``.
+
+    The SBI evaluator is built (and compiled, on the first draw) once per sampler and reused by every draw."""
+    from ..analysis import SafeBackwardImage
 
     lower, upper = np.asarray(lower, float), np.asarray(upper, float)
+    sbi = SafeBackwardImage(system, safety, backup, backup_set, horizon, dt, chunk=256)
 
     def sample(rng: np.random.Generator, count: int) -> np.ndarray:
         out, got, tries = [], 0, 0
         while got < count:
             X = lower + (upper - lower) * rng.random((chunk, lower.shape[0]))
-            v = safe_backward_image(system, safety, backup, backup_set, horizon, dt, X, chunk=256)
+            v = sbi(X)
             ok = (np.asarray(v.h_trajectory) > margin) & (np.asarray(v.h_backup_end) > margin)
             out.append(X[ok])
             got += int(ok.sum())
@@ -85,66 +88,21 @@ def sbi_sampler(system, safety, backup, backup_set, horizon: float, dt: float, l
     return sample
 
 
-def pendulum_setup(horizon: float = 5.0, dt: float = 0.01, margin: float = 1e-3, **filter_kw) -> CampaignSetup:
-    """Pendulum (Sec. III-C); plant parameters: gravity term a and input gain b in
-    theta'' = a sin(theta) + b u."""
-    from ..apps import pendulum
-
-    p = pendulum.make()
-    filt = p.filter(horizon, dt, **filter_kw)
-
-    def plant(x, u, theta):
-        return jnp.array([x[1], theta[0] * jnp.sin(x[0]) + theta[1] * u[0]])
-
-    sample = sbi_sampler(p.system, p.safety, p.backup, p.backup_set, horizon, dt, p.safety.lower, p.safety.upper,
-                         margin)
-    return CampaignSetup("pendulum", p.system, filt, plant, 2, sample, ("gravity", "input_gain"),
-                         {"horizon": horizon, "dt": dt, "safety": p.safety})
-
-
-SEGWAY_MISMATCH = ("mb", "Jw", "K", "mu_v")
-
-
-def segway_setup(horizon: float = 1.0, dt: float = 0.01, margin: float = 1e-3, v_max: float = 1.0,
-                 w_max: float = 1.0, **filter_kw) -> CampaignSetup:
-    """Segway (Sec. VII-A); plant parameters scaled under mismatch: body mass, wheel inertia, motor
-    gain, viscous friction (segway.params). Initial velocities sampled in |v| <= v_max, |psi_dot| <= w_max."""
-    from ..apps import segway
-
-    seg = segway.make()
-    filt = seg.filter(horizon, dt, **filter_kw)
-    base = seg.params
-
-    def plant(x, u, theta):
-        P = segway.params(**{k: getattr(base, k) for k in base.__dataclass_fields__ if k not in SEGWAY_MISMATCH},
-                          **{k: getattr(base, k) * theta[i] for i, k in enumerate(SEGWAY_MISMATCH)})
-        return segway.drift(x, P) + segway.input_matrix(x, P)[:, 0] * u[0]
-
-    lo, hi = seg.safety.bounds()
-    lo, hi = lo.copy(), hi.copy()
-    lo[1], hi[1], lo[3], hi[3] = -v_max, v_max, -w_max, w_max
-    sample = sbi_sampler(seg.system, seg.safety, seg.backup, seg.backup_set, horizon, dt, lo, hi, margin)
-    return CampaignSetup("segway", seg.system, filt, plant, len(SEGWAY_MISMATCH), sample, SEGWAY_MISMATCH,
-                         {"horizon": horizon, "dt": dt, "safety": seg.safety})
-
-
 def as_setup(obj, **kw) -> CampaignSetup:
-    """A CampaignSetup from: a CampaignSetup; 'pendulum' / 'segway'; an apps bundle (pendulum.make(),
-    segway.make()); or a tuple (system, filt, sampler[, plant, n_params])."""
+    """A CampaignSetup from: a CampaignSetup; an app name ('pendulum', 'segway', any registered app);
+    an app bundle (pendulum.make(), segway.make()); or a tuple (system, filt, sampler[, plant, n_params])."""
+    from ..apps import registry
+
     if isinstance(obj, CampaignSetup):
         return obj
     if isinstance(obj, str):
-        if obj == "pendulum":
-            return pendulum_setup(**kw)
-        if obj == "segway":
-            return segway_setup(**kw)
-        raise ValueError(f"unknown app {obj!r}; choose 'pendulum' or 'segway'")
-    from ..apps import pendulum, segway
-
-    if isinstance(obj, pendulum.Pendulum):
-        return pendulum_setup(**kw)
-    if isinstance(obj, segway.Segway):
-        return segway_setup(**kw)
+        app = registry.get(obj)
+        if app.setup is None:
+            raise ValueError(f"app {obj!r} has no campaign setup")
+        return app.setup(**kw)
+    app = registry.for_bundle(obj)
+    if app is not None and app.setup is not None:
+        return app.setup(**kw)
     if isinstance(obj, tuple) and len(obj) in (3, 5):
         system, filt, sampler = obj[:3]
         if len(obj) == 5:
@@ -343,7 +301,7 @@ def run_campaign(app, *, trials: int = 1024, duration: float = 3.0, dt: float | 
                  setup_kw: dict | None = None) -> CampaignResult:
     """Run ``trials`` adversarial closed loops (split evenly over ``adversaries``) and report.
 
-    ``app``: 'pendulum', 'segway', an apps bundle, a CampaignSetup or (system, filt, sampler).
+    ``app``: a registered app's name ('pendulum', 'segway'), an app bundle, a CampaignSetup or (system, filt, sampler).
     ``dt``: control period (default: the filter's rollout step). ``noise``: std of the Gaussian
     measurement noise added to the state the filter sees (state units). ``delay``: the plant gets
     the previous step's filtered input. ``mismatch``: plant parameters scaled by 1 +/- mismatch
@@ -560,9 +518,11 @@ def replay(path, setup: CampaignSetup | None = None) -> dict:
     horizon and filter step; pass it for custom setups)."""
     d = dict(np.load(path, allow_pickle=False))
     if setup is None:
+        from ..apps import registry
+
         app = str(d["app"])
-        if app not in ("pendulum", "segway"):
-            raise ValueError(f"stored app {app!r} is not built in: pass the CampaignSetup")
+        if app not in registry.names(with_setup=True):
+            raise ValueError(f"stored app {app!r} is not a registered app with a campaign setup: pass the CampaignSetup")
         setup = as_setup(app, horizon=float(d["horizon"]), dt=float(d["filter_dt"]))
     steps = d["u_des"].shape[0]
     sim = _Sim(setup, float(d["dt"]), steps, bool(d["delay"]), int(d["substeps"]))

@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import inspect
 from pathlib import Path
 
-from ..cli import (checked, finite_float, nonnegative_float, nonnegative_int, positive_float, positive_int,
-                   unit_fraction, whole_steps)
+from ..apps import registry
+from ..cli_args import (checked, finite_float, nonnegative_float, nonnegative_int, positive_float, positive_int,
+                        unit_fraction, whole_steps)
 from .campaign import check_adversaries
 
 
@@ -22,7 +22,8 @@ def adversary_list(text: str) -> tuple:
 def add_parser(sub) -> argparse.ArgumentParser:
     """Add `verify` to an argparse subparsers object."""
     p = sub.add_parser("verify", help="verification campaign: adversarial closed loops inside the SBI")
-    p.add_argument("app", choices=["pendulum", "segway"], help="application")
+    apps = registry.names(with_setup=True)
+    p.add_argument("app", choices=apps, help=f"application (with a campaign setup): {', '.join(apps)}")
     p.add_argument("--trials", type=positive_int, default=1024,
                    help="trials, split over the adversaries (default 1024)")
     p.add_argument("--duration", type=positive_float, default=3.0, help="simulated time per trial [s] (default 3)")
@@ -47,11 +48,8 @@ def add_parser(sub) -> argparse.ArgumentParser:
 
 
 def _setup_default(app: str, name: str) -> float:
-    """The app setup's default horizon / filter step (pendulum_setup, segway_setup signatures)."""
-    from . import campaign
-
-    fn = {"pendulum": campaign.pendulum_setup, "segway": campaign.segway_setup}[app]
-    return float(inspect.signature(fn).parameters[name].default)
+    """The app's campaign default ``name`` (horizon, filter step dt), from its registry record."""
+    return float(registry.get(app).defaults[name])
 
 
 def check_verify_args(args) -> None:

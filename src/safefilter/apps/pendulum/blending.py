@@ -19,8 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..filters.blending import BlendingFilter
-from .pendulum import Pendulum, default_angles, draw_sbi_sets, make, sbi_grid
+from ...filters.blending import BlendingFilter
+from .figures import default_angles, draw_sbi_sets, sbi_grid
+from .model import Pendulum, make
 
 SCALE = 1.0
 SCALE_B_FRACTION = 0.5
@@ -39,7 +40,7 @@ def blending_filter(p: Pendulum, horizon: float = 5.0, dt: float = 0.01, switchi
 
 def run_from_rest(p: Pendulum, filt, angles, duration: float, dt: float):
     """Closed loops with u_des = 0 from (theta0, 0), all at once (simulate_batch)."""
-    from ..sim import simulate_batch
+    from ...sim import simulate_batch
 
     X0 = np.stack([np.asarray(angles, float), np.zeros(len(angles))], 1)
     steps = int(round(duration / dt))
@@ -48,7 +49,7 @@ def run_from_rest(p: Pendulum, filt, angles, duration: float, dt: float):
 
 def _panel(ax, p: Pendulum, res, horizon: float, title: str, sbi=None):
     """One Fig. 5-style panel: SBI, safety box, backup set, trajectories coloured by |u_act|."""
-    from .. import plot
+    from ... import plot
 
     draw_sbi_sets(ax, p, sbi if sbi is not None else sbi_grid(p, horizon, 0.01, 200), horizon)
     lc = None
@@ -80,7 +81,7 @@ def _angles(p: Pendulum, horizon: float, dt: float, angles):
 
 def figure9(out_dir, K=(3.0, 3.0), horizon: float = 5.0, dt: float = 0.01, duration: float = 10.0, angles=None):
     """Fig. 9: ramp switching (46), u_des = 0, from rest at several angles. Returns (path, summary)."""
-    from .. import plot
+    from ... import plot
 
     p = make(K)
     th = _angles(p, horizon, dt, angles)
@@ -95,7 +96,7 @@ def figure9(out_dir, K=(3.0, 3.0), horizon: float = 5.0, dt: float = 0.01, durat
 def figure10(out_dir, K=(3.0, 3.0), horizon: float = 5.0, dt: float = 0.01, duration: float = 10.0, angles=None,
              switchings=("ramp6", "damped")):
     """Fig. 10: the same runs under several switching functions, side by side. Returns (path, {name: summary})."""
-    from .. import plot
+    from ... import plot
 
     p = make(K)
     th = _angles(p, horizon, dt, angles)

@@ -29,7 +29,7 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
-from . import pendulum as pd
+from .model import make
 
 HORIZON = 5.0
 DT = 0.01
@@ -37,9 +37,9 @@ DT = 0.01
 
 def ocp_settings(p=None, horizon: float = HORIZON, **kw):
     """The backup OCP for the pendulum with the K = [3, 3] backup set as terminal set."""
-    from ..optimal import OCPSettings
+    from ...optimal import OCPSettings
 
-    p = pd.make((3.0, 3.0)) if p is None else p
+    p = make((3.0, 3.0)) if p is None else p
     return OCPSettings.for_pendulum(p, horizon, **kw)
 
 
@@ -56,7 +56,7 @@ def lqr_gain(R: float = 0.1, Q=(10.0, 1.0)) -> np.ndarray:
 def solve_grid(p, num: int, *, horizon: float = HORIZON, cache_dir=None, backend: str = "process",
                workers=None, chunk_size: int = 60, progress: bool = True, **kw):
     """OCP dataset on the num x num grid over the safety box (the grid of ``sbi_grid``)."""
-    from ..optimal import grid_states, solve_dataset
+    from ...optimal import grid_states, solve_dataset
 
     s = ocp_settings(p, horizon)
     X, Y, G = grid_states(s, num)
@@ -67,7 +67,7 @@ def solve_grid(p, num: int, *, horizon: float = HORIZON, cache_dir=None, backend
 
 def fit_backup(ds, p, *, steps: int = 10000, seed: int = 0, **kw):
     """MLP backup law fitted to the feasible OCP states of dataset ``ds``."""
-    from ..optimal import fit_mlp_backup
+    from ...optimal import fit_mlp_backup
 
     F = ds.feasible
     if F.sum() < 10:
@@ -78,7 +78,7 @@ def fit_backup(ds, p, *, steps: int = 10000, seed: int = 0, **kw):
 
 def _invariant_under(system, law, bset, horizon: float = 10.0, dt: float = 0.01, samples: int = 720) -> float:
     """min over t in [0, horizon] of h_b(phi_t(x)) from the boundary of the 2-D ellipsoid ``bset`` under ``law``."""
-    from ..flow import integrate
+    from ...flow import integrate
 
     a = np.linspace(0.0, 2 * np.pi, samples, endpoint=False)
     L = np.linalg.cholesky(np.linalg.inv(bset.P))
@@ -90,7 +90,7 @@ def _invariant_under(system, law, bset, horizon: float = 10.0, dt: float = 0.01,
 
 def mlp_backup_set(p, law):
     """(backup set, description) for the MLP law; see the module docstring, step 3."""
-    from ..backup import lyapunov_backup_set
+    from ...backup import lyapunov_backup_set
 
     bs_own, rep = lyapunov_backup_set(p.system, law, p.safety, np.zeros(2), P=p.backup_set.P)
     lin = p.backup_set
@@ -104,7 +104,7 @@ def mlp_backup_set(p, law):
 
 
 def sbi_values(p, backup, backup_set, G, horizon: float = HORIZON, dt: float = DT):
-    from ..analysis import safe_backward_image
+    from ...analysis import safe_backward_image
 
     v = safe_backward_image(p.system, p.safety, backup, backup_set, horizon, dt, G.reshape(-1, 2))
     return np.asarray(v.value).reshape(G.shape[:-1])
@@ -116,8 +116,8 @@ def figure8(out_path, p, X_ocp, Y_ocp, feasible, law, law_set, *, horizon: float
 
     Returns the areas (fractions of the safety box): on the OCP grid (all three, same points)
     and on the ``fine`` grid (the two SBIs)."""
-    from .. import plot
-    from ..analysis import grid_2d
+    from ... import plot
+    from ...analysis import grid_2d
 
     G_ocp = np.stack([X_ocp, Y_ocp], -1)
     V_lin_c = sbi_values(p, p.backup, p.backup_set, G_ocp, horizon, dt)
@@ -156,14 +156,14 @@ def demo(out_dir="out/optimal", grid: int = 30, full: bool = False, *, backend: 
     ``full``: the paper's 200 x 200 OCP grid (about 40000 solves, ~0.15 s each on one core;
     an hour on 2 cores, minutes on a cluster with ``backend="ray"``).
     """
-    from ..optimal import save_mlp_backup
+    from ...optimal import save_mlp_backup
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     num = 200 if full else int(grid)
     cache_dir = out / "ocp_cache" if cache_dir is None else Path(cache_dir)
     t0 = time.time()
-    p = pd.make((3.0, 3.0))
+    p = make((3.0, 3.0))
     X, Y, ds = solve_grid(p, num, cache_dir=cache_dir, backend=backend, workers=workers, progress=progress)
     law, rep = fit_backup(ds, p, steps=train_steps, progress=progress)
     weights = save_mlp_backup(out / "mlp_backup.eqx", law)

@@ -1,0 +1,122 @@
+"""Pendulum experiments of Sec. III-C: SBIs on grids (Figs. 3, 4) and closed loops under the filter (Fig. 5)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ...systems import ControlAffine
+from .model import Pendulum
+
+
+def sbi_grid(p: Pendulum, horizon: float, dt: float = 0.01, num: int = 200, progress: bool = False):
+    """SBI values on a num x num grid over the safety box; returns (X, Y, values, area fraction)."""
+    from ...analysis import grid_2d, safe_backward_image
+
+    X, Y, G = grid_2d(p.safety.lower, p.safety.upper, num)
+    vals = safe_backward_image(p.system, p.safety, p.backup, p.backup_set, horizon, dt, G, progress=progress)
+    V = np.asarray(vals.value)
+    return X, Y, V, float(np.mean(V >= 0))
+
+
+def figure_sbi(cases, out_path, title, dt=0.01, num=200, progress=True):
+    """Plot SBIs of several (label, Pendulum, horizon) cases; returns {label: area fraction}."""
+    from ... import plot
+
+    colors = ["tab:blue", "tab:green", "tab:orange", "tab:purple", "tab:brown", "tab:cyan"]
+    fig, ax = plot.figure()
+    areas = {}
+    for (label, p, T), c in zip(cases, colors):
+        X, Y, V, area = sbi_grid(p, T, dt, num, progress)
+        areas[label] = area
+        plot.draw_level_zero(ax, X, Y, V, c, f"SBI {label} ({100 * area:.1f}% of box)")
+    p0 = cases[0][1]
+    plot.draw_box(ax, p0.safety.lower, p0.safety.upper)
+    for label, p, _ in cases:
+        plot.draw_ellipse(ax, p.backup_set.P, p.backup_set.level, label=None, lw=1.0)
+    ax.plot([], [], color="k", lw=1.0, label="backup sets")
+    ax.set_xlabel(r"$\theta$ [rad]")
+    ax.set_ylabel(r"$\dot\theta$ [rad/s]")
+    ax.set_title(title)
+    ax.legend(loc="upper right", fontsize=8)
+    ax.set_aspect("equal")
+    plot.save(fig, out_path)
+    return areas
+
+
+def zero_velocity_extent(p: Pendulum, horizon: float, dt: float = 0.01, num: int = 801) -> float:
+    """Largest |theta| with theta_dot = 0 inside the SBI (for picking Fig. 5 initial states)."""
+    from ...analysis import safe_backward_image
+
+    th = np.linspace(0.0, np.pi, num)
+    G = np.stack([th, np.zeros_like(th)], 1)
+    inside = np.asarray(safe_backward_image(p.system, p.safety, p.backup, p.backup_set, horizon, dt, G).inside)
+    return float(th[np.argmin(inside)] if not inside.all() else np.pi) - (th[1] - th[0])
+
+
+def trajectory_figure(system: ControlAffine, filt, x0s, duration: float, dt: float, out_path, title: str,
+                      draw_sets, progress: bool = True, stop=None):
+    """Closed loops with u_des = 0 from each x0, coloured by |u_act| / u_max (Figs. 5, 7, 9, 10 style).
+
+    ``draw_sets(ax)`` draws the sets behind the trajectories; ``stop(x)`` (optional) ends the
+    drawn trajectory at the first state where it is true (e.g. the hard stop of Fig. 7).
+    Returns the SimResults (full length).
+    """
+    from ... import plot
+    from ...sim import simulate
+
+    fig, ax = plot.figure()
+    draw_sets(ax)
+    it = x0s
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(x0s, desc="trajectories", unit="run")
+    results = []
+    for x0 in it:
+        r = simulate(system, filt, np.asarray(x0, dtype=np.float64), duration, dt)
+        end = len(r.x)
+        if stop is not None:
+            hits = [k for k in range(len(r.x)) if stop(r.x[k])]
+            end = hits[0] + 1 if hits else end
+            if hits:
+                ax.plot(*r.x[hits[0], :2], "k.", ms=8)
+        lc = plot.colored_trajectory(ax, r.x[:end], r.u[:end - 1], system.u_max[0])
+        results.append(r)
+    fig.colorbar(lc, ax=ax, label=r"$|u_{act}| / u_{max}$")
+    ax.set_xlabel(r"$\theta$ [rad]")
+    ax.set_ylabel(r"$\dot\theta$ [rad/s]")
+    ax.set_title(title)
+    ax.legend(loc="upper right", fontsize=8)
+    plot.save(fig, out_path)
+    return results
+
+
+def default_angles(p: Pendulum, horizon: float, dt: float = 0.01, count: int = 9) -> np.ndarray:
+    """Initial angles (at rest) spread over 95 % of the SBI's zero-velocity extent."""
+    a = zero_velocity_extent(p, horizon, dt)
+    return np.linspace(-0.95 * a, 0.95 * a, count)
+
+
+def draw_sbi_sets(ax, p: Pendulum, sbi, horizon: float):
+    """SBI contour (from ``sbi_grid``), safety box and backup ellipse, equal axes."""
+    from ... import plot
+
+    X, Y, V, _ = sbi
+    plot.draw_level_zero(ax, X, Y, V, "tab:blue", f"SBI (T = {horizon:g})")
+    plot.draw_box(ax, p.safety.lower, p.safety.upper)
+    plot.draw_ellipse(ax, p.backup_set.P, p.backup_set.level)
+    ax.set_aspect("equal")
+
+
+def figure_trajectories(p: Pendulum, out_path, horizon=5.0, dt=0.01, duration=10.0, angles=None, progress=True,
+                        filt=None, title=None):
+    """Fig. 5 (or another filter's version with ``filt``): u_des = 0 from rest at several angles."""
+    filt = p.filter(horizon, dt) if filt is None else filt
+    angles = default_angles(p, horizon, dt) if angles is None else angles
+    sbi = sbi_grid(p, horizon, dt, 200)
+    x0s = [np.array([a, 0.0]) for a in angles]
+    return trajectory_figure(p.system, filt, x0s, duration, dt, out_path,
+                             title or f"u_des = 0, T = {horizon:g}, K = {list(p.K)}",
+                             lambda ax: draw_sbi_sets(ax, p, sbi, horizon), progress)
+
+
