@@ -34,6 +34,9 @@ def test_built_in_apps_are_discovered():
     assert registry.for_bundle(pendulum.make()).name == "pendulum"
     with pytest.raises(ValueError, match="unknown app 'nope'; choose from"):
         registry.get("nope")
+    from safefilter.verify import pendulum_setup  # the old name, now resolved through the registry
+
+    assert pendulum_setup is registry.get("pendulum").setup
 
 
 def test_cli_choices_come_from_the_registry():
