@@ -29,16 +29,16 @@ import numpy as np
 CASES = ("pendulum", "segway", "pendulum_blending")
 # (module, attribute): the phases, wrapped where the caller looks them up
 PHASES = (
-    ("safefilter.apps.pendulum", "lyapunov_backup_set"),
-    ("safefilter.apps.segway", "lyapunov_backup_set"),
-    ("safefilter.apps.segway", "lqr"),
+    ("safefilter.apps.pendulum.model", "lyapunov_backup_set"),
+    ("safefilter.apps.segway.model", "lyapunov_backup_set"),
+    ("safefilter.apps.segway.model", "lqr"),
     ("safefilter.problem", "_check_backup_law"),
     ("safefilter.problem", "_slope_jump"),
     ("safefilter.problem", "_check_backup_set"),
     ("safefilter.problem", "check_backup_set_in_safety"),
     ("safefilter.problem", "check_backup_set_invariance"),
     ("safefilter.problem", "theorem1_margins"),
-    ("safefilter.filters.implicit", "integration_error"),
+    ("safefilter.problem", "integration_error"),
     ("safefilter.filters.base.CompiledFilter", "_compile"),
 )
 OTHER = "rest of the build (outside the phases)"
@@ -104,27 +104,32 @@ class Phases:
 
 
 def build(case: str):
-    """The filter of one case, built from scratch (make() included)."""
+    """(the filter of one case built from scratch, seconds of that in make(): the backup set and model)."""
     from safefilter.apps import pendulum, segway
 
+    t0 = time.perf_counter()
+    app = segway.make() if case == "segway" else pendulum.make()
+    t_make = time.perf_counter() - t0
     if case == "pendulum":
-        return pendulum.make().filter(5.0, 0.01)
+        return app.filter(5.0, 0.01), t_make
     if case == "segway":
-        return segway.make().filter()
-    from safefilter.apps import pendulum_blending
+        return app.filter(), t_make
+    from safefilter.apps.pendulum import blending as pendulum_blending
 
-    return pendulum_blending.blending_filter(pendulum.make())
+    return pendulum_blending.blending_filter(app), t_make
 
 
-def child(case: str) -> dict:
+def child(case: str, cache: str | None = None) -> dict:
     t0 = time.perf_counter()
     import safefilter  # noqa: F401
 
+    if cache:
+        safefilter.enable_compilation_cache(cache)
     t_import = time.perf_counter() - t0
     ph = Phases()
     ph.install()
     t1 = time.perf_counter()
-    filt = build(case)
+    filt, t_make = build(case)
     t_build = time.perf_counter() - t1
     accounted = sum(r["self"] for r in ph.stats.values())
     rest = ph._row(OTHER)
@@ -134,7 +139,8 @@ def child(case: str) -> dict:
     filt.compile()
     t_first = time.perf_counter() - t2
     ph._row("first call")["incl"] = ph._row("first call")["self"] = t_first
-    return {"import": t_import, "build": t_build, "first_call": t_first, "phases": ph.stats, "compiled": ph.compiled}
+    return {"import": t_import, "build": t_build, "make": t_make, "filter": t_build - t_make, "first_call": t_first,
+            "phases": ph.stats, "compiled": ph.compiled}
 
 
 def profile(case: str, top: int = 30) -> None:
@@ -145,7 +151,7 @@ def profile(case: str, top: int = 30) -> None:
     ph.install()
     pr = cProfile.Profile()
     pr.enable()
-    build(case)
+    build(case)[0]
     pr.disable()
     pstats.Stats(pr).sort_stats("cumulative").print_stats(top)
     for phase, funs in ph.compiled.items():
@@ -159,28 +165,33 @@ def main() -> None:
     ap.add_argument("--cases", nargs="+", default=list(CASES), choices=CASES)
     ap.add_argument("--child", choices=CASES)
     ap.add_argument("--profile", choices=CASES)
+    ap.add_argument("--cache", default=None, help="persistent compilation cache folder (sf.enable_compilation_cache)"
+                    "; the first run of each case fills it, the table gives the later (warm) runs")
     a = ap.parse_args()
     if a.child:
-        print(json.dumps(child(a.child)))
+        print(json.dumps(child(a.child, a.cache)))
         return
     if a.profile:
         profile(a.profile)
         return
     runs: dict[str, list[dict]] = {c: [] for c in a.cases}
-    for r in range(a.runs):
+    for r in range(a.runs + (1 if a.cache else 0)):
         for case in a.cases:
-            out = subprocess.run([sys.executable, "-W", "ignore", __file__, "--child", case], capture_output=True,
-                                 text=True, check=True, cwd=Path(__file__).parent.parent)
+            cmd = [sys.executable, "-W", "ignore", __file__, "--child", case] + (["--cache", a.cache] if a.cache else [])
+            out = subprocess.run(cmd, capture_output=True, text=True, check=True, cwd=Path(__file__).parent.parent)
+            if a.cache and r == 0:
+                continue  # the cold run that fills the cache
             runs[case].append(json.loads(out.stdout.strip().splitlines()[-1]))
         print(f"run {r + 1}/{a.runs} done", file=sys.stderr, flush=True)
     med = lambda xs: float(np.median(xs))  # noqa: E731
-    print(f"Construction, median of {a.runs} fresh processes (s); command: "
-          f"`taskset -c 0 .venv/bin/python benchmarks/construction.py --runs {a.runs}`\n")
-    print("| case | import safefilter | build (make + filter) | first call (compile) |")
-    print("|---|---|---|---|")
+    warm = f" --cache {a.cache}" if a.cache else ""
+    print(f"Construction, median of {a.runs} fresh processes (s){', compilation cache warm' if warm else ''}; "
+          f"command: `taskset -c 0 .venv/bin/python benchmarks/construction.py --runs {a.runs}{warm}`\n")
+    print("| case | import safefilter | make() (model, backup set) | filter constructor | first call (compile) |")
+    print("|---|---|---|---|---|")
     for case, rs in runs.items():
-        print(f"| {case} | {med([r['import'] for r in rs]):.2f} | {med([r['build'] for r in rs]):.2f} | "
-              f"{med([r['first_call'] for r in rs]):.2f} |")
+        print(f"| {case} | {med([r['import'] for r in rs]):.2f} | {med([r['make'] for r in rs]):.2f} | "
+              f"{med([r['filter'] for r in rs]):.2f} | {med([r['first_call'] for r in rs]):.2f} |")
     for case, rs in runs.items():
         names = sorted({k for r in rs for k in r["phases"]}, key=lambda k: -med([r["phases"].get(k, {}).get(
             "self", 0.0) for r in rs]))

@@ -78,6 +78,13 @@ def main() -> None:
         filt = sf.ImplicitFilter(sys2, sf.Box([-1.0, -1.0], [1.0, 1.0]), backup2, sf.Ellipsoid(np.eye(2), 0.25),
                                  1.0, 0.05, epsilon=0.02, **kw)
         row[f"2-input integrator {name}"] = measure(filt, X2, U2, args.calls)
+    from safefilter.apps import segway
+
+    seg = segway.make()
+    lo, hi = seg.domain if seg.domain is not None else seg.safety.bounds()
+    X4 = lo + (hi - lo) * rng.random((2000, lo.shape[0]))
+    U4 = rng.uniform(seg.system.u_min, seg.system.u_max, (2000, seg.system.m))
+    row["segway T = 1 s"] = measure(seg.filter(), X4, U4, args.calls)
     print(json.dumps(row))
 
 

@@ -1,7 +1,7 @@
 """The scalable (blending) filter of Sec. VI on the pendulum: (45), safety, info, errors, conservativeness.
 
 Setup: pendulum.make((3, 3)), T = 5, dt = 0.01 for every closed loop (no coarser filter steps),
-normalisation of apps/pendulum_blending.py (scale = 1 rad, scale_b = level / 2).
+normalisation of apps/pendulum/blending.py (scale = 1 rad, scale_b = level / 2).
 """
 
 import jax

@@ -149,3 +149,27 @@ def ensure_x64() -> None:
             "before building filters (SAFEFILTER_X64=error forbids enabling it for you)."
         )
     jax.config.update("jax_enable_x64", True)
+
+
+def enable_compilation_cache(path: str | os.PathLike | None = None) -> str | None:
+    """Keep compiled XLA programs on disk, so a fresh process builds and compiles filters from the cache.
+
+    Building a filter compiles its checks, margins and call (1-10 s on one
+    core, BENCHMARKS.md "Construction"); with the cache a later process with
+    the same filter loads them instead. Process-wide (it is JAX's persistent
+    compilation cache, every compile of at least ``min_compile_time_secs`` 0.05),
+    so ``import safefilter`` does not turn it on: the CLI does, and so may you.
+    ``path`` defaults to $SAFEFILTER_CACHE_DIR or ~/.cache/safefilter/jax;
+    SAFEFILTER_COMPILATION_CACHE=0 turns it off. Returns the folder, or None when off.
+    """
+    import jax
+
+    if os.environ.get("SAFEFILTER_COMPILATION_CACHE", "1") == "0":
+        return None
+    folder = os.fspath(path or os.environ.get("SAFEFILTER_CACHE_DIR")
+                       or os.path.join(os.path.expanduser("~"), ".cache", "safefilter", "jax"))
+    os.makedirs(folder, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", folder)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.05)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    return folder

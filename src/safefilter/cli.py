@@ -75,6 +75,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    from ._config import enable_compilation_cache
+
+    enable_compilation_cache()  # later runs load the filters' compiled checks and calls from disk
     return args.func(args)
 
 

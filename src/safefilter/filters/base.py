@@ -14,6 +14,7 @@ from .._config import ensure_x64, filter_sharding, warn_if_untuned
 from ..params import ParamSpec
 from ..qp import QPResult, QPStatus, get_backend
 from ..systems import ControlAffine
+from .working_set import WorkingSetExtra, solve_on_working_set
 
 Array = jax.Array
 
@@ -379,21 +380,37 @@ class QPFilter(CompiledFilter):
         """(z, slack) of the relaxed QP on the unit rows, or None when the filter does not relax."""
         return None
 
+    working_set: int | None = None  # solve on a verified working set of this many rows per round (working_set.py)
+    working_set_rounds: int = 3
+
     def _step(self, x: Array, u_des: Array, p=None):
         m = self.system.m
         prep = prepare(self._assemble(x, u_des, p), m)
         asm = prep.asm
+        box = QPResult(prep.z_box, jnp.int32(QPStatus.SOLVED), jnp.int32(0))
         # the box-clipped target is the exact answer whenever it meets every row: no solve then (for one
         # state; under vmap lax.cond runs both branches and selects)
-        sol = jax.lax.cond(prep.z_box_ok, lambda: QPResult(prep.z_box, jnp.int32(QPStatus.SOLVED), jnp.int32(0)),
-                           lambda: _as_result(self.qp.solve(asm.H, asm.c, asm.A, asm.l, asm.lb, asm.ub)))
+        if self.working_set is None:
+            sol = jax.lax.cond(prep.z_box_ok, lambda: box,
+                               lambda: _as_result(self.qp.solve(asm.H, asm.c, asm.A, asm.l, asm.lb, asm.ub)))
+            rows = prep
+        else:
+            grow = lambda: solve_on_working_set(self.qp, prep, self.working_set, self.working_set_rounds,  # noqa
+                                                FEASIBILITY_TOL)
+            shape = jax.eval_shape(lambda: grow()[2])
+            skip = lambda: (box, WorkingSetExtra(jnp.int32(0), jnp.int32(0), jnp.bool_(True)),  # noqa: E731
+                            tuple(jnp.zeros(a.shape, a.dtype) for a in shape))
+            sol, ws_extra, (A_w, l_w) = jax.lax.cond(prep.z_box_ok, skip, grow)
+            rows = prep._replace(A_unit=A_w, l_unit=l_w)  # the relaxed QP is solved on the working set too
         relaxed = None
         if self.relaxes:  # the relaxed QP is solved only when the hard answer is not usable (as on the host)
             hard_ok = (sol.status == QPStatus.SOLVED) & _feasible(jnp, asm, prep.scale, sol.u)
             relaxed = jax.lax.cond(hard_ok, lambda: (jnp.zeros_like(asm.c), jnp.asarray(jnp.inf)),
-                                   lambda: tuple(jnp.asarray(v, jnp.float64) for v in self._relaxed(prep)))
+                                   lambda: tuple(jnp.asarray(v, jnp.float64) for v in self._relaxed(rows)))
+        # every row of the full QP is checked here, whatever the rows the solver saw
         u, status, slack, n_active, z = _finish(jnp, prep, sol.u, sol.status, m, relaxed, self.max_slack)
-        return u, self._info(jnp, asm, status, slack, n_active, sol.iterations, self._extra(jnp, status, z))
+        extra = self._extra(jnp, status, z) if self.working_set is None else ws_extra
+        return u, self._info(jnp, asm, status, slack, n_active, sol.iterations, extra)
 
     def _extra(self, xp, status, z):
         """info.extra: the filter's own diagnostics from the answer z (subclasses override)."""

@@ -10,7 +10,7 @@ import numpy as np
 
 from ..flow import check_interpolate, rollout_observe
 from ..problem import BackupProblem, UsesBackupProblem
-from ..qp import interval_relaxed_solve
+from ..qp import get_backend, interval_relaxed_solve
 from ..rollouts import NominalRollout, over_vertices
 from ..sets import Box, Set
 from ..systems import ControlAffine, matvec
@@ -110,6 +110,15 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
     units), used when s <= ``max_slack`` (status RELAXED). Relaxation gives up
     the guarantee by s: it is reported, never hidden.
 
+    With an in-JAX QP and m > 1 the QP is solved on a verified working set of
+    ``working_set`` rows per round (default 4 (m + 1)), grown by the most
+    violated rows at most ``working_set_rounds`` times; every row is checked
+    against the answer (filters/working_set.py; ``info.extra`` reports the
+    set's size and the rounds). ``params`` (an example pytree) makes every
+    call take ``params=p``, passed traced to whatever takes (x, p);
+    ``param_range`` declares the values the checks and margins cover
+    (problem.BackupProblem). ``rollout``: rollouts.py.
+
     At construction the backup set is sampled (boundary included): it must lie
     in the safety set and rollouts of u_b from it must stay in it over the
     horizon, else ValueError (``check_backup_set=False`` skips this). A
@@ -122,7 +131,7 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
                  integrator: str = "rk4", stride: int = 1, interpolate: int = 1, qp="auto",
                  relax: float | None = None, max_slack: float = np.inf, integration_margin: bool | None = None,
                  domain=None, check_backup_set: bool = True, params=None, param_range=None,
-                 rollout: NominalRollout | None = None):
+                 rollout: NominalRollout | None = None, working_set="auto", working_set_rounds: int = 3):
         if isinstance(stride, bool) or not isinstance(stride, numbers.Integral):
             raise ValueError(f"stride must be a positive integer, got {stride!r}")
         self.alpha = class_k(alpha)
@@ -151,7 +160,25 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
         # One input, exact solve, no relaxation: fold the rows into the interval as they are produced.
         self._fold = system.m == 1 and relax is None and qp in ("auto", "interval")
         self._pairs = _box_pairs(self.safety, self.epsilon)
+        self._set_working_set(working_set, working_set_rounds, qp, system.m)
         self._init_qp(qp, system.m)
+
+    def _set_working_set(self, working_set, rounds, qp, m: int) -> None:
+        """'auto': 4 (m + 1) rows per round for an in-JAX QP with m > 1 (none on the fold or a host QP)."""
+        in_jax = qp not in ("auto", "daqp", "quadprog") and get_backend(qp, m).in_jax
+        if isinstance(rounds, bool) or not isinstance(rounds, numbers.Integral) or rounds < 0:
+            raise ValueError(f"working_set_rounds must be an integer >= 0, got {rounds!r}")
+        self.working_set_rounds = int(rounds)
+        if working_set == "auto":
+            self.working_set = 4 * (m + 1) if in_jax and not self._fold else None
+        elif working_set is None:
+            self.working_set = None
+        elif isinstance(working_set, bool) or not isinstance(working_set, numbers.Integral) or working_set < 1:
+            raise ValueError(f"working_set must be 'auto', None or a positive number of rows, got {working_set!r}")
+        elif not in_jax or self._fold:
+            raise ValueError("working_set needs an in-JAX QP backend for m > 1 (qp='active_set' or 'qpax')")
+        else:
+            self.working_set = int(working_set)
 
     @property
     def num_constraint_rows(self) -> int:

@@ -1,0 +1,149 @@
+"""Multi-input implicit filters (issue #12): host DAQP on all rows vs the in-JAX working-set path.
+
+    taskset -c 0 .venv/bin/python benchmarks/multi_input.py [--calls 1000] [--qp daqp qpax active_set]
+
+Systems (T, dt as issue #12 states them):
+
+* pendulum, m = 1 (the one-input fold), T = 1 s, dt = 0.01: the baseline of the same run;
+* 2-input double integrator (4 states), a box and three round obstacles, T = 1 s, dt = 0.01;
+* 13-state, 6-input chain of double integrators with time as a state, box on q and q_dot,
+  T = 1.5 s, dt = 0.01 (the manipulator's shape without its dynamics).
+
+For each: the median single-call latency at random states (after warm-up), the
+fallback rate and mean intervention |u - u_des| over the same calls (a faster
+path that falls back more is a trade-off), the first-call compile time, the
+working-set size and QP rounds; for the 2-input system also closed-loop steps
+per second of ``simulate_batch`` (vmap over 1024 trials). Prints markdown.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import time
+
+import safefilter as sf  # first: applies the XLA CPU option before JAX initialises
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from safefilter.apps import pendulum  # noqa: E402
+
+
+def double_integrator(k: int, with_time: bool = False) -> sf.ControlAffine:
+    """k independent double integrators q_i'' = u_i, |u_i| <= 1; state [q, q_dot] (and t)."""
+    s = sf.ControlAffine(lambda x: jnp.concatenate([x[k:], jnp.zeros(k)]),
+                         lambda x: jnp.concatenate([jnp.zeros((k, k)), jnp.eye(k)]), -np.ones(k), np.ones(k), n=2 * k)
+    return s.with_time() if with_time else s
+
+
+OBSTACLES = ((0.8, 0.2), (-0.5, -0.9), (0.2, 1.2))
+
+
+def di_filter(qp: str, **kw) -> sf.ImplicitFilter:
+    s = double_integrator(2)
+    lo, hi = np.array([-2.0, -2.0, -1.0, -1.0]), np.array([2.0, 2.0, 1.0, 1.0])
+
+    def h(x):
+        obs = [jnp.sum((x[:2] - jnp.array(c)) ** 2) - 0.09 for c in OBSTACLES]
+        return jnp.concatenate([x - lo, hi - x, jnp.stack(obs)])
+
+    backup = sf.saturate(lambda x: -3.0 * x[2:], s)
+    bset = sf.FunctionSet(lambda x: jnp.array([0.02 - x[2] ** 2 - x[3] ** 2]), 4, bounds=(lo, hi))
+    # the rest set meets the obstacles, so it is not a subset of the safety set: the check is skipped (speed only)
+    return sf.ImplicitFilter(s, sf.FunctionSet(h, 4, bounds=(lo, hi)), backup, bset, 1.0, 0.01, qp=qp,
+                             check_backup_set=False, **kw)
+
+
+def chain_filter(qp: str, **kw) -> sf.ImplicitFilter:
+    k = 6
+    s = double_integrator(k, with_time=True)
+    box = sf.Box(-np.ones(2 * k), np.ones(2 * k)).on(range(2 * k), 2 * k + 1)
+    backup = sf.saturate(lambda x: -3.0 * x[k:2 * k], s)
+    bset = sf.Ellipsoid(np.diag(np.r_[np.full(k, 1e-3), np.ones(k)]), 0.01).on(range(2 * k), 2 * k + 1)
+    dom = (np.r_[-np.ones(2 * k), 0.0], np.r_[np.ones(2 * k), 10.0])
+    return sf.ImplicitFilter(s, box, backup, bset, 1.5, 0.01, qp=qp, domain=dom, check_backup_set=False, **kw)
+
+
+def measure(filt, X, U, calls: int) -> dict:
+    t0 = time.perf_counter()
+    filt(X[0], U[0])
+    compile_s = time.perf_counter() - t0
+    for i in range(50):
+        filt(X[i % len(X)], U[i % len(U)])
+    ts, fell, dev, ws, rounds = (np.empty(calls) for _ in range(5))
+    for i in range(calls):
+        x, ud = X[i % len(X)], U[i % len(U)]
+        t0 = time.perf_counter()
+        u, info = filt(x, ud)
+        ts[i] = time.perf_counter() - t0
+        fell[i] = bool(info.fell_back)
+        dev[i] = np.abs(u - ud).sum()
+        extra = info.extra
+        ws[i] = getattr(extra, "working_set", np.nan)
+        rounds[i] = getattr(extra, "rounds", np.nan)
+    med = float(np.median(ts)) * 1e6
+    return {"us": med, "kHz": 1e3 / med, "fallback %": 100 * fell.mean(), "|u - u_des|": dev.mean(),
+            "compile s": compile_s, "ws": np.nanmax(ws) if np.isfinite(ws).any() else None,
+            "rounds": np.nanmean(rounds) if np.isfinite(rounds).any() else None}
+
+
+def batch_rate(filt, X, steps: int = 50, trials: int = 1024) -> float:
+    """Closed-loop steps per second of simulate_batch (vmap over trials, scan over steps), after a warm-up."""
+    rng = np.random.default_rng(1)
+    x0 = X[:trials]
+    u_des = rng.uniform(-1, 1, (trials, steps, filt.system.m))
+    sf.simulate_batch(filt.system, filt, x0, u_des, 0.01)
+    t0 = time.perf_counter()
+    sf.simulate_batch(filt.system, filt, x0, u_des, 0.01)
+    return trials * steps / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--calls", type=int, default=1000)
+    ap.add_argument("--qp", nargs="+", default=["daqp", "qpax", "active_set"])
+    ap.add_argument("--no-batch", action="store_true")
+    a = ap.parse_args()
+    qps = [q for q in a.qp if q in sf.qp.BACKENDS]
+    rng = np.random.default_rng(0)
+    rows = []
+    p = pendulum.make()
+    X1, U1 = rng.uniform(-3, 3, (2000, 2)), rng.uniform(-1.5, 1.5, (2000, 1))
+    rows.append(("pendulum m = 1", "interval (fold)", measure(p.filter(1.0, 0.01), X1, U1, a.calls)))
+    X2 = np.c_[rng.uniform(-1.8, 1.8, (2000, 2)), rng.uniform(-0.8, 0.8, (2000, 2))]
+    U2 = rng.uniform(-1, 1, (2000, 2))
+    X6 = np.c_[rng.uniform(-0.8, 0.8, (2000, 12)), rng.uniform(0, 5, 2000)]
+    U6 = rng.uniform(-1, 1, (2000, 6))
+    batch = {}
+    for qp in qps:
+        f2 = di_filter(qp)
+        rows.append(("2-input integrator", qp + ("" if f2.working_set is None else f" (working set {f2.working_set})"),
+                     measure(f2, X2, U2, a.calls)))
+        if f2.step is not None and not a.no_batch:
+            batch[qp] = batch_rate(f2, X2)
+        f6 = chain_filter(qp)
+        rows.append((f"13-state chain ({f6.num_constraint_rows} rows)",
+                     qp + ("" if f6.working_set is None else f" (working set {f6.working_set})"),
+                     measure(f6, X6, U6, a.calls)))
+    print(f"Multi-input implicit filters, one core; {platform.machine()}, JAX {jax.__version__}; median of "
+          f"{a.calls} calls; command: `taskset -c 0 .venv/bin/python benchmarks/multi_input.py`\n")
+    print("| system | QP | median us | kHz | fallback % | mean abs(u - u_des) | max working set | mean QP rounds "
+          "| first call s |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for system, qp, r in rows:
+        ws = "-" if r["ws"] is None else f"{r['ws']:.0f}"
+        rd = "-" if r["rounds"] is None else f"{r['rounds']:.2f}"
+        print(f"| {system} | {qp} | {r['us']:.1f} | {r['kHz']:.2f} | {r['fallback %']:.1f} | {r['|u - u_des|']:.3f} "
+              f"| {ws} | {rd} | {r['compile s']:.1f} |")
+    base = rows[0][2]["us"]
+    print(f"\nRatio to the pendulum call of this run ({base:.1f} us): "
+          + "; ".join(f"{s} {q}: {r['us'] / base:.1f}x" for s, q, r in rows[1:]))
+    if batch:
+        print("\nBatched (simulate_batch, vmap over 1024 closed loops x 50 steps), 2-input integrator: "
+              + "; ".join(f"{q}: {v:,.0f} steps/s" for q, v in batch.items()))
+
+
+if __name__ == "__main__":
+    main()
