@@ -11,6 +11,9 @@ tiny and dense (m = 1..12 variables, 10..1000 rows). Backends:
   iterations. The default whenever m == 1.
 * ``daqp`` - DAQP dual active-set solver, called from the host; the measured
   single-state latency leader for m > 1 (BENCHMARKS.md). The default for m > 1.
+* ``active_set`` - exact dual active-set (Goldfarb-Idnani) solver in JAX for
+  diagonal H (every filter QP): jit/vmap/scan, certifies infeasibility,
+  returns the active set for warm starts (qp/active_set.py).
 * ``qpax`` - qpax primal-dual interior point in JAX: jit/vmap/GPU for batches.
 * ``quadprog`` - Goldfarb-Idnani, host; the independent test oracle.
 

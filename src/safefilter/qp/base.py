@@ -5,6 +5,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
+from .active_set import active_set_solve
 from .core import QPBackend, QPResult, QPStatus
 from .interval import interval_solve
 
@@ -140,7 +141,28 @@ class IntervalBackend(QPBackend):
         return interval_solve(A[:, 0], l, lb, ub, -c / H[0, 0])
 
 
-BACKENDS = {"interval": IntervalBackend, "daqp": DaqpBackend, "qpax": QpaxBackend, "quadprog": QuadprogBackend}
+class ActiveSetBackend(QPBackend):
+    """Exact dual active-set (Goldfarb-Idnani) solve in JAX for diagonal H; see active_set.py.
+
+    ``solve`` takes an optional ``warm`` (p,) bool row mask (rows expected
+    active); ``solve_full`` also returns the final active set.
+    """
+
+    name = "active_set"
+    in_jax = True
+
+    def __init__(self, max_iter: int | None = None):
+        self.max_iter = max_iter
+
+    def solve_full(self, H, c, A, l, lb, ub, warm=None):
+        return active_set_solve(H, c, A, l, lb, ub, warm=warm, max_iter=self.max_iter)
+
+    def solve(self, H, c, A, l, lb, ub, warm=None) -> QPResult:
+        return QPResult(*self.solve_full(H, c, A, l, lb, ub, warm)[:3])
+
+
+BACKENDS = {"interval": IntervalBackend, "active_set": ActiveSetBackend, "daqp": DaqpBackend, "qpax": QpaxBackend,
+            "quadprog": QuadprogBackend}
 
 
 def get_backend(qp, m: int) -> QPBackend:
