@@ -233,3 +233,16 @@ def test_registered_backend():
     res = jax.jit(be.solve)(*_jnp(prob))
     assert len(res) == 3 and int(res.status) == QPStatus.SOLVED
     np.testing.assert_allclose(np.asarray(res.u), get_backend("quadprog", 3).solve(*prob).u, atol=AGREE_TOL)
+
+
+def test_two_input_filter_with_active_set_matches_daqp():
+    """qp='active_set' in a filter with m = 2 (the whole call in JAX) gives DAQP's answers and statuses."""
+    from test_safety_defects import _filter2
+
+    ours, host = _filter2(qp="active_set"), _filter2(qp="daqp")
+    assert ours.step is not None  # in-JAX path
+    rng = np.random.default_rng(21)
+    for x, u_des in zip(rng.uniform(-0.9, 0.9, (30, 2)), rng.uniform(-2.0, 2.0, (30, 2))):
+        (u, info), (u_ref, info_ref) = ours(x, u_des), host(x, u_des)
+        assert info.status == info_ref.status
+        np.testing.assert_allclose(u, u_ref, atol=1e-7)
