@@ -51,7 +51,8 @@ FILTERS = {
     "fold-paired-box": _implicit(),  # Box safety set (not for h faults: a Box cannot be NaN)
     "interpolate": _implicit(interpolate=5),
     "daqp": _implicit(qp="daqp"),
-    "qpax": _implicit(qp="qpax"),
+    "qpax": _implicit(qp="qpax"),  # on a working set of rows (its default)
+    "active-set": _implicit(qp="active_set"),
     "relaxed-in-jax": _implicit(relax=100.0),
     "relaxed-host": _implicit(qp="daqp", relax=100.0),
     "finite-time": lambda p, sys, safe, bk: sf.FiniteTimeFilter(sys, safe, bk, p.backup_set, T, DT, epsilon=0.02),
@@ -61,8 +62,8 @@ FILTERS = {
     "explicit": lambda p, sys, safe, bk: sf.ExplicitCBFFilter(sys, safe, backup=bk),
     "explicit-relaxed": lambda p, sys, safe, bk: sf.RelaxedCBFFilter(sys, safe, backup=bk),
 }
-ROLLOUT_CHECKED = {"fold", "fold-paired-box", "interpolate", "daqp", "qpax", "relaxed-in-jax", "relaxed-host",
-                   "blend-ramp", "blend-damped"}
+ROLLOUT_CHECKED = {"fold", "fold-paired-box", "interpolate", "daqp", "qpax", "active-set", "relaxed-in-jax",
+                   "relaxed-host", "blend-ramp", "blend-damped"}
 CASES = [(name, kind) for name in FILTERS for kind in ("h", "f", "backup")
          if not (name == "fold-paired-box" and kind == "h")]
 

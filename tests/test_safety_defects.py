@@ -264,7 +264,7 @@ def test_x64_turned_off_after_building_is_named(pend):
 def test_finite_time_auto_backend_with_two_inputs():
     hb = sf.FunctionSet(lambda x: 0.25 - jnp.sum(x * x), 2, bounds=([-0.5, -0.5], [0.5, 0.5]))
     filt = sf.FiniteTimeFilter(SYS2, SAFE2, BACKUP2, hb, 2.0, 0.05, epsilon=0.02)
-    assert filt.qp.name == "qpax"
+    assert filt.qp.name == "active_set"
     u, info = filt(np.array([0.8, 0.0]), np.array([0.0, 0.0]))
     assert info.status == int(FilterStatus.OK) and np.isfinite(info.extra.time_to_safety)
 

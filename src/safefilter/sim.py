@@ -219,7 +219,7 @@ def simulate_batch(system: ControlAffine, filt, x0s, u_des, dt: float, *, plant:
     filter's per-call parameters, the same for every step and trial.
     """
     if getattr(filt, "step", None) is None:
-        raise ValueError("simulate_batch needs a filter with an in-JAX QP backend (qp='interval' or 'qpax')")
+        raise ValueError("simulate_batch needs a filter with an in-JAX QP backend (qp='interval', 'active_set' or 'qpax')")
     dt = check_positive_float("dt", dt)
     substeps = check_positive_int("substeps", substeps)
     plant = check_plant(system, plant)

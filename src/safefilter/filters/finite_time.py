@@ -56,7 +56,7 @@ class FiniteTimeFilter(UsesBackupProblem, QPFilter):
 
     Same call contract as the other filters; ``info.extra`` is a
     FiniteTimeExtra. Needs an in-JAX QP backend ('interval' for one input,
-    'qpax' otherwise). ``params``/``param_range`` as for ImplicitFilter;
+    'active_set' or 'qpax' otherwise). ``params``/``param_range`` as for ImplicitFilter;
     ``rollout`` may be an ExactClosedLoop, not disturbance vertices (the event
     time T_b would differ per vertex).
     """
@@ -84,9 +84,9 @@ class FiniteTimeFilter(UsesBackupProblem, QPFilter):
         self.margins = self.problem.margins(epsilon, self.dt)
         self.epsilon = self.margins.eps
         if qp == "auto":  # the event and transversality rows need the QP inside the compiled call
-            qp = "interval" if system.m == 1 else "qpax"
+            qp = "interval" if system.m == 1 else "active_set"
         if not get_backend(qp, system.m).in_jax:
-            raise ValueError("FiniteTimeFilter needs an in-JAX QP backend: qp='interval' (m = 1) or 'qpax'")
+            raise ValueError("FiniteTimeFilter needs an in-JAX QP backend: qp='interval' (m = 1), 'active_set' or 'qpax'")
         self._init_qp(qp, system.m)
 
     def _assemble(self, x0, u_des, p=None):

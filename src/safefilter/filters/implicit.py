@@ -110,11 +110,13 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
     units), used when s <= ``max_slack`` (status RELAXED). Relaxation gives up
     the guarantee by s: it is reported, never hidden.
 
-    With an in-JAX QP and m > 1 the QP is solved on a verified working set of
-    ``working_set`` rows per round (default 4 (m + 1)), grown by the most
-    violated rows at most ``working_set_rounds`` times; every row is checked
-    against the answer (filters/working_set.py; ``info.extra`` reports the
-    set's size and the rounds). ``params`` (an example pytree) makes every
+    With m > 1 the default QP is the in-JAX active-set method (``step`` then
+    exists for jit/vmap); ``qp='daqp'`` solves on the host. With
+    ``working_set=k`` (default for qpax: 4 (m + 1)) the QP is solved on a
+    verified working set of k rows per round, grown by the most violated rows
+    at most ``working_set_rounds`` times; every row is checked against the
+    answer (filters/working_set.py; ``info.extra`` reports the set's size and
+    the rounds). ``params`` (an example pytree) makes every
     call take ``params=p``, passed traced to whatever takes (x, p);
     ``param_range`` declares the values the checks and margins cover
     (problem.BackupProblem). ``rollout``: rollouts.py.
@@ -164,19 +166,23 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
         self._init_qp(qp, system.m)
 
     def _set_working_set(self, working_set, rounds, qp, m: int) -> None:
-        """'auto': 4 (m + 1) rows per round for an in-JAX QP with m > 1 (none on the fold or a host QP)."""
-        in_jax = qp not in ("auto", "daqp", "quadprog") and get_backend(qp, m).in_jax
+        """'auto': 4 (m + 1) rows per round for qpax (an interior point: its cost grows with the rows), else none.
+
+        The active-set backend needs none: it adds the most violated row itself
+        (benchmarks/multi_input.py: a working set made it slower).
+        """
+        in_jax = not self._fold and get_backend(qp, m).in_jax
         if isinstance(rounds, bool) or not isinstance(rounds, numbers.Integral) or rounds < 0:
             raise ValueError(f"working_set_rounds must be an integer >= 0, got {rounds!r}")
         self.working_set_rounds = int(rounds)
         if working_set == "auto":
-            self.working_set = 4 * (m + 1) if in_jax and not self._fold else None
+            self.working_set = 4 * (m + 1) if in_jax and get_backend(qp, m).name == "qpax" else None
         elif working_set is None:
             self.working_set = None
         elif isinstance(working_set, bool) or not isinstance(working_set, numbers.Integral) or working_set < 1:
             raise ValueError(f"working_set must be 'auto', None or a positive number of rows, got {working_set!r}")
-        elif not in_jax or self._fold:
-            raise ValueError("working_set needs an in-JAX QP backend for m > 1 (qp='active_set' or 'qpax')")
+        elif not in_jax:
+            raise ValueError("working_set needs an in-JAX QP backend (qp='active_set' or 'qpax') and no one-input fold")
         else:
             self.working_set = int(working_set)
 

@@ -9,11 +9,13 @@ tiny and dense (m = 1..12 variables, 10..1000 rows). Backends:
 * ``interval`` - exact closed form for one decision variable (the feasible
   set is an interval; the answer is a clip). In JAX: jit/vmap-able, no
   iterations. The default whenever m == 1.
-* ``daqp`` - DAQP dual active-set solver, called from the host; the measured
-  single-state latency leader for m > 1 (BENCHMARKS.md). The default for m > 1.
+* ``daqp`` - DAQP dual active-set solver, called from the host; the fastest
+  bare solve (benchmarks/active_set.py), but a host round trip per call.
 * ``active_set`` - exact dual active-set (Goldfarb-Idnani) solver in JAX for
   diagonal H (every filter QP): jit/vmap/scan, certifies infeasibility,
-  returns the active set for warm starts (qp/active_set.py).
+  returns the active set for warm starts (qp/active_set.py). The default for
+  m > 1: inside the compiled filter call it beat the host round trip to
+  DAQP (benchmarks/multi_input.py), and ``filt.step`` exists.
 * ``qpax`` - qpax primal-dual interior point in JAX: jit/vmap/GPU for batches.
 * ``quadprog`` - Goldfarb-Idnani, host; the independent test oracle.
 

@@ -166,11 +166,11 @@ BACKENDS = {"interval": IntervalBackend, "active_set": ActiveSetBackend, "daqp":
 
 
 def get_backend(qp, m: int) -> QPBackend:
-    """Resolve a backend name ('auto' picks interval for m == 1, daqp otherwise) or instance."""
+    """Resolve a backend name ('auto' picks interval for m == 1, active_set otherwise) or instance."""
     if isinstance(qp, QPBackend):
         backend = qp
     else:
-        name = ("interval" if m == 1 else "daqp") if qp == "auto" else qp
+        name = ("interval" if m == 1 else "active_set") if qp == "auto" else qp
         if name not in BACKENDS:
             raise ValueError(f"unknown QP backend {qp!r}; choose 'auto' or one of {sorted(BACKENDS)}")
         backend = BACKENDS[name]()

@@ -125,7 +125,7 @@ class _Sim:
     def __init__(self, setup: CampaignSetup, dt: float, steps: int, delay: bool, substeps: int = 4):
         filt = setup.filt
         if getattr(filt, "step", None) is None:
-            raise ValueError("a campaign needs a filter with an in-JAX QP backend (qp='interval' or 'qpax')")
+            raise ValueError("a campaign needs a filter with an in-JAX QP backend (qp='interval', 'active_set' or 'qpax')")
         self.setup, self.dt, self.steps, self.delay, self.substeps = setup, dt, steps, delay, substeps
         safety = filt.safety
         sysm = setup.system
