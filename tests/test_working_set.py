@@ -37,7 +37,7 @@ def _filter(qp, **kw):
 
 @pytest.fixture(scope="module")
 def filters():
-    return _filter("daqp"), _filter(IN_JAX)
+    return _filter("daqp"), _filter(IN_JAX, working_set=12)
 
 
 def test_working_set_answers_equal_daqp_on_all_rows(filters):

@@ -112,7 +112,7 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
 
     With m > 1 the default QP is the in-JAX active-set method (``step`` then
     exists for jit/vmap); ``qp='daqp'`` solves on the host. With
-    ``working_set=k`` (default for qpax: 4 (m + 1)) the QP is solved on a
+    ``working_set=k`` (opt-in) the QP is solved on a
     verified working set of k rows per round, grown by the most violated rows
     at most ``working_set_rounds`` times; every row is checked against the
     answer (filters/working_set.py; ``info.extra`` reports the set's size and
@@ -166,18 +166,13 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
         self._init_qp(qp, system.m)
 
     def _set_working_set(self, working_set, rounds, qp, m: int) -> None:
-        """'auto': 4 (m + 1) rows per round for qpax (an interior point: its cost grows with the rows), else none.
-
-        The active-set backend needs none: it adds the most violated row itself
-        (benchmarks/multi_input.py: a working set made it slower).
-        """
+        """'auto' is None: measured, the working set made both in-JAX backends slower at the sizes of
+        benchmarks/multi_input.py and paths.py (the active-set method adds the most violated row itself)."""
         in_jax = not self._fold and get_backend(qp, m).in_jax
         if isinstance(rounds, bool) or not isinstance(rounds, numbers.Integral) or rounds < 0:
             raise ValueError(f"working_set_rounds must be an integer >= 0, got {rounds!r}")
         self.working_set_rounds = int(rounds)
-        if working_set == "auto":
-            self.working_set = 4 * (m + 1) if in_jax and get_backend(qp, m).name == "qpax" else None
-        elif working_set is None:
+        if working_set == "auto" or working_set is None:
             self.working_set = None
         elif isinstance(working_set, bool) or not isinstance(working_set, numbers.Integral) or working_set < 1:
             raise ValueError(f"working_set must be 'auto', None or a positive number of rows, got {working_set!r}")
