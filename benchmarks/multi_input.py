@@ -13,7 +13,7 @@ For each: the median single-call latency at random states (after warm-up), the
 fallback rate and mean intervention |u - u_des| over the same calls (a faster
 path that falls back more is a trade-off), the first-call compile time, the
 working-set size and QP rounds; for the 2-input system also closed-loop steps
-per second of ``simulate_batch`` (vmap over 1024 trials). Prints markdown.
+per second of ``simulate_batch`` (vmap over --batch-trials trials). Prints markdown.
 """
 
 from __future__ import annotations
@@ -105,6 +105,7 @@ def main() -> None:
     ap.add_argument("--calls", type=int, default=1000)
     ap.add_argument("--qp", nargs="+", default=["daqp", "qpax", "active_set"])
     ap.add_argument("--no-batch", action="store_true")
+    ap.add_argument("--batch-trials", type=int, default=256)
     a = ap.parse_args()
     qps = [q for q in a.qp if q in sf.qp.BACKENDS]
     rng = np.random.default_rng(0)
@@ -122,7 +123,7 @@ def main() -> None:
         rows.append(("2-input integrator", qp + ("" if f2.working_set is None else f" (working set {f2.working_set})"),
                      measure(f2, X2, U2, a.calls)))
         if f2.step is not None and not a.no_batch:
-            batch[qp] = batch_rate(f2, X2)
+            batch[qp] = batch_rate(f2, X2, trials=a.batch_trials)
         f6 = chain_filter(qp)
         rows.append((f"13-state chain ({f6.num_constraint_rows} rows)",
                      qp + ("" if f6.working_set is None else f" (working set {f6.working_set})"),
@@ -141,7 +142,7 @@ def main() -> None:
     print(f"\nRatio to the pendulum call of this run ({base:.1f} us): "
           + "; ".join(f"{s} {q}: {r['us'] / base:.1f}x" for s, q, r in rows[1:]))
     if batch:
-        print("\nBatched (simulate_batch, vmap over 1024 closed loops x 50 steps), 2-input integrator: "
+        print(f"\nBatched (simulate_batch, vmap over {a.batch_trials} closed loops x 50 steps), 2-input integrator: "
               + "; ".join(f"{q}: {v:,.0f} steps/s" for q, v in batch.items()))
 
 

@@ -112,7 +112,7 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
 
     With m > 1 the default QP is the in-JAX active-set method (``step`` then
     exists for jit/vmap); ``qp='daqp'`` solves on the host. With
-    ``working_set=k`` (opt-in) the QP is solved on a
+    ``working_set=k`` (default: 4 (m + 1) for qpax with over 200 rows) the QP is solved on a
     verified working set of k rows per round, grown by the most violated rows
     at most ``working_set_rounds`` times; every row is checked against the
     answer (filters/working_set.py; ``info.extra`` reports the set's size and
@@ -166,13 +166,20 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
         self._init_qp(qp, system.m)
 
     def _set_working_set(self, working_set, rounds, qp, m: int) -> None:
-        """'auto' is None: measured, the working set made both in-JAX backends slower at the sizes of
-        benchmarks/multi_input.py and paths.py (the active-set method adds the most violated row itself)."""
+        """'auto': 4 (m + 1) rows per round for qpax with more than 200 rows, else none.
+
+        Measured (benchmarks/multi_input.py, paths.py): an interior point's cost grows with the rows, so
+        qpax on 1111 rows took 2.8 ms in full and 0.5 ms on the working set, but on 84 rows the set was
+        slower; the active-set method adds the most violated row itself and was slower with it.
+        """
         in_jax = not self._fold and get_backend(qp, m).in_jax
         if isinstance(rounds, bool) or not isinstance(rounds, numbers.Integral) or rounds < 0:
             raise ValueError(f"working_set_rounds must be an integer >= 0, got {rounds!r}")
         self.working_set_rounds = int(rounds)
-        if working_set == "auto" or working_set is None:
+        if working_set == "auto":
+            many = in_jax and get_backend(qp, m).name == "qpax" and self.num_constraint_rows > 200
+            self.working_set = 4 * (m + 1) if many else None
+        elif working_set is None:
             self.working_set = None
         elif isinstance(working_set, bool) or not isinstance(working_set, numbers.Integral) or working_set < 1:
             raise ValueError(f"working_set must be 'auto', None or a positive number of rows, got {working_set!r}")
