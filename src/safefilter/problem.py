@@ -133,12 +133,9 @@ class Bound(NamedTuple):
     f_cl: Callable  # the closed loop the rollout integrates (rollout strategy)
     vertices: np.ndarray | None  # (V, n) disturbance vertices, or None
 
-    def scenarios(self):
-        """(system, f_cl) for each vertex (the system with f + d_j), or the nominal pair: what checks cover."""
-        if self.vertices is None:
-            return [(self.system, self.f_cl)]
-        f_cl = self.f_cl
-        return [(shifted(self.system, d), (lambda x, d=jnp.asarray(d): f_cl(x) + d)) for d in self.vertices]
+    def scenarios(self) -> list[ControlAffine]:
+        """The system at each disturbance vertex (f + d_j), or the system itself: what the checks cover."""
+        return [self.system] if self.vertices is None else [shifted(self.system, d) for d in self.vertices]
 
 
 class BackupProblem:
@@ -203,7 +200,7 @@ class BackupProblem:
             states = sample_set(b.safety, 256, domain=self.domain, seed=5)
             rollout.check(b.system, b.backup, b.f_cl, states)
             if check_backup_set:
-                for sys_j, _ in b.scenarios():
+                for sys_j in b.scenarios():
                     _check_backup_set_sound(sys_j, b.backup, b.backup_set, b.safety, self.horizon, self.dt,
                                             self.domain, invariant)
 
@@ -240,7 +237,7 @@ class BackupProblem:
         parameter sample and disturbance vertex."""
         out = None
         for b in self.samples():
-            for sys_j, _ in b.scenarios():
+            for sys_j in b.scenarios():
                 m = tightening(sys_j, b.safety, b.backup, epsilon, eta, self.domain)
                 out = m if out is None else _worst_margins(out, m)
         return out
@@ -249,7 +246,7 @@ class BackupProblem:
         """analysis.integration_error, the largest over parameter samples and disturbance vertices."""
         return np.max([integration_error(sys_j, b.safety, b.backup, self.horizon, self.dt, self.integrator,
                                          interpolate, domain=self.domain)
-                       for b in self.samples() for sys_j, _ in b.scenarios()], axis=0)
+                       for b in self.samples() for sys_j in b.scenarios()], axis=0)
 
 
 def _worst_margins(a: Margins, b: Margins) -> Margins:
