@@ -114,6 +114,23 @@ def test_bad_params_are_refused_clearly(di_param):
     assert info.status == sf.FilterStatus.FAULT_INPUT and np.all(np.abs(u_ft) <= 1)
 
 
+def test_nan_from_valid_params_gives_the_backup_law():
+    """Finite params that make h NaN (an obstacle radius p["r"] < 0 under a sqrt): FALLBACK_NONFINITE, on the
+    host route and the in-JAX active-set route."""
+    s, backup, bset = _di_parts()
+    h = lambda x, p: jnp.concatenate([_obstacle(x, p["c"])[:-1],  # noqa: E731
+                                      jnp.atleast_1d(jnp.sum((x[:2] - p["c"]) ** 2) - jnp.sqrt(p["r"]) ** 2)])
+    params = {"c": np.array([1.0, 0.0]), "r": np.float64(0.16)}
+    for qp in ("daqp", "active_set"):
+        f = sf.ImplicitFilter(s, sf.FunctionSet(h, 4, bounds=DI_BOX), backup, bset, T, DT, epsilon=EPS, qp=qp,
+                              params=params, check_backup_set=False)
+        u, info = f(X0, np.array([1.0, 0.0]), params=params)
+        assert info.status == 0, qp
+        u, info = f(X0, np.array([1.0, 0.0]), params={"c": params["c"], "r": np.float64(-0.16)})
+        assert info.status == sf.FilterStatus.FALLBACK_NONFINITE and info.fell_back, qp
+        np.testing.assert_allclose(u, info.u_backup, atol=1e-12)
+
+
 # ----------------------------------------------------------------------------- parameters in the dynamics, range
 def _pendulum_param(**kw):
     """theta'' = a sin(theta) + u with the gravity term a a parameter; the backup law uses a too."""
@@ -212,6 +229,19 @@ def test_disturbance_vertices_take_the_worst_vertex(pend):
             assert info.status == info2.status
             if info.status == 0:
                 assert u[0] == pytest.approx(u2[0], abs=1e-6)
+
+
+def test_disturbance_vertices_nan_gives_the_backup_law(pend):
+    """NaN in h beyond theta = 1 on the vertex route (fold and rows): FALLBACK_NONFINITE where a vertex's
+    rollout reaches it."""
+    safety = sf.FunctionSet(lambda x: jnp.where(x[0] > 1.0, jnp.nan, pend.safety.h(x)), 2,
+                            bounds=pend.safety.bounds())
+    for qp in ("auto", "daqp"):
+        f = sf.ImplicitFilter(pend.system, safety, pend.backup, pend.backup_set, 2.0, DT, qp=qp, epsilon=1e-3,
+                              check_backup_set=False, rollout=sf.DisturbanceVertices([[0.0, 0.3], [0.0, -0.3]]))
+        u, info = f(np.array([0.9, 0.5]), np.array([1.5]))
+        assert info.status == sf.FilterStatus.FALLBACK_NONFINITE, qp
+        np.testing.assert_allclose(u, info.u_backup, atol=1e-12)
 
 
 def test_exact_closed_loop_matches_and_a_wrong_one_is_refused(pend):

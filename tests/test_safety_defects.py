@@ -99,10 +99,12 @@ class _JaxLiarBackend(QPBackend):
         return QPResult(jnp.concatenate([-c[:2], jnp.zeros(1)]), jnp.int32(QPStatus.SOLVED), jnp.int32(1))
 
 
-@pytest.mark.parametrize("backend", [_LiarBackend(), _JaxLiarBackend()], ids=["host", "in-jax"])
-def test_a_wrong_relaxed_answer_is_not_used(backend):
+@pytest.mark.parametrize("backend,kw", [(_LiarBackend(), {}), (_JaxLiarBackend(), {}),
+                                        (_JaxLiarBackend(), {"working_set": 4})],
+                         ids=["host", "in-jax", "in-jax-working-set"])
+def test_a_wrong_relaxed_answer_is_not_used(backend, kw):
     """Was RELAXED with slack 0 and u_des passed through; a closed loop reached x = 5.4 with the wall at 1."""
-    filt = _filter2(qp=backend, relax=100.0, max_slack=0.01)
+    filt = _filter2(qp=backend, relax=100.0, max_slack=0.01, **kw)
     x = np.array([0.9, 0.0])
     u, info = filt(x, np.array([1.0, 0.0]))  # pushes into the wall: the liar's answer violates the rows
     assert info.status != int(FilterStatus.RELAXED)
@@ -112,9 +114,29 @@ def test_a_wrong_relaxed_answer_is_not_used(backend):
     assert np.abs(res.x).max() <= 1.0
 
 
-def test_relaxed_slack_inf_is_never_accepted():
-    """qpax + relax, u_des = 1e20 gave RELAXED with slack = inf."""
-    filt = _filter2(qp="qpax", relax=100.0)
+class _JaxWrongBackend(QPBackend):
+    """Says SOLVED and answers the target: wrong wherever a row is active."""
+
+    name, in_jax = "jax-wrong", True
+
+    def solve(self, H, c, A, l, lb, ub):
+        return QPResult(jnp.clip(-c / jnp.diag(H), lb, ub), jnp.int32(QPStatus.SOLVED), jnp.int32(1))
+
+
+@pytest.mark.parametrize("kw", [{}, {"working_set": 4}], ids=["all-rows", "working-set"])
+def test_a_wrong_solved_answer_is_not_used_in_jax(kw):
+    """A solver that claims SOLVED for an answer violating a row: the backup law, on both in-JAX routes."""
+    filt = _filter2(qp=_JaxWrongBackend(), **kw)
+    x = np.array([0.9, 0.0])
+    u, info = filt(x, np.array([1.0, 0.0]))
+    assert info.status == int(FilterStatus.FALLBACK_SOLVER) and info.fell_back
+    np.testing.assert_allclose(u, np.asarray(BACKUP2(x)), atol=1e-12)
+
+
+@pytest.mark.parametrize("qp", ["qpax", "active_set"])
+def test_relaxed_slack_inf_is_never_accepted(qp):
+    """qpax + relax, u_des = 1e20 gave RELAXED with slack = inf (and the active-set route, now the default)."""
+    filt = _filter2(qp=qp, relax=100.0)
     for target in (1e20, 1e50):
         u, info = filt(np.array([0.95, 0.9]), np.array([target, target]))
         assert np.isfinite(info.slack)

@@ -38,6 +38,14 @@ def is_parametric(obj) -> bool:
     return callable(obj) and takes_params(obj)
 
 
+def require_params(parts: dict, spec) -> None:
+    """ValueError when some named part takes (x, p) but the filter was built without params=."""
+    uses = [name for name, obj in parts.items() if obj is not None and is_parametric(obj)]
+    if uses and spec is None:
+        raise ValueError(f"{uses[0]} takes per-call parameters (x, p): give the filter params=<an example "
+                         "pytree of them>")
+
+
 def bind(obj, p):
     """obj with the parameters p filled in: ``obj.bind(p)`` for library objects, ``x -> obj(x, p)`` for a
     callable of (x, p), obj itself otherwise."""

@@ -14,7 +14,7 @@ from .analysis import (Margins, _steps, check_domain, integration_error, sample_
                        theorem1_margins)
 from .backup import check_backup_set_in_safety, check_backup_set_invariance
 from .flow import INTEGRATORS
-from .params import ParamSpec, bind, is_parametric, param_spec
+from .params import ParamSpec, bind, param_spec, require_params
 from .rollouts import NominalRollout, shifted
 from .sets import Set, as_set
 from .systems import ControlAffine
@@ -179,14 +179,9 @@ class BackupProblem:
         self.rollout = rollout
         self.params = param_spec(params)
         self.param_range = None if param_range is None else ParamRange(self.params, param_range)
-        uses = [name for name, obj in (("the system", system), ("the safety set", self.safety),
-                                       ("the backup law", backup), ("the backup set", self.backup_set),
-                                       ("the exact closed loop", getattr(rollout, "f_cl", None)),
-                                       ("the exact closed loop", getattr(getattr(rollout, "base", None), "f_cl", None)))
-                if obj is not None and is_parametric(obj)]
-        if uses and self.params is None:
-            raise ValueError(f"{uses[0]} takes per-call parameters (x, p): give the filter params=<an example "
-                             "pytree of them>")
+        base_fcl = getattr(getattr(rollout, "base", rollout), "f_cl", None)
+        require_params({"the system": system, "the safety set": self.safety, "the backup law": backup,
+                        "the backup set": self.backup_set, "the exact closed loop": base_fcl}, self.params)
         self.steps = _steps(horizon, dt)
         self.horizon, self.dt = float(horizon), float(dt)
         self.integrator = integrator

@@ -329,14 +329,16 @@ class CompiledFilter:
 
     def __call__(self, x, u_des, params=None):
         """u, info = filt(x, u_des[, params=p]): NumPy in, NumPy out. ValueError on bad shapes, NaN/inf or params."""
+        p = None if self.param_spec is None and params is None else self._check_params(params)
+        return self._call(x, u_des, p)
+
+    def _call(self, x, u_des, p):
+        """__call__ with params already checked (_check_params)."""
         xu = _fast_join(x, u_des, self._n, self._m)
         if xu is None:  # wrong shape or dtype: let the detailed checks say what
             self._check_inputs(x, u_des)
         try:
-            if self.param_spec is None and params is None:
-                out = np.asarray(self._compiled(xu))
-            else:
-                out = np.asarray(self._compiled(xu, self._check_params(params)))
+            out = np.asarray(self._compiled(xu) if self.param_spec is None else self._compiled(xu, p))
         except (TypeError, ValueError) as e:
             if not jax.config.jax_enable_x64:
                 raise RuntimeError(

@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..params import bind, is_parametric, param_spec
+from ..params import bind, param_spec, require_params
 from ..sets import Set, as_set
 from ..systems import ControlAffine
 from .base import Assembly, QPFilter, class_k
@@ -35,9 +35,8 @@ class _ExplicitBase(QPFilter):
         self.safety = as_set(safety, system.n)
         self.backup = backup
         self.param_spec = param_spec(params)
-        if self.param_spec is None and any(is_parametric(o) for o in (system, self.safety, backup) if o is not None):
-            raise ValueError("the system, safety set or backup law takes per-call parameters (x, p): give the "
-                             "filter params=<an example pytree of them>")
+        require_params({"the system": system, "the safety set": self.safety, "the backup law": backup},
+                       self.param_spec)
         if self.param_spec is not None:  # shapes of the parametric parts, for the example
             bind(system, self.param_spec.example).check()
             self.safety.bind(self.param_spec.example).num_constraints

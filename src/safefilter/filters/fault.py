@@ -57,16 +57,16 @@ class FaultTolerant:
         p, p_ok = self._valid_params(params)
         if xv is not None and uv is not None and p_ok:
             self._last_x = xv
-            return self.filt(xv, uv, params=p)
+            return self.filt._call(xv, uv, p)  # p already checked
         if xv is None and self._last_x is None:  # nothing known: the centre of U
             mid = 0.5 * (s.u_min + s.u_max)
-            _, info = self.filt(np.zeros(s.n), mid, params=p)
+            _, info = self.filt._call(np.zeros(s.n), mid, p)
             nan = float("nan")
             return mid.copy(), info._replace(status=int(FilterStatus.FAULT_INPUT), h_min=nan, h_backup_end=nan,
                                             u_backup=mid.copy())
         x_use = xv if xv is not None else self._last_x
         if xv is not None:
             self._last_x = xv
-        _, info = self.filt(x_use, 0.5 * (s.u_min + s.u_max), params=p)
+        _, info = self.filt._call(x_use, 0.5 * (s.u_min + s.u_max), p)
         u = np.clip(np.asarray(info.u_backup, dtype=np.float64), s.u_min, s.u_max)
         return u, info._replace(status=int(FilterStatus.FAULT_INPUT))

@@ -60,11 +60,10 @@ def solve_on_working_set(qp, prep, size: int, rounds: int, tol: float = 1e-7):
     l_buf = jnp.full((slots,), -1.0)
     taken = jnp.zeros((p,), bool)
 
-    def add(state, z):
-        """Put the k most violated rows at z not yet in W into the next k slots."""
+    def add(state, viol):
+        """Put the k most violated rows (residuals ``viol`` at the last answer) not yet in W into the next k slots."""
         A_buf, l_buf, taken, filled = state
-        viol = jnp.where(taken, -jnp.inf, _violation(A, l, z))
-        top, idx = jax.lax.top_k(viol, k)
+        top, idx = jax.lax.top_k(jnp.where(taken, -jnp.inf, viol), k)
         new = jnp.isfinite(top)  # (rows already taken have -inf)
         pos = filled + jnp.arange(k)
         A_buf = A_buf.at[pos].set(jnp.where(new[:, None], A[idx], 0.0))
@@ -73,27 +72,29 @@ def solve_on_working_set(qp, prep, size: int, rounds: int, tol: float = 1e-7):
         return A_buf, l_buf, taken, filled + k
 
     def solve(state):
+        """The QP on W, and every row's residual at its answer (computed once per solve)."""
         sol = qp.solve(asm.H, asm.c, state[0], state[1], asm.lb, asm.ub)
-        return QPResult(jnp.asarray(sol.u, jnp.float64), jnp.asarray(sol.status, jnp.int32),
-                        jnp.asarray(sol.iterations, jnp.int32))
+        sol = QPResult(jnp.asarray(sol.u, jnp.float64), jnp.asarray(sol.status, jnp.int32),
+                       jnp.asarray(sol.iterations, jnp.int32))
+        return sol, _violation(A, l, sol.u)
 
-    def met(sol):
-        return jnp.max(_violation(A, l, sol.u), initial=-jnp.inf) <= tol
+    def met(viol):
+        return jnp.max(viol, initial=-jnp.inf) <= tol
 
-    state = add((A_buf, l_buf, taken, jnp.int32(0)), prep.z_box)
-    sol = solve(state)
+    state = add((A_buf, l_buf, taken, jnp.int32(0)), _violation(A, l, prep.z_box))
+    sol, viol = solve(state)
 
     def cond(carry):
-        state, sol, r, iters = carry
-        return (r < rounds + 1) & (sol.status == QPStatus.SOLVED) & ~met(sol)
+        state, sol, viol, r, iters = carry
+        return (r < rounds + 1) & (sol.status == QPStatus.SOLVED) & ~met(viol)
 
     def body(carry):
-        state, sol, r, iters = carry
-        state = add(state, sol.u)
-        new = solve(state)
-        return state, new, r + 1, iters + new.iterations
+        state, sol, viol, r, iters = carry
+        state = add(state, viol)
+        new, viol = solve(state)
+        return state, new, viol, r + 1, iters + new.iterations
 
-    state, sol, r, iters = jax.lax.while_loop(cond, body, (state, sol, jnp.int32(1), sol.iterations))
-    converged = (sol.status != QPStatus.SOLVED) | met(sol)
+    state, sol, viol, r, iters = jax.lax.while_loop(cond, body, (state, sol, viol, jnp.int32(1), sol.iterations))
+    converged = (sol.status != QPStatus.SOLVED) | met(viol)
     extra = WorkingSetExtra(jnp.sum(state[2]).astype(jnp.int32), r, converged)
     return sol._replace(iterations=iters), extra, (state[0], state[1])
