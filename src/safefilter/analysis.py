@@ -11,7 +11,7 @@ import numpy as np
 
 from ._config import ensure_x64
 from .flow import check_interpolate, dense_step, integrate, rollout_observe, time_to_safety
-from .sets import Set, as_set
+from .sets import Intersection, PointCloud, Set, as_set
 from .systems import ControlAffine
 
 Array = jax.Array
@@ -78,6 +78,10 @@ def sample_set(safety: Set, count: int, *, domain=None, seed: int = 0) -> np.nda
     return X[inside]
 
 
+#: Sets with more components than this are evaluated after a rollout, vectorised over its states (inside
+#: XLA CPU's fused rollout loop thousands of components per step run ~5x slower: benchmarks/point_cloud.py).
+MANY_COMPONENTS = 64
+
 CHUNK = 1024  # states per vmapped batch in sampled_map / sampled_max: bounded memory for sets of many components
 
 
@@ -133,14 +137,20 @@ class Margins(NamedTuple):
     integration: np.ndarray | None = None  # (N_s,) rollout error of h_i included in eps (integration_error)
 
     def __str__(self):
+        def show(v, digits):  # a few values in full; many (a point cloud's) as their range
+            v = np.asarray(v, float)
+            if v.size <= 12:
+                return str(np.round(v, digits).tolist())
+            return f"{v.size} values in [{np.nanmin(v):.{digits}g}, {np.nanmax(v):.{digits}g}]"
+
         extra = ("" if self.integration is None else
                  f"; includes the rollout's integration error {np.format_float_scientific(np.max(self.integration), 2)}")
         if self.kind == "given":
-            return f"tightening eps = {np.round(self.eps, 6).tolist()} (given){extra}"
+            return f"tightening eps = {show(self.eps, 6)} (given){extra}"
         kind = "exact" if self.lipschitz_exact else f"sampled x{SAMPLED_SUP_FACTOR}"
-        return (f"Theorem 1 margins ({self.kind}): eps = {np.round(self.eps, 6).tolist()}; rate bound "
-                f"sup|grad h_i . f_cl| = {np.round(self.rate, 4).tolist()} (sampled x{SAMPLED_SUP_FACTOR}); "
-                f"paper's bound L_h L_phi with L_h {kind} = {np.round(self.L_h, 4).tolist()}, "
+        return (f"Theorem 1 margins ({self.kind}): eps = {show(self.eps, 6)}; rate bound "
+                f"sup|grad h_i . f_cl| = {show(self.rate, 4)} (sampled x{SAMPLED_SUP_FACTOR}); "
+                f"paper's bound L_h L_phi with L_h {kind} = {show(self.L_h, 4)}, "
                 f"L_phi = {self.L_phi:.4f} (sampled x{SAMPLED_SUP_FACTOR}); {self.samples} states, "
                 f"eta = {self.eta:g}{extra}")
 
@@ -169,6 +179,9 @@ def theorem1_margins(system: ControlAffine, safety: Set, backup: Callable, eta: 
     if kind not in ("rate", "lipschitz"):
         raise ValueError(f"kind must be 'rate' or 'lipschitz', got {kind!r}")
     safety = as_set(safety, system.n)
+    parts = list(safety.sets) if isinstance(safety, Intersection) else [safety]
+    if any(isinstance(q, PointCloud) for q in parts):
+        return _cloud_margins(system, parts, safety, backup, eta, kind, samples, domain, seed)
     L_h, exact = lipschitz_constants(safety, samples=samples, domain=domain, seed=seed)
     L_phi, count = max_backup_speed(system, backup, safety, samples=samples, domain=domain, seed=seed)
     X = sample_set(safety, samples, domain=domain, seed=seed)
@@ -176,6 +189,38 @@ def theorem1_margins(system: ControlAffine, safety: Set, backup: Callable, eta: 
     rate = SAMPLED_SUP_FACTOR * sampled_max(lambda x: jnp.abs(safety.jacobian(x) @ f_cl(x)), X)
     rate = np.minimum(rate, L_h * L_phi)  # never looser than the paper's bound
     bound = rate if kind == "rate" else L_h * L_phi
+    return Margins(bound * eta / 2.0, L_h, L_phi, float(eta), exact, count, rate, kind)
+
+
+def _cloud_margins(system, parts, safety, backup, eta, kind, samples, domain, seed) -> Margins:
+    """theorem1_margins for a safety set with PointCloud parts, part by part (no N x n Jacobians sampled).
+
+    A point cloud's margin inflates the radius by delta = v eta / 2, v the
+    sampled sup of the speed of its coordinates under the backup law: a
+    point at distance >= r + delta at a constraint time t_k is >= r away over
+    [t_k - eta / 2, t_k + eta / 2], i.e. eps_i = 2 r delta + delta^2 for all
+    i. Its rate is reported as 2 eps / eta, its Lipschitz constant as NaN
+    (unbounded; the rule needs none). Other parts get the usual margins.
+    """
+    L_phi, count = max_backup_speed(system, backup, safety, samples=samples, domain=domain, seed=seed)
+    X = sample_set(safety, samples, domain=domain, seed=seed)
+    f_cl = system.closed_loop(backup)
+    L_h, rate, exact = [], [], True
+    for part in parts:
+        if isinstance(part, PointCloud):
+            v = SAMPLED_SUP_FACTOR * float(sampled_max(lambda x: jnp.linalg.norm(f_cl(x)[part.coords]), X))
+            delta = v * eta / 2.0
+            N = part.num_constraints
+            L_h.append(np.full(N, np.nan))
+            rate.append(np.full(N, (2.0 * part.radius + delta) * v))  # eps = rate eta / 2 = 2 r delta + delta^2
+            continue
+        lip, ex = lipschitz_constants(part, samples=samples, domain=domain, seed=seed)
+        exact &= ex
+        r = SAMPLED_SUP_FACTOR * sampled_max(lambda x: jnp.abs(part.jacobian(x) @ f_cl(x)), X)
+        L_h.append(lip)
+        rate.append(np.minimum(r, lip * L_phi))  # never looser than the paper's bound
+    L_h, rate = np.concatenate(L_h), np.concatenate(rate)
+    bound = rate if kind == "rate" else np.where(np.isnan(L_h), rate, L_h * L_phi)
     return Margins(bound * eta / 2.0, L_h, L_phi, float(eta), exact, count, rate, kind)
 
 
@@ -250,6 +295,19 @@ def sbi_value_fn(f_cl: Callable, safety: Set, backup_set: Set, dt: float, steps:
     ``safe_backward_image`` and the blending filter.
     """
     c = check_interpolate(interpolate, steps)
+    if safety.num_constraints > MANY_COMPONENTS:  # store the states, evaluate every h_i after the loop
+        def values_many(x0):
+            def body(carry, _):
+                x, fx = carry
+                x, fx, xs, _ = dense_step(f_cl, x, fx, c * dt, c, method)
+                return (x, fx), xs
+
+            (xT, _), xs = jax.lax.scan(body, (x0, f_cl(x0)), None, length=steps // c)
+            hmin = jnp.min(safety.h_batch(jnp.concatenate([x0[None], xs.reshape(-1, x0.shape[0])])))
+            ok = jnp.all(jnp.isfinite(xT))
+            return jnp.where(ok, hmin, jnp.nan), jnp.where(ok, jnp.min(backup_set.h(xT)), jnp.nan)
+
+        return values_many
 
     def values(x0):
         def body(carry, _):

@@ -58,6 +58,32 @@ class Set:
             return jnp.asarray(aff[0])
         return jax.jacfwd(self.h)(x)
 
+    def components(self, x: Array, idx: Array) -> tuple[Array, Array]:
+        """(h_i(x), grad h_i(x)) for the components ``idx`` only, shapes (k,) and (k, n).
+
+        Sets with many components (PointCloud) override it so that filters
+        which keep only a few rows per constraint time never form all N gradients.
+        """
+        return self.h(x)[idx], self.jacobian(x)[idx]
+
+    def h_batch(self, X: Array) -> Array:
+        """h at B states X (B, n), components first: (N, B).
+
+        Components first because reductions over them then run along the
+        leading axis, vectorised over states (XLA CPU: ~1.5x faster than
+        over the trailing axis). Sets with many components override it with
+        a closed form.
+        """
+        return jax.vmap(self.h, out_axes=1)(X)
+
+    def rates(self, X: Array, W: Array) -> tuple[Array, Array]:
+        """(h(x_b), grad h(x_b) . w_b) for B states and directions, each (N, B): one JVP per state.
+
+        What a filter verifying every component along a rollout needs; sets
+        with many components override it with a cheaper closed form.
+        """
+        return jax.vmap(lambda x, w: jax.jvp(self.h, (x,), (w,)), out_axes=1)(X, W)
+
     def value(self, x: Array) -> Array:
         """min_i h_i(x): >= 0 exactly on the set."""
         return jnp.min(self.h(x))
@@ -231,6 +257,24 @@ class Intersection(Set):
     def bind(self, p) -> "Intersection":
         return Intersection(*(s.bind(p) for s in self.sets)) if self.parametric else self
 
+    def h_batch(self, X):
+        return jnp.concatenate([s.h_batch(X) for s in self.sets])
+
+    def rates(self, X, W):
+        parts = [s.rates(X, W) for s in self.sets]
+        return tuple(jnp.concatenate([p[j] for p in parts]) for j in range(2))
+
+    def components(self, x, idx):
+        """Each part evaluates only the selected components that are its own (no part's full Jacobian)."""
+        h, J, start = jnp.zeros(idx.shape), jnp.zeros(idx.shape + (self.n,)), 0
+        for part in self.sets:
+            size = part.num_constraints
+            mine = (idx >= start) & (idx < start + size)
+            hp, Jp = part.components(x, jnp.clip(idx - start, 0, size - 1))
+            h, J = jnp.where(mine, hp, h), jnp.where(mine[:, None], Jp, J)
+            start += size
+        return h, J
+
     def bounds(self):
         los, his = zip(*(s.bounds() for s in self.sets))
         return np.max(los, axis=0), np.min(his, axis=0)
@@ -269,6 +313,16 @@ class Embedded(Set):
     def bind(self, p) -> "Embedded":
         return Embedded(self.inner.bind(p), self.coords, self.n) if self.parametric else self
 
+    def h_batch(self, X):
+        return self.inner.h_batch(X[:, self.coords])
+
+    def rates(self, X, W):
+        return self.inner.rates(X[:, self.coords], W[:, self.coords])
+
+    def components(self, x, idx):
+        h, J = self.inner.components(x[self.coords], idx)
+        return h, jnp.zeros((J.shape[0], self.n), J.dtype).at[:, self.coords].set(J)
+
     def bounds(self):
         lo, hi = np.full(self.n, -np.inf), np.full(self.n, np.inf)
         ilo, ihi = self.inner.bounds()
@@ -288,6 +342,100 @@ class Embedded(Set):
 
     def __repr__(self):
         return f"{self.inner!r}.on({self.coords.tolist()}, n={self.n})"
+
+
+class PointCloud(Set):
+    """Stay ``radius`` away from every point: h_i(x) = |x[coords] - p_i|^2 - radius^2, i = 1..N (paper eq. (65)).
+
+    ``points``: an (N, k) array (k = len(coords)), or a callable p -> (N, k)
+    of the filter's per-call parameters (a new cloud on every call, the
+    quadrotor's lidar scan). N is fixed by the example: pad a smaller scan by
+    repeating one of its points (a repeated point changes nothing). ``bounds``
+    (lo, hi) over all n coordinates: where states are sampled for margins and
+    checks. Gradients are analytic (2 (x[coords] - p_i)) and per component
+    (``components``), so filters that keep a few rows per constraint time
+    never form N x n Jacobians. Theorem 1's margin for it is the radius
+    inflated by half the distance travelled between constraint times
+    (problem.tightening).
+    """
+
+    def __init__(self, points, radius: float, coords: Sequence[int], n: int, *, bounds=None):
+        idx = np.asarray(coords)
+        if idx.ndim != 1 or idx.dtype.kind not in "iu" or idx.size == 0 or np.unique(idx).size != idx.size:
+            raise ValueError(f"PointCloud: coords must be distinct integer indices, got {coords!r}")
+        if np.any(idx < 0) or np.any(idx >= n):
+            raise ValueError(f"PointCloud: coords must lie in 0..{n - 1}, got {idx.tolist()}")
+        if not (np.isfinite(radius) and radius >= 0):
+            raise ValueError(f"PointCloud: radius must be finite and >= 0, got {radius}")
+        self.coords, self.n, self.radius = idx, int(n), float(radius)
+        self.parametric = callable(points)
+        self._points = points if self.parametric else self._checked(points)
+        self._bounds = None if bounds is None else tuple(np.asarray(b, dtype=np.float64).reshape(n) for b in bounds)
+
+    def _checked(self, points):
+        if isinstance(points, jax.core.Tracer):  # bound from traced per-call parameters: checked by the caller
+            pts = points
+        else:
+            pts = np.asarray(points, dtype=np.float64)
+            if not np.all(np.isfinite(pts)):
+                raise ValueError("PointCloud: points must be finite")
+        if pts.ndim != 2 or pts.shape[1] != self.coords.size or pts.shape[0] == 0:
+            raise ValueError(f"PointCloud: points must have shape (N, {self.coords.size}) with N >= 1, "
+                             f"got {tuple(pts.shape)}")
+        return jnp.asarray(pts).T  # (k, N): reductions over points run along the fast axis
+
+    @property
+    def points(self) -> Array:
+        """The (N, k) points (a set bound from parameters holds them traced)."""
+        if self.parametric:
+            raise TypeError("this PointCloud takes its points from per-call parameters: use bind(p) first")
+        return self._points.T
+
+    @property
+    def num_constraints(self) -> int:
+        if self.parametric:
+            raise TypeError("this PointCloud takes its points from per-call parameters: use bind(p) first")
+        return int(self._points.shape[1])
+
+    def bind(self, p) -> "PointCloud":
+        if not self.parametric:
+            return self
+        out = object.__new__(PointCloud)
+        out.coords, out.n, out.radius, out._bounds, out.parametric = self.coords, self.n, self.radius, self._bounds, False
+        out._points = out._checked(self._points(p))
+        return out
+
+    def _offsets(self, x):  # (k, N): x[coords] - p_i
+        return x[self.coords][:, None] - self._points
+
+    def h(self, x):
+        d = self._offsets(x)
+        return jnp.sum(d * d, axis=0) - self.radius ** 2
+
+    def jacobian(self, x):
+        d = self._offsets(x)
+        return jnp.zeros((d.shape[1], self.n), d.dtype).at[:, self.coords].set(2.0 * d.T)
+
+    def h_batch(self, X):
+        # |q - p_i|^2 = |q|^2 + |p_i|^2 - 2 q . p_i: a small matrix product, not B x N x k differences
+        Q, P = X[:, self.coords], self._points.T  # (B, k), (N, k)
+        return jnp.sum(P * P, axis=1)[:, None] + jnp.sum(Q * Q, axis=1)[None, :] - 2.0 * (P @ Q.T) - self.radius ** 2
+
+    def rates(self, X, W):  # 2 (q - p_i) . w likewise (together measured 2.3x faster than a JVP per state)
+        Q, Wq = X[:, self.coords], W[:, self.coords]
+        return self.h_batch(X), 2.0 * jnp.sum(Q * Wq, axis=1)[None, :] - 2.0 * (self._points.T @ Wq.T)
+
+    def components(self, x, idx):
+        d = x[self.coords][None, :] - self._points.T[idx]  # (k_sel, k)
+        J = jnp.zeros((d.shape[0], self.n), d.dtype).at[:, self.coords].set(2.0 * d)
+        return jnp.sum(d * d, axis=1) - self.radius ** 2, J
+
+    def bounds(self):
+        return super().bounds() if self._bounds is None else (self._bounds[0].copy(), self._bounds[1].copy())
+
+    def __repr__(self):
+        size = "per-call" if self.parametric else str(self._points.shape[1])
+        return f"PointCloud({size} points, radius={self.radius:g}, coords={self.coords.tolist()}, n={self.n})"
 
 
 def as_set(obj, n: int) -> Set:
