@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import numbers
+import weakref
 from typing import NamedTuple
 
 import jax
@@ -209,6 +210,69 @@ def simulate(system: ControlAffine, controller, x0, duration: float, dt: float, 
     return SimResult(np.arange(steps + 1) * dt, np.array(xs), np.array(uds), np.array(us), info)
 
 
+def batch_mode(filt) -> str:
+    """'map' (one trial after another, in one program) or 'vmap' (all trials at once) for batches of ``filt``.
+
+    Under vmap a QP's data-dependent loop runs for every trial until the
+    slowest is done, and on XLA CPU the batched loop does not vectorise: for
+    the 2-input integrator with the in-JAX active-set QP, 64 trials ran 2.5k
+    steps/s vmapped and 19k steps/s mapped (benchmarks/multi_input.py). So on
+    the CPU, filters with an iterative in-JAX QP are mapped; everything else
+    (one-input folds, blending, other devices) is vmapped.
+    """
+    iterative = getattr(filt, "qp", None) is not None and not getattr(filt, "_fold", False)
+    return "map" if iterative and jax.default_backend() == "cpu" else "vmap"
+
+
+def batched(fn, filt, in_axes: tuple):
+    """fn over a leading trial axis of the arguments whose ``in_axes`` entry is 0 (None: shared), by batch_mode."""
+    if batch_mode(filt) == "vmap":
+        return jax.vmap(fn, in_axes=in_axes)
+
+    def mapped(*args):
+        over = tuple(a for a, ax in zip(args, in_axes) if ax == 0)
+
+        def one(xs):
+            it = iter(xs)
+            return fn(*(next(it) if ax == 0 else a for a, ax in zip(args, in_axes)))
+
+        return jax.lax.map(one, over)
+
+    return mapped
+
+
+_PROGRAMS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+
+
+def _batch_program(filt, plant: ControlAffine, h: float, substeps: int):
+    """The compiled batch simulation of ``filt`` with ``plant``, made once per (filter, plant, h, substeps).
+
+    A new jitted closure per call would recompile on every call (measured: 10 steps/s for one trial,
+    all of it compile time); the parameters p are a traced argument, so a new p reuses the program.
+    """
+    cache = _PROGRAMS.setdefault(filt, {})
+    key = (id(plant), h, substeps)
+    if key in cache and cache[key][0] is plant:
+        return cache[key][1]
+
+    def one(x0, uds, p):
+        def body(x, ud):
+            u, info = filt.step(x, ud) if p is None else filt.step(x, ud, p)
+
+            def sub(z, _):
+                return rk_step(lambda s: plant.dynamics(s, u), z, h, "rk4"), None
+
+            xn = jax.lax.scan(sub, x, None, length=substeps)[0]
+            return xn, (xn, u, info)
+
+        _, (xs, us, infos) = jax.lax.scan(body, x0, uds)
+        return jnp.concatenate([x0[None], xs]), us, infos
+
+    run = jax.jit(batched(one, filt, (0, 0, None)))
+    cache[key] = (plant, run)  # the plant is kept: its id cannot be reused while the entry lives
+    return run
+
+
 def simulate_batch(system: ControlAffine, filt, x0s, u_des, dt: float, *, plant: ControlAffine | None = None,
                    substeps: int = 4, params=None) -> SimResult:
     """Many closed loops at once: vmap over initial states of the scanned simulation.
@@ -237,20 +301,8 @@ def simulate_batch(system: ControlAffine, filt, x0s, u_des, dt: float, *, plant:
         raise ValueError("params must be given exactly when the filter was built with params=...")
     p = None if params is None else filt._check_params(params)
 
-    def one(x0, uds):
-        def body(x, ud):
-            u, info = filt.step(x, ud) if p is None else filt.step(x, ud, p)
-
-            def sub(z, _):
-                return rk_step(lambda s: plant.dynamics(s, u), z, h, "rk4"), None
-
-            xn = jax.lax.scan(sub, x, None, length=substeps)[0]
-            return xn, (xn, u, info)
-
-        _, (xs, us, infos) = jax.lax.scan(body, x0, uds)
-        return jnp.concatenate([x0[None], xs]), us, infos
-
-    xs, us, infos = jax.jit(jax.vmap(one))(jnp.asarray(x0s), jnp.asarray(u_des))
+    run = _batch_program(filt, plant, h, substeps)
+    xs, us, infos = run(jnp.asarray(x0s), jnp.asarray(u_des), p)
     steps = u_des.shape[1]
     return SimResult(np.arange(steps + 1) * dt, np.asarray(xs), u_des, np.asarray(us),
                      jax.tree.map(np.asarray, infos))

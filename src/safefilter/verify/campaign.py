@@ -9,7 +9,7 @@ drives the filtered closed loop with adversarial nominal commands:
   minimising min_t min_i h_i(x(t)) of the *filtered* closed loop.
 
 Every simulation is the scan of the filter's pure ``filt.step`` (zero-order
-hold, RK4 plant), vmapped over trials and processed in fixed-size chunks
+hold, RK4 plant), vmapped (or mapped, sim.batch_mode) over trials and processed in fixed-size chunks
 (one compiled shape, bounded memory). Optional stress: measurement noise (the
 filter sees x + w, the plant integrates the true x), a one-step actuation
 delay (the plant gets the previous step's filtered u) and plant/model
@@ -33,7 +33,8 @@ import numpy as np
 
 from ..filters.base import FilterStatus
 from ..flow import rk_step
-from ..sim import check_finite_float, check_nonnegative_float, check_positive_float, check_positive_int, check_steps
+from ..sim import (batched, check_finite_float, check_nonnegative_float, check_positive_float, check_positive_int,
+                   check_steps)
 from ..systems import ControlAffine
 
 ADVERSARIES = ("max", "min", "bangbang", "cem")
@@ -159,7 +160,7 @@ class _Sim:
             counts = jnp.sum(jax.nn.one_hot(st, N_STATUS, dtype=jnp.int32), axis=0)
             return hmin, jnp.sum(du > 1e-6), jnp.sum(du), counts, jnp.sum(bad)
 
-        self._batch = jax.jit(jax.vmap(reduce))
+        self._batch = jax.jit(batched(reduce, filt, (0, 0, 0, 0)))  # vmapped, or mapped where faster (sim.py)
         self._one = jax.jit(one)
 
     def batch(self, x0s, uds, noise, theta):
