@@ -17,6 +17,10 @@ mismatch (plant parameters scaled by 1 + mismatch * random sign).
 
 The worst trial is stored as an ``.npz`` with everything needed to re-run it
 (``replay(path)``), and a PNG shows the histogram of min h and the worst run.
+
+Chunks run in this process (``backend="local"``) or on Ray workers (``backend="ray"``, runners.py):
+every random draw happens here, in the same order, so the per-trial results and seeds are the same
+whatever the backend. ``resume=<folder>`` stores every finished chunk and reloads it on a rerun.
 """
 
 from __future__ import annotations
@@ -35,8 +39,10 @@ from ..filters.base import FilterStatus
 from ..flow import rk_step
 from ..sim import check_finite_float, check_nonnegative_float, check_positive_float, check_positive_int, check_steps
 from ..systems import ControlAffine
+from .runners import ChunkCache, LocalRunner, RayRunner, inputs_hash, setup_payload
 
 ADVERSARIES = ("max", "min", "bangbang", "cem")
+BACKENDS = ("local", "ray")
 N_STATUS = len(FilterStatus)
 
 
@@ -219,6 +225,8 @@ class CampaignResult:
     worst_path: str | None = None
     figure_path: str | None = None
     worst: dict | None = None
+    per_trial: dict | None = None  # per trial: min_h, interventions, sum_du, status_counts (trials, N_STATUS), bad
+    chunks: dict | None = None  # {"computed": n, "loaded": n (from resume), "backend": name}
 
     @property
     def ok(self) -> bool:
@@ -239,7 +247,8 @@ class CampaignResult:
         d = {k: getattr(self, k) for k in ("app", "trials", "simulations", "violations", "tol", "min_h",
                                            "min_h_by_adversary", "violations_by_adversary", "intervention_fraction",
                                            "mean_abs_du", "status_counts", "bad_outputs", "nominal_setting",
-                                           "settings", "wall_s", "per_trial_s", "worst_path", "figure_path")}
+                                           "settings", "wall_s", "per_trial_s", "worst_path", "figure_path",
+                                           "chunks")}
         d["margin_needed"] = self.margin_needed
         d["ok"] = self.ok
         return d
@@ -261,6 +270,9 @@ class CampaignResult:
             f"  non-finite or out-of-U filter outputs: {self.bad_outputs}",
             f"  wall {self.wall_s:.1f} s, {1e3 * self.per_trial_s:.2f} ms per trial",
         ]
+        if self.chunks:
+            c = self.chunks
+            lines.append(f"  chunks: {c['computed']} run ({c['backend']} backend), {c['loaded']} loaded (resume)")
         if not self.nominal_setting:
             lines.append(f"  margin needed under this stress (most negative min h): {self.margin_needed:.4g}")
         if self.worst_path:
@@ -298,7 +310,10 @@ def run_campaign(app, *, trials: int = 1024, duration: float = 3.0, dt: float | 
                  chunk: int = 256, seed: int = 0, progress: bool = True, tol: float = 1e-6,
                  segments: int = 12, cem_population: int = 16, cem_iterations: int = 3, cem_elite: float = 0.25,
                  bangbang_hold=(0.1, 1.0), out: str | Path | None = None, substeps: int = 4,
-                 setup_kw: dict | None = None) -> CampaignResult:
+                 setup_kw: dict | None = None, backend: str = "local", workers: int | None = None,
+                 ray_address: str | None = None, ray_init_kwargs: dict | None = None,
+                 resume: str | Path | None = None,
+                 on_chunk: Callable[[str, int], None] | None = None) -> CampaignResult:
     """Run ``trials`` adversarial closed loops (split evenly over ``adversaries``) and report.
 
     ``app``: a registered app's name ('pendulum', 'segway'), an app bundle, a CampaignSetup or (system, filt, sampler).
@@ -308,6 +323,14 @@ def run_campaign(app, *, trials: int = 1024, duration: float = 3.0, dt: float | 
     (random sign per parameter and trial). CEM: ``cem_population`` candidate sequences of
     ``segments`` piecewise-constant values per trial, ``cem_iterations`` rounds, the best one found
     is the trial's command. ``out``: folder for worst.npz, campaign.png and campaign.json.
+
+    ``backend``: ``"local"`` (this process) or ``"ray"`` (chunks spread over ``workers`` Ray actors,
+    default one per CPU of the cluster; ``ray_address``: a running cluster, default ``$RAY_ADDRESS`` or a
+    local Ray; ``ray_init_kwargs`` go to ``ray.init``). Same per-trial results either way.
+    ``resume``: a folder; finished chunks are stored there (keyed by the setup, the campaign settings and
+    the chunk's inputs) and reloaded by a rerun with the same arguments, which runs only the rest.
+    ``on_chunk(stage, i)``: called after chunk i of a stage ('fixed', 'cem0', 'cem1', ...) is finished
+    and stored (an exception there stops the campaign; stored chunks stay).
     """
     t_start = time.perf_counter()
     # arguments first (cheap), before the setup builds its filter
@@ -342,6 +365,10 @@ def run_campaign(app, *, trials: int = 1024, duration: float = 3.0, dt: float | 
         raise ValueError(f"bangbang_hold must be (min, max) with min <= max, got {bangbang_hold!r}")
     bangbang_hold = (hold_lo, hold_hi)
     substeps = check_positive_int("substeps", substeps)
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    if workers is not None:
+        workers = check_positive_int("workers", workers)
 
     setup = as_setup(app, **(setup_kw or {}))
     sysm = setup.system
@@ -389,21 +416,53 @@ def run_campaign(app, *, trials: int = 1024, duration: float = 3.0, dt: float | 
             return np.zeros((len(ti), steps, n))
         return np.stack([np.random.default_rng(int(noise_seeds[i])).normal(0.0, noise, (steps, n)) for i in ti])
 
-    # chunked evaluation
-    def evaluate(trial_idx: np.ndarray, U: np.ndarray, bar=None):
-        outs = []
-        for s in range(0, len(trial_idx), chunk):
+    # chunked evaluation: inputs drawn here, chunks run by the runner, optionally stored / reloaded
+    cache = None
+    if resume is not None:
+        f = setup.filt
+        cache = ChunkCache(resume, {
+            "app": app if isinstance(app, str) else setup.name, "setup_kw": setup_kw or {}, "dt": dt,
+            "steps": steps, "delay": bool(delay), "substeps": substeps, "filter": type(f).__name__,
+            "horizon": getattr(f, "horizon", None), "filter_dt": getattr(f, "dt", None),
+            "epsilon": np.asarray(getattr(f, "epsilon", np.nan)).tolist(), "system": sysm.name,
+            "u_min": sysm.u_min.tolist(), "u_max": sysm.u_max.tolist(), "n_params": setup.n_params})
+    chunk_stats = {"computed": 0, "loaded": 0, "backend": backend}
+
+    def evaluate(stage: str, trial_idx: np.ndarray, U: np.ndarray, bar=None):
+        results, jobs, keys, lens = {}, [], {}, {}
+        for c, s in enumerate(range(0, len(trial_idx), chunk)):
             ti = trial_idx[s:s + chunk]
             Uc = U[s:s + chunk]
             pad = chunk - len(ti)
             tip = np.concatenate([ti, np.repeat(ti[:1], pad)]) if pad else ti
             Ucp = np.concatenate([Uc, np.repeat(Uc[:1], pad, 0)]) if pad else Uc
-            res = sim.batch(jnp.asarray(X0[tip]), jnp.asarray(Ucp), jnp.asarray(noise_for(tip)),
-                            jnp.asarray(theta_all[tip]))
-            outs.append([r[:len(ti)] for r in res])
+            job = (np.ascontiguousarray(X0[tip], np.float64), np.ascontiguousarray(Ucp, np.float64),
+                   np.ascontiguousarray(noise_for(tip), np.float64), np.ascontiguousarray(theta_all[tip], np.float64))
+            lens[c] = len(ti)
+            if cache is not None:
+                keys[c] = inputs_hash(job)
+                got = cache.get(stage, c, keys[c])
+                if got is not None:
+                    results[c] = got
+                    chunk_stats["loaded"] += 1
+                    if bar is not None:
+                        bar.update(1)
+                    continue
+            jobs.append((c, job))
+
+        def done(c: int, res) -> None:
+            res = [np.asarray(r)[:lens[c]] for r in res]
+            if cache is not None:
+                cache.put(stage, c, keys[c], res)
+            results[c] = res
+            chunk_stats["computed"] += 1
             if bar is not None:
                 bar.update(1)
-        return [np.concatenate([o[j] for o in outs]) for j in range(5)]
+            if on_chunk is not None:
+                on_chunk(stage, c)
+
+        runner.map(jobs, done)
+        return [np.concatenate([results[c][j] for c in range(len(results))]) for j in range(5)]
 
     n_fixed = sum(len(r) for r in rows_fixed)
     n_cem = len(cem_idx)
@@ -414,6 +473,10 @@ def run_campaign(app, *, trials: int = 1024, duration: float = 3.0, dt: float | 
 
         bar = tqdm(total=n_chunks, desc=f"verify {setup.name}", unit="chunk")
 
+    sim_args = (dt, steps, bool(delay), substeps)
+    runner = LocalRunner(sim) if backend == "local" else RayRunner(
+        setup_payload(app, setup_kw, setup), sim_args, workers=workers, address=ray_address,
+        init_kwargs=ray_init_kwargs)
     hmin = np.full(trials, np.inf)
     n_int = np.zeros(trials)
     sum_du = np.zeros(trials)
@@ -421,48 +484,51 @@ def run_campaign(app, *, trials: int = 1024, duration: float = 3.0, dt: float | 
     bad = np.zeros(trials, dtype=np.int64)
     U_trial = np.zeros((trials, steps, m))
     simulations = 0
-    if rows_fixed:
-        ti = np.concatenate(rows_fixed)
-        U = np.concatenate(U_fixed)
-        r = evaluate(ti, U, bar)
-        simulations += len(ti)
-        hmin[ti], n_int[ti], sum_du[ti], stat[ti], bad[ti] = r
-        U_trial[ti] = U
-    if n_cem:
-        P, S = cem_population, segments
-        mean = np.broadcast_to(0.5 * (lo + hi), (n_cem, S, m)).copy()
-        std = np.broadcast_to(0.5 * (hi - lo), (n_cem, S, m)).copy()
-        best_h = np.full(n_cem, np.inf)
-        best = [None] * 5
-        best_U = np.zeros((n_cem, steps, m))
-        n_elite = max(1, int(round(cem_elite * P)))
-        for it in range(cem_iterations):
-            seg = np.clip(mean[:, None] + std[:, None] * rng.standard_normal((n_cem, P, S, m)), lo, hi)
-            if it == 0:  # seed the search with the bounds' extremes
-                seg[:, 0] = hi
-                seg[:, 1 % P] = lo
-            Useq = _segments_to_steps(seg.reshape(n_cem * P, S, m), steps)
-            ti = np.repeat(cem_idx, P)
-            r = evaluate(ti, Useq, bar)
+    try:
+        if rows_fixed:
+            ti = np.concatenate(rows_fixed)
+            U = np.concatenate(U_fixed)
+            r = evaluate("fixed", ti, U, bar)
             simulations += len(ti)
-            hv = r[0].reshape(n_cem, P)
-            order = np.argsort(hv, axis=1)
-            elite = np.take_along_axis(seg, order[:, :n_elite, None, None], axis=1)
-            mean = elite.mean(axis=1)
-            std = np.maximum(elite.std(axis=1), 0.02 * (hi - lo))
-            j = order[:, 0]
-            improve = hv[np.arange(n_cem), j] < best_h
-            flat = np.arange(n_cem) * P + j
-            for q in range(5):
-                vals = r[q][flat]
-                best[q] = vals if best[q] is None else np.where(
-                    improve.reshape((-1,) + (1,) * (vals.ndim - 1)), vals, best[q])
-            best_U[improve] = Useq.reshape(n_cem, P, steps, m)[np.nonzero(improve)[0], j[improve]]
-            best_h = np.minimum(best_h, hv[np.arange(n_cem), j])
-        hmin[cem_idx], n_int[cem_idx], sum_du[cem_idx], stat[cem_idx], bad[cem_idx] = best
-        U_trial[cem_idx] = best_U
-    if bar is not None:
-        bar.close()
+            hmin[ti], n_int[ti], sum_du[ti], stat[ti], bad[ti] = r
+            U_trial[ti] = U
+        if n_cem:
+            P, S = cem_population, segments
+            mean = np.broadcast_to(0.5 * (lo + hi), (n_cem, S, m)).copy()
+            std = np.broadcast_to(0.5 * (hi - lo), (n_cem, S, m)).copy()
+            best_h = np.full(n_cem, np.inf)
+            best = [None] * 5
+            best_U = np.zeros((n_cem, steps, m))
+            n_elite = max(1, int(round(cem_elite * P)))
+            for it in range(cem_iterations):
+                seg = np.clip(mean[:, None] + std[:, None] * rng.standard_normal((n_cem, P, S, m)), lo, hi)
+                if it == 0:  # seed the search with the bounds' extremes
+                    seg[:, 0] = hi
+                    seg[:, 1 % P] = lo
+                Useq = _segments_to_steps(seg.reshape(n_cem * P, S, m), steps)
+                ti = np.repeat(cem_idx, P)
+                r = evaluate(f"cem{it}", ti, Useq, bar)
+                simulations += len(ti)
+                hv = r[0].reshape(n_cem, P)
+                order = np.argsort(hv, axis=1)
+                elite = np.take_along_axis(seg, order[:, :n_elite, None, None], axis=1)
+                mean = elite.mean(axis=1)
+                std = np.maximum(elite.std(axis=1), 0.02 * (hi - lo))
+                j = order[:, 0]
+                improve = hv[np.arange(n_cem), j] < best_h
+                flat = np.arange(n_cem) * P + j
+                for q in range(5):
+                    vals = r[q][flat]
+                    best[q] = vals if best[q] is None else np.where(
+                        improve.reshape((-1,) + (1,) * (vals.ndim - 1)), vals, best[q])
+                best_U[improve] = Useq.reshape(n_cem, P, steps, m)[np.nonzero(improve)[0], j[improve]]
+                best_h = np.minimum(best_h, hv[np.arange(n_cem), j])
+            hmin[cem_idx], n_int[cem_idx], sum_du[cem_idx], stat[cem_idx], bad[cem_idx] = best
+            U_trial[cem_idx] = best_U
+    finally:
+        runner.close()
+        if bar is not None:
+            bar.close()
 
     wall = time.perf_counter() - t_start
     w = int(np.argmin(hmin))
@@ -481,7 +547,9 @@ def run_campaign(app, *, trials: int = 1024, duration: float = 3.0, dt: float | 
         mean_abs_du=float(sum_du.sum() / (trials * steps)),
         status_counts={FilterStatus(i).name: int(c) for i, c in enumerate(stat.sum(0)) if c},
         bad_outputs=int(bad.sum()), nominal_setting=nominal_setting, settings=settings,
-        wall_s=wall, per_trial_s=wall / trials)
+        wall_s=wall, per_trial_s=wall / trials,
+        per_trial={"min_h": hmin, "interventions": n_int, "sum_du": sum_du, "status_counts": stat, "bad": bad},
+        chunks=chunk_stats)
     worst = {"x0": X0[w], "u_des": U_trial[w], "noise": noise_for(np.array([w]))[0], "theta": theta_all[w],
              "adversary": str(adv_of[w]), "min_h": float(hmin[w]), "trial": w}
     traj = sim.trajectory(worst["x0"], worst["u_des"], worst["noise"], worst["theta"])

@@ -43,6 +43,14 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--seed", type=nonnegative_int, default=0)
     p.add_argument("--tol", type=finite_float, default=1e-6, help="violation tolerance on min h (default 1e-6)")
     p.add_argument("--out", default="out/verify", help="output folder (default out/verify)")
+    p.add_argument("--backend", choices=("local", "ray"), default="local",
+                   help="where the chunks run: this process, or Ray workers (default local)")
+    p.add_argument("--workers", type=positive_int, default=None,
+                   help="Ray actors, one CPU each (default: one per CPU of the cluster)")
+    p.add_argument("--ray-address", default=None,
+                   help="a running Ray cluster, e.g. auto or ray://head:10001 (default: $RAY_ADDRESS, else a local Ray)")
+    p.add_argument("--resume", default=None, metavar="DIR",
+                   help="store finished chunks in DIR; a rerun with the same arguments loads them and runs the rest")
     p.set_defaults(func=checked(cmd_verify, p, check_verify_args))
     return p
 
@@ -85,7 +93,8 @@ def cmd_verify(args) -> int:
                        adversaries=adversaries,
                        mismatch=args.mismatch, noise=args.noise, delay=args.delay, chunk=args.chunk,
                        seed=args.seed, tol=args.tol, cem_population=args.cem_population,
-                       cem_iterations=args.cem_iterations, out=out, setup_kw=setup_kw)
+                       cem_iterations=args.cem_iterations, out=out, setup_kw=setup_kw, backend=args.backend,
+                       workers=args.workers, ray_address=args.ray_address, resume=args.resume)
     text = res.summary()
     (out / f"summary_{args.app}.txt").write_text(text + "\n")
     print(text)
