@@ -233,6 +233,51 @@ def run_episodes(sp: SafePendulum, policy: str, episodes: int, filtered: bool, s
     return out
 
 
+def trace(sp: SafePendulum, policy: str, filtered: bool, seed: int = 0) -> np.ndarray:
+    """The env's state (wrapped angle, velocity) over one episode: shape (201, 2)."""
+    base = gym.make(ENV_ID)
+    env = sp.wrap(base) if filtered else base
+    obs, _ = env.reset(seed=seed, options={"x_init": INIT[0], "y_init": INIT[1]})
+    act = POLICIES[policy](env, seed)
+    xs, k, done = [np.array(base.unwrapped.state)], 0, False
+    while not done:
+        obs, _, term, trunc, _ = env.step(act(obs, k))
+        xs.append(np.array(base.unwrapped.state))
+        k, done = k + 1, term or trunc
+    xs = np.array(xs)
+    return np.column_stack([wrapped_angle(xs[:, 0]), xs[:, 1]])
+
+
+def figure(sp: SafePendulum, path, seed: int = 0):
+    """Angle and velocity over one episode of each policy, raw and wrapped, with the box (docs/gym.md)."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    fig, axs = plt.subplots(2, 2, figsize=(9, 5), sharex=True)
+    for j, name in enumerate(POLICIES):
+        for filtered, style in ((False, dict(color="tab:red", ls="--", label="raw")),
+                                (True, dict(color="tab:blue", label="wrapped"))):
+            X = trace(sp, name, filtered, seed)
+            t = np.arange(len(X)) * sp.model.dt
+            for i in range(2):
+                axs[i, j].plot(t, X[:, i], lw=1, **style)
+        for i, (lim, lab) in enumerate(zip(BOX, (r"$\theta$ [rad]", r"$\dot\theta$ [rad/s]"))):
+            for sgn in (-1, 1):
+                axs[i, j].axhline(sgn * lim, color="k", lw=0.8)
+                axs[i, j].axhline(sgn * (lim - sp.margin[i]), color="0.6", lw=0.6, ls=":")
+            axs[i, j].set_ylim(-2.5 * lim, 2.5 * lim)
+            axs[i, j].set_ylabel(lab)
+        axs[0, j].set_title(f"Pendulum-v1, {name} policy")
+        axs[1, j].set_xlabel("t [s]")
+    axs[0, 0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=70)
+    plt.close(fig)
+    return path
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the experiment; exit 1 when a wrapped run violates the box (or an unwrapped one never does)."""
     ap = argparse.ArgumentParser(prog="python -m safefilter.gym.pendulum", description=__doc__.splitlines()[0])
@@ -240,6 +285,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--policies", default="random,scripted")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default=None, help="write the results here")
+    ap.add_argument("--figure", default=None, help="write one episode per policy, raw and wrapped, as a PNG")
     args = ap.parse_args(argv)
     if args.episodes < 1:
         ap.error("--episodes must be >= 1")
@@ -257,6 +303,8 @@ def main(argv: list[str] | None = None) -> int:
                   f"/{r['episodes']}  steps {r['steps']}  interventions {r['interventions']}  fallbacks "
                   f"{r['fallbacks']}  min h {r['min_h_box']:.4f}  wall {r['wall_s']:.1f} s")
             ok &= (r["violating_episodes"] == 0) if filtered else (r["violating_episodes"] > 0)
+    if args.figure:
+        print(f"figure: {figure(sp, args.figure, args.seed)}")
     if args.json:
         with open(args.json, "w") as fh:
             json.dump({"box": BOX, "init": INIT, "margin": sp.margin.tolist(),

@@ -64,7 +64,7 @@ class SafetyWrapper(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
     ``last_filter_info`` is the filter's full ``FilterInfo`` of the last step.
     """
 
-    def __init__(self, env: gym.Env, filt, state_fn: Callable[[Any], np.ndarray], *,
+    def __init__(self, env: gym.Env, filt: Callable, state_fn: Callable[[Any], np.ndarray], *,
                  intervention_tol: float = 1e-6, reset_options: dict | None = None):
         gym.utils.RecordConstructorArgs.__init__(self, filt=filt, state_fn=state_fn, intervention_tol=intervention_tol,
                                                  reset_options=reset_options)  # env.spec can rebuild the wrapper
