@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.install-stamp
 
-.PHONY: demo test bench clean
+.PHONY: demo test bench docs clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -19,9 +19,12 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest tests
 
+docs: $(STAMP)
+	$(BIN)/mkdocs build --strict
+
 bench: $(STAMP)
 	taskset -c 0 $(BIN)/python benchmarks/run.py --out BENCHMARKS.md
 	taskset -c 0 $(BIN)/python benchmarks/blending.py >> BENCHMARKS.md
 
 clean:
-	rm -rf $(VENV) out
+	rm -rf $(VENV) out site
