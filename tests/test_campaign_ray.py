@@ -1,18 +1,23 @@
 """Campaign backends: chunks on Ray workers give the local results exactly; resumable partial results."""
 
 import argparse
+import pickle
 import shutil
 import tempfile
 
 import numpy as np
 import pytest
 
-from safefilter.apps import pendulum
 from safefilter.verify import as_setup, run_campaign
+from safefilter.verify.campaign import _Sim
 from safefilter.verify.cli import add_parser
+from safefilter.verify.runners import OUTPUTS, ChunkCache, _Worker, inputs_hash, setup_payload
 
 KW = dict(trials=10, duration=0.3, chunk=4, cem_population=4, cem_iterations=2, progress=False, seed=5,
           setup_kw={"horizon": 1.0})
+# the same campaign on the command line
+CLI = ["verify", "pendulum", "--trials", "10", "--duration", "0.3", "--chunk", "4", "--cem-population", "4",
+       "--cem-iterations", "2", "--seed", "5", "--horizon", "1"]
 
 
 def same(a, b):
@@ -35,30 +40,37 @@ def local(setup):
     return run_campaign(setup, **KW)
 
 
+def parser():
+    ap = argparse.ArgumentParser()
+    add_parser(ap.add_subparsers(dest="command"))
+    return ap
+
+
 @pytest.mark.filterwarnings("ignore:os.fork:RuntimeWarning")  # Ray starts its daemons by fork+exec
-def test_ray_backend_matches_local(local, tmp_path):
+def test_ray_backend_matches_local_and_its_chunks_resume_on_the_command_line(local, tmp_path):
     import ray
 
     ray_dir = tempfile.mkdtemp(prefix="sfray", dir="/tmp")  # own session dir (socket paths <= 107 chars)
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, _temp_dir=ray_dir)
     try:
         seen = []
-        r = run_campaign("pendulum", backend="ray", workers=2, on_chunk=lambda st, i: seen.append((st, i)), **KW)
+        r = run_campaign("pendulum", backend="ray", workers=2, resume=tmp_path / "chunks",
+                         on_chunk=lambda st, i: seen.append((st, i)), **KW)
         assert ray.is_initialized()  # an existing session is used and left running
-        same(local, r)
-        # trials 3 max, 3 min, 2 bangbang: 2 chunks; 2 CEM rounds of 2 trials x 4 candidates: 2 + 2 chunks
-        assert r.chunks == {"computed": 6, "loaded": 0, "backend": "ray"}
-        assert sorted(seen) == [("cem0", 0), ("cem0", 1), ("cem1", 0), ("cem1", 1), ("fixed", 0), ("fixed", 1)]
-        # a setup that is not a registered app travels pickled (module-level plant, sampler left behind)
-        p = pendulum.make()
-        filt = p.filter(1.0, 0.01)
-        X0 = np.array([[0.3, -0.2], [-0.5, 0.4], [0.1, 0.1]])
-        tup = (p.system, filt, X0, pendulum.plant, 2)
-        kw = dict(trials=4, duration=0.2, adversaries=("max", "bangbang"), chunk=2, progress=False, mismatch=0.1)
-        same(run_campaign(tup, **kw), run_campaign(tup, backend="ray", workers=1, **kw))
     finally:
         ray.shutdown()
         shutil.rmtree(ray_dir, ignore_errors=True)
+    same(local, r)
+    # trials 3 max, 3 min, 2 bangbang: 2 chunks; 2 CEM rounds of 2 trials x 4 candidates: 2 + 2 chunks
+    assert r.chunks == {"computed": 6, "loaded": 0, "backend": "ray"}
+    assert sorted(seen) == [("cem0", 0), ("cem0", 1), ("cem1", 0), ("cem1", 1), ("fixed", 0), ("fixed", 1)]
+    # the same campaign from the command line, resumed from the chunks the Ray workers stored: nothing to run
+    ap = parser()
+    args = ap.parse_args(CLI + ["--out", str(tmp_path / "out"), "--resume", str(tmp_path / "chunks")])
+    assert args.func(args) == 0
+    text = (tmp_path / "out" / "summary_pendulum.txt").read_text()
+    assert "chunks: 0 run (local backend), 6 loaded (resume)" in text
+    assert f"min over all runs of min_t min_i h_i(x(t)): {local.min_h:.6g}" in text
 
 
 class _Stop(Exception):
@@ -78,33 +90,48 @@ def test_resume_after_interruption(setup, local, tmp_path):
     r = run_campaign(setup, resume=tmp_path, **KW)
     assert r.chunks == {"computed": 2, "loaded": 4, "backend": "local"}
     same(local, r)
-    # a damaged chunk file is recomputed, not trusted
-    f = next(tmp_path.rglob("fixed_00000.npz"))  # the one campaign folder so far
-    f.write_bytes(b"garbage")
-    r = run_campaign(setup, resume=tmp_path, **KW)
-    assert r.chunks == {"computed": 1, "loaded": 5, "backend": "local"}  # and the other 5 reused
-    same(local, r)
     # other settings with the same chunk inputs (delay) reuse nothing
     assert run_campaign(setup, resume=tmp_path, delay=True, **KW).chunks["loaded"] == 0
 
 
-def test_cli_backend_and_resume_options(tmp_path):
-    ap = argparse.ArgumentParser()
-    add_parser(ap.add_subparsers(dest="command"))
-    args = ap.parse_args(["verify", "pendulum", "--backend", "ray", "--workers", "3", "--ray-address", "auto"])
-    assert (args.backend, args.workers, args.ray_address) == ("ray", 3, "auto")
-    with pytest.raises(SystemExit):
-        ap.parse_args(["verify", "pendulum", "--backend", "dask"])
-    cmd = ["verify", "pendulum", "--trials", "4", "--duration", "0.2", "--horizon", "1", "--adversaries", "max,min",
-           "--chunk", "2", "--out", str(tmp_path / "out"), "--resume", str(tmp_path / "chunks")]
-    assert ap.parse_args(cmd).func(ap.parse_args(cmd)) == 0
-    first = (tmp_path / "out" / "summary_pendulum.txt").read_text()
-    assert "chunks: 2 run (local backend), 0 loaded" in first
-    assert ap.parse_args(cmd).func(ap.parse_args(cmd)) == 0
-    second = (tmp_path / "out" / "summary_pendulum.txt").read_text()
-    assert "chunks: 0 run (local backend), 2 loaded" in second
-    strip = lambda t: [ln for ln in t.splitlines() if "wall" not in ln and "chunks:" not in ln]  # noqa: E731
-    assert strip(first) == strip(second)
+def test_chunk_cache(tmp_path):
+    out = [np.arange(3.0), np.ones(3), np.zeros(3), np.ones((3, 8), np.int64), np.zeros(3, np.int64)]
+    key = inputs_hash([np.ones((2, 2)), np.zeros(3)])
+    assert key != inputs_hash([np.ones((2, 2)), np.zeros(4)]) and key != inputs_hash([np.ones((4,)), np.zeros(3)])
+    c = ChunkCache(tmp_path, {"app": "x", "dt": 0.01})
+    assert c.get("fixed", 0, key) is None
+    c.put("fixed", 0, key, out)
+    got = c.get("fixed", 0, key)
+    assert len(got) == len(OUTPUTS) and all(np.array_equal(a, b) for a, b in zip(got, out))
+    assert c.get("fixed", 0, "another key") is None  # other inputs: recomputed
+    assert ChunkCache(tmp_path, {"app": "x", "dt": 0.02}).get("fixed", 0, key) is None  # other settings
+    (c.folder / "fixed_00000.npz").write_bytes(b"garbage")  # a damaged file: recomputed, not trusted
+    assert c.get("fixed", 0, key) is None
+
+
+def test_a_custom_setup_travels_pickled(setup):
+    """What a Ray actor does with a setup that is not a registered app: bytes, loaded after float64 is on."""
+    kind, blob = setup_payload(setup, None, setup)
+    assert kind == "setup" and pickle.loads(blob).sample is None
+    sim_args = (0.01, 20, False, 4)
+    w = _Worker((kind, blob), sim_args)
+    rng = np.random.default_rng(0)
+    job = (setup.sample(rng, 3), np.clip(rng.normal(size=(3, 20, 1)), -1.5, 1.5), np.zeros((3, 20, 2)), np.ones((3, 2)))
+    ref = _Sim(setup, *sim_args).batch(*job)
+    assert all(np.array_equal(a, b) for a, b in zip(w.batch(*job), ref))
+    assert setup_payload("pendulum", {"horizon": 1.0}, setup) == ("app", "pendulum", {"horizon": 1.0})
+
+
+def test_cli_backend_options():
+    ap = parser()
+    args = ap.parse_args(["verify", "pendulum", "--backend", "ray", "--workers", "3", "--ray-address", "auto",
+                          "--resume", "d"])
+    assert (args.backend, args.workers, args.ray_address, args.resume) == ("ray", 3, "auto", "d")
+    args = ap.parse_args(["verify", "pendulum"])
+    assert (args.backend, args.workers, args.ray_address, args.resume) == ("local", None, None, None)
+    for bad in (["--backend", "dask"], ["--workers", "0"]):
+        with pytest.raises(SystemExit):
+            ap.parse_args(["verify", "pendulum"] + bad)
 
 
 def test_bad_backend_arguments(setup):

@@ -13,7 +13,7 @@ import safefilter as sf
 from safefilter.gym import SafetyWrapper
 from safefilter.gym import pendulum as gp
 
-EPISODES = 30  # CI; `python -m safefilter.gym.pendulum --episodes 100` is the recorded run (docs/gym.md)
+EPISODES = 100  # as in the recorded run, `python -m safefilter.gym.pendulum --episodes 100` (docs/gym.md)
 
 
 @pytest.fixture(scope="module")
@@ -23,13 +23,12 @@ def sp():
     return p
 
 
-def test_import_error_names_the_extra():
-    code = "import sys; sys.modules['gymnasium'] = None\ntry:\n import safefilter.gym\nexcept ImportError as e:\n print(e)"
+def test_core_does_not_import_gymnasium_and_the_error_names_the_extra():
+    code = ("import sys, safefilter\nprint('gymnasium' in sys.modules)\nsys.modules['gymnasium'] = None\n"
+            "try:\n    import safefilter.gym\nexcept ImportError as e:\n    print(e)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120).stdout
-    assert "safefilter[gym]" in out
-    # and the core does not import gymnasium
-    code = "import sys, safefilter; print('gymnasium' in sys.modules)"
-    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120).stdout.strip() == "False"
+    first, error = out.split("\n", 1)
+    assert first == "False" and "pip install 'safefilter[gym]'" in error
 
 
 def test_model_is_the_envs_step():
@@ -125,10 +124,15 @@ def test_sync_vector_env_of_wrapped_envs(sp):
     venv.close()
 
 
+class _DiscreteEnv(gym.Env):
+    observation_space = gym.spaces.Box(-1.0, 1.0, (3,))
+    action_space = gym.spaces.Discrete(3)
+
+
 def test_bad_use_is_refused(sp):
     env = gym.make(gp.ENV_ID)
     with pytest.raises(TypeError, match="Box action space"):
-        SafetyWrapper(gym.make("CartPole-v1"), sp.filt, gp.state_fn)
+        SafetyWrapper(_DiscreteEnv(), sp.filt, gp.state_fn)
     with pytest.raises(TypeError, match="state_fn"):
         SafetyWrapper(env, sp.filt, None)
     with pytest.raises(TypeError, match="safefilter filter"):
@@ -146,7 +150,9 @@ def test_bad_use_is_refused(sp):
         w.step(np.zeros(1, np.float32))
     w = sp.wrap(gym.make(gp.ENV_ID))
     w.reset(seed=0)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="NaN"):
         w.step(np.array([np.nan], np.float32))
+    with pytest.raises(ValueError, match="numbers"):
+        w.step(np.zeros(2, np.float32))
     with pytest.raises(ValueError, match="policy"):
         gp.run_episodes(sp, "nope", 1, True)

@@ -131,15 +131,14 @@ class SafePendulum:
     discrepancy: np.ndarray
     filt: ImplicitFilter
 
+    def h_true(self, env_state) -> float:
+        """min_i h_i of the box at the env's internal state (th, thdot) (>= 0 inside; NumPy: per-step cheap)."""
+        x = np.array([wrapped_angle(env_state[0]), env_state[1]])
+        return float(np.min(np.concatenate([x - self.box.lower, self.box.upper - x])))
+
     def violated(self, env_state) -> bool:
         """True when the env's internal state (th, thdot) is outside the box."""
-        x = np.array([wrapped_angle(env_state[0]), env_state[1]])
-        return bool(np.min(np.asarray(self.box.h(jnp.asarray(x)))) < 0)
-
-    def h_true(self, env_state) -> float:
-        """min_i h_i of the box at the env's state (>= 0 inside)."""
-        x = np.array([wrapped_angle(env_state[0]), env_state[1]])
-        return float(np.min(np.asarray(self.box.h(jnp.asarray(x)))))
+        return self.h_true(env_state) < 0
 
     def wrap(self, env: gym.Env, **kw) -> SafetyWrapper:
         """``SafetyWrapper`` around a Pendulum-v1 env, starting episodes in the INIT box."""

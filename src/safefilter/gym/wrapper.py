@@ -66,8 +66,9 @@ class SafetyWrapper(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
 
     def __init__(self, env: gym.Env, filt: Callable, state_fn: Callable[[Any], np.ndarray], *,
                  intervention_tol: float = 1e-6, reset_options: dict | None = None):
+        # env.spec can rebuild the wrapper; the filter is shared, not deep-copied (a copy rebuilds and re-verifies it)
         gym.utils.RecordConstructorArgs.__init__(self, filt=filt, state_fn=state_fn, intervention_tol=intervention_tol,
-                                                 reset_options=reset_options)  # env.spec can rebuild the wrapper
+                                                 reset_options=reset_options, _disable_deepcopy=True)
         gym.ActionWrapper.__init__(self, env)
         space = env.action_space
         if not isinstance(space, gym.spaces.Box):
@@ -121,7 +122,12 @@ class SafetyWrapper(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
         return x
 
     def _filter(self, action):
-        u_des = np.asarray(action, dtype=np.float64).reshape(self.action_space.shape)
+        try:
+            u_des = np.asarray(action, dtype=np.float64).reshape(self.action_space.shape)
+        except (TypeError, ValueError):
+            raise ValueError(f"the action must be {self.action_space.shape} numbers, got {action!r}") from None
+        if not np.all(np.isfinite(u_des)):
+            raise ValueError(f"the action contains NaN or inf: {action!r}")
         u, finfo = self.filt(self.state(), u_des)
         a = np.clip(np.asarray(u, np.float64), self.action_space.low, self.action_space.high)  # float32 rounding
         return a.astype(self.action_space.dtype), u_des, finfo
