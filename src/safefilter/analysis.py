@@ -164,7 +164,11 @@ def lipschitz_constants(safety: Set, *, samples: int = 20000, domain=None, seed:
 
 def theorem1_margins(system: ControlAffine, safety: Set, backup: Callable, eta: float, *, kind: str = "rate",
                      samples: int = 20000, domain=None, seed: int = 0) -> Margins:
-    """The smallest tightening eps_i that Theorem 1 allows: R_i eta / 2 ('rate') or L_hi L_phi eta / 2 ('lipschitz')."""
+    """The smallest tightening eps_i that Theorem 1 allows: R_i eta / 2 ('rate') or L_hi L_phi eta / 2 ('lipschitz').
+
+    ``eta``: the spacing of the constraint times [s]; the rates and Lipschitz constants are sampled at
+    ``samples`` states of the safety set (``domain=(lower, upper)`` when it is unbounded), seeded by ``seed``.
+    Returns Margins (eps: one entry per component of the safety set's h, in h's units)."""
     ensure_x64()
     if kind not in ("rate", "lipschitz"):
         raise ValueError(f"kind must be 'rate' or 'lipschitz', got {kind!r}")
@@ -321,7 +325,9 @@ def safe_backward_image(system: ControlAffine, safety: Set | Callable, backup: C
 
 
 def grid_2d(lower, upper, num: int | tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(X, Y, states) for a num x num grid over the box [lower, upper] in 2-D."""
+    """(X, Y, states) for a num x num grid over the box [lower, upper] in 2-D.
+
+    ``num``: points per axis (or (nx, ny)). X, Y: (ny, nx) meshgrid; states: (ny, nx, 2)."""
     nx, ny = (num, num) if np.isscalar(num) else num
     xs = np.linspace(lower[0], upper[0], nx)
     ys = np.linspace(lower[1], upper[1], ny)
@@ -348,7 +354,11 @@ class SBRSValues(NamedTuple):
 def safe_backward_reachable_set(system: ControlAffine, safety, backup: Callable, backup_set, horizon: float,
                                 dt: float, grid, *, eps_b: float = 0.05, method: str = "rk4", chunk: int = 256,
                                 bisect_iters: int = 40, progress: bool = False) -> SBRSValues:
-    """Evaluate the safe backward reachable set (32) of Sec. IV at every state of ``grid`` (..., n)."""
+    """Evaluate the safe backward reachable set (32) of Sec. IV at every state of ``grid`` (..., n).
+
+    Rollouts of the backup law for ``horizon`` [s] in steps of ``dt`` (``method``); ``eps_b``: the
+    transversality margin of (34); the crossing time of S_b's boundary is bisected ``bisect_iters`` times.
+    Returns SBRSValues, each field shaped grid.shape[:-1] (``.inside``: membership)."""
 
     ensure_x64()
     safety = as_set(safety, system.n)

@@ -18,6 +18,10 @@ Array = jax.Array
 
 
 class SimResult(NamedTuple):
+    """A closed-loop simulation: N control periods of dt (``simulate``), or B of them stacked (``simulate_batch``,
+    a leading batch axis on every field). ``info``: the filter's FilterInfo per step, its fields stacked along
+    the step axis."""
+
     t: np.ndarray  # (N + 1,)
     x: np.ndarray  # (N + 1, n)
     u_des: np.ndarray  # (N, m)
@@ -178,6 +182,9 @@ def simulate(system: ControlAffine, controller, x0, duration: float, dt: float, 
     mismatch). The plant is integrated with RK4 at ``substeps`` steps per dt.
     ``params``: the filter's per-call parameters, the same at every step, or
     a callable t -> params (e.g. a moving obstacle).
+
+    Returns a SimResult: t (N + 1,) [s], x (N + 1, n), u_des and u (N, m), info (per step, or None without a
+    filter), with N = duration / dt (a whole number, checked).
     """
     steps = check_steps(duration, dt)
     dt = float(dt)
@@ -217,6 +224,9 @@ def simulate_batch(system: ControlAffine, filt, x0s, u_des, dt: float, *, plant:
     Needs a filter with an in-JAX QP backend (``filt.step`` is not None).
     No validation inside: the batch is checked once up front. ``params``: the
     filter's per-call parameters, the same for every step and trial.
+
+    ``x0s``: (B, n). Returns a SimResult with a leading batch axis: t (N + 1,), x (B, N + 1, n),
+    u_des and u (B, N, m), info fields (B, N, ...).
     """
     if getattr(filt, "step", None) is None:
         raise ValueError("simulate_batch needs a filter with an in-JAX QP backend (qp='interval', 'active_set' or 'qpax')")
