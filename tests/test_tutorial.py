@@ -10,7 +10,7 @@ TUTORIAL = Path(__file__).parent.parent / "docs" / "tutorial.md"
 
 def test_tutorial_runs_and_keeps_the_robot_safe(tmp_path, monkeypatch):
     blocks = re.findall(r"```python\n(.*?)```", TUTORIAL.read_text(), re.S)
-    assert len(blocks) == 6
+    assert len(blocks) == 8
     monkeypatch.chdir(tmp_path)  # the figure is written to the working directory
     ns: dict = {}
     exec(compile("\n".join(blocks), str(TUTORIAL), "exec"), ns)  # noqa: S102
@@ -23,3 +23,9 @@ def test_tutorial_runs_and_keeps_the_robot_safe(tmp_path, monkeypatch):
     counts = safe.status_counts()
     assert counts.get("OK", 0) > 0.9 * len(safe.u)
     assert (tmp_path / "tutorial_robot.png").stat().st_size > 10_000
+    # section 7: the unicycle with a hand-made backup set (what the page says it prints)
+    us, ur, umh = ns["uni_safe"], ns["uni_raw"], ns["uni_min_h"]
+    assert float(ns["stopping_distance"](ns["v_b"])) <= ns["delta"]
+    assert umh(us.x) > 0.15 and umh(ur.x) < -0.2
+    assert us.status_counts() == {"OK": len(us.u)}
+    assert np.allclose(us.x[-1, :2], [0.50, 0.06], atol=0.01) and abs(us.x[-1, 3]) < 0.05  # stopped short
