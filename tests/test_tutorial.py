@@ -25,6 +25,7 @@ def test_tutorial_runs_and_keeps_the_robot_safe(tmp_path, monkeypatch):
     assert (tmp_path / "tutorial_robot.png").stat().st_size > 10_000
     # section 7: the unicycle with a hand-made backup set (what the page says it prints)
     us, ur, umh = ns["uni_safe"], ns["uni_raw"], ns["uni_min_h"]
+    assert "does not stabilise" in ns["refused"]
     assert float(ns["stopping_distance"](ns["v_b"])) <= ns["delta"]
     assert umh(us.x) > 0.15 and umh(ur.x) < -0.2
     assert us.status_counts() == {"OK": len(us.u)}
