@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from safefilter.verify import as_setup, run_campaign
-from safefilter.verify.campaign import _Sim
+from safefilter.verify.campaign import ChunkWorker, _Sim
 from safefilter.verify.cli import add_parser
-from safefilter.verify.runners import OUTPUTS, ChunkCache, _Worker, inputs_hash, setup_payload
+from safefilter.verify.runners import OUTPUTS, ChunkCache, inputs_hash, setup_payload
 
 KW = dict(trials=10, duration=0.3, chunk=4, cem_population=4, cem_iterations=2, progress=False, seed=5,
           setup_kw={"horizon": 1.0})
@@ -114,7 +114,7 @@ def test_a_custom_setup_travels_pickled(setup):
     kind, blob = setup_payload(setup, None, setup)
     assert kind == "setup" and pickle.loads(blob).sample is None
     sim_args = (0.01, 20, False, 4)
-    w = _Worker((kind, blob), sim_args)
+    w = ChunkWorker((kind, blob), sim_args)
     rng = np.random.default_rng(0)
     job = (setup.sample(rng, 3), np.clip(rng.normal(size=(3, 20, 1)), -1.5, 1.5), np.zeros((3, 20, 2)), np.ones((3, 2)))
     ref = _Sim(setup, *sim_args).batch(*job)

@@ -178,6 +178,23 @@ class _Sim:
                 "h": np.asarray(hs)}
 
 
+class ChunkWorker:
+    """What runs chunks on a Ray actor: the setup (rebuilt from ``runners.setup_payload``) and its compiled
+    batched simulation, built once."""
+
+    def __init__(self, payload: tuple, sim_args: tuple):
+        import pickle
+
+        from .._config import ensure_x64
+
+        ensure_x64()  # before unpickling: sets rebuilt while JAX is in float32 would keep float32 numbers
+        setup = as_setup(payload[1], **payload[2]) if payload[0] == "app" else pickle.loads(payload[1])
+        self.sim = _Sim(setup, *sim_args)
+
+    def batch(self, x0s, uds, noise, theta):
+        return self.sim.batch(x0s, uds, noise, theta)
+
+
 def _segments_to_steps(seg: np.ndarray, steps: int) -> np.ndarray:
     """(B, S, m) piecewise-constant values -> (B, steps, m)."""
     S = seg.shape[1]
@@ -475,7 +492,7 @@ def run_campaign(app, *, trials: int = 1024, duration: float = 3.0, dt: float | 
 
     sim_args = (dt, steps, bool(delay), substeps)
     runner = LocalRunner(sim) if backend == "local" else RayRunner(
-        setup_payload(app, setup_kw, setup), sim_args, workers=workers, address=ray_address,
+        ChunkWorker, setup_payload(app, setup_kw, setup), sim_args, workers=workers, address=ray_address,
         init_kwargs=ray_init_kwargs)
     hmin = np.full(trials, np.inf)
     n_int = np.zeros(trials)

@@ -5,8 +5,8 @@ inputs (initial states, commands, noise, plant scaling). Its result depends only
 setup, so chunks can run anywhere, in any order, and be stored and reloaded:
 
 * ``LocalRunner``: one after the other, in this process.
-* ``RayRunner``: spread over Ray actors (``workers`` of them, one CPU each), each of which builds the
-  setup and compiles the simulation once. ``address``: a running cluster (``"auto"``, ``"ray://host:10001"``;
+* ``RayRunner``: spread over Ray actors (``workers`` of them, one CPU each; campaign.ChunkWorker), each of
+  which builds the setup and compiles the simulation once. ``address``: a running cluster (``"auto"``, ``"ray://host:10001"``;
   default: the ``RAY_ADDRESS`` environment variable, else a local Ray started here and shut down at the end;
   an already initialised Ray session is used as it is). Ray is imported only here, only when used.
 * ``ChunkCache``: every finished chunk written atomically to ``<folder>/<fingerprint>/<stage>_<i>.npz``
@@ -100,28 +100,11 @@ def setup_payload(app, setup_kw: dict | None, setup) -> tuple:
     return ("setup", cloudpickle.dumps(dataclasses.replace(setup, sample=None)))
 
 
-class _Worker:
-    """A Ray actor: the setup and the compiled batched simulation, built once."""
-
-    def __init__(self, payload: tuple, sim_args: tuple):
-        import pickle
-
-        from .._config import ensure_x64
-        from .campaign import _Sim, as_setup
-
-        ensure_x64()
-        setup = as_setup(payload[1], **payload[2]) if payload[0] == "app" else pickle.loads(payload[1])
-        self.sim = _Sim(setup, *sim_args)
-
-    def batch(self, x0s, uds, noise, theta):
-        return self.sim.batch(x0s, uds, noise, theta)
-
-
 class RayRunner:
     """Chunks spread over Ray actors (see the module docstring)."""
 
-    def __init__(self, payload: tuple, sim_args: tuple, *, workers: int | None = None, address: str | None = None,
-                 init_kwargs: dict | None = None):
+    def __init__(self, worker: type, payload: tuple, sim_args: tuple, *, workers: int | None = None,
+                 address: str | None = None, init_kwargs: dict | None = None):
         try:
             import ray
         except ImportError as e:  # pragma: no cover - depends on the environment
@@ -135,7 +118,7 @@ class RayRunner:
             workers = max(1, int(ray.cluster_resources().get("CPU", 1)))
         if int(workers) < 1:
             raise ValueError(f"workers must be >= 1, got {workers!r}")
-        actor = ray.remote(num_cpus=1)(_Worker)
+        actor = ray.remote(num_cpus=1)(worker)  # worker(payload, sim_args) with .batch(x0s, uds, noise, theta)
         self.actors = [actor.remote(payload, sim_args) for _ in range(int(workers))]
 
     def map(self, jobs: list, done: Callable[[int, list], None]) -> None:
