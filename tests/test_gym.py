@@ -150,9 +150,16 @@ def test_bad_use_is_refused(sp):
         w.step(np.zeros(1, np.float32))
     w = sp.wrap(gym.make(gp.ENV_ID))
     w.reset(seed=0)
-    with pytest.raises(ValueError, match="NaN"):
+    with pytest.raises(ValueError, match="NaN"):  # the filter's own input check
         w.step(np.array([np.nan], np.float32))
     with pytest.raises(ValueError, match="numbers"):
         w.step(np.zeros(2, np.float32))
+    # a fault-tolerant filter turns the bad action into the backup law and says so
+    ft = SafetyWrapper(gym.make(gp.ENV_ID), sf.FaultTolerant(sp.filt), gp.state_fn,
+                       reset_options={"x_init": 0.1, "y_init": 0.2})
+    ft.reset(seed=0)
+    _, _, _, _, info = ft.step(np.array([np.nan], np.float32))
+    assert info["safety_status"] == "FAULT_INPUT" and info["safety_fallback"]
+    assert np.isfinite(ft.unwrapped.state).all()
     with pytest.raises(ValueError, match="policy"):
         gp.run_episodes(sp, "nope", 1, True)

@@ -52,7 +52,8 @@ class SafetyWrapper(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
             action, so the filter's input box [u_min, u_max] must lie inside the action space's bounds.
         filt: the filter (e.g. ``sf.ImplicitFilter``); ``sf.FaultTolerant(filt)`` for loops that must not raise.
         state_fn: ``state_fn(obs) -> x``, the filter's state (shape (n,), the filter model's units) from the
-            env's observation (called after every ``reset`` and ``step``).
+            env's observation (called after every ``reset`` and ``step``). Shapes are checked here; NaN/inf in
+            the state or the action are the filter's to handle (ValueError, or FAULT_INPUT under FaultTolerant).
         intervention_tol: |u - u_des| above this counts as an intervention (input units).
         reset_options: default ``options`` for ``reset`` (merged under the caller's), e.g. initial-state bounds
             that keep episodes starting inside the filter's safe backward image, also on a vector env's autoreset.
@@ -111,14 +112,13 @@ class SafetyWrapper(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
         return obs, info
 
     def state(self) -> np.ndarray:
-        """The filter's state from the last observation (checked: shape (n,), finite)."""
+        """The filter's state from the last observation (shape (n,), checked; values are the filter's to check:
+        a plain filter raises ValueError on NaN/inf, ``sf.FaultTolerant`` returns the backup law, FAULT_INPUT)."""
         if self._obs is None:
             raise RuntimeError("call reset() before step(): the wrapper filters from the last observation")
         x = np.asarray(self.state_fn(self._obs), dtype=np.float64)
         if x.shape != (self._n,):
             raise ValueError(f"state_fn returned shape {x.shape}, the filter's state has shape ({self._n},)")
-        if not np.all(np.isfinite(x)):
-            raise ValueError(f"state_fn returned a non-finite state {x}")
         return x
 
     def _filter(self, action):
@@ -126,8 +126,6 @@ class SafetyWrapper(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
             u_des = np.asarray(action, dtype=np.float64).reshape(self.action_space.shape)
         except (TypeError, ValueError):
             raise ValueError(f"the action must be {self.action_space.shape} numbers, got {action!r}") from None
-        if not np.all(np.isfinite(u_des)):
-            raise ValueError(f"the action contains NaN or inf: {action!r}")
         u, finfo = self.filt(self.state(), u_des)
         a = np.clip(np.asarray(u, np.float64), self.action_space.low, self.action_space.high)  # float32 rounding
         return a.astype(self.action_space.dtype), u_des, finfo
