@@ -131,11 +131,14 @@ class Bound(NamedTuple):
     backup: Callable
     backup_set: Set
     f_cl: Callable  # the closed loop the rollout integrates (rollout strategy)
-    vertices: np.ndarray | None  # (V, n) disturbance vertices, or None
+    vertices: np.ndarray | None  # (V, n) disturbance vertices, or (V, k) with ``matrix``, or None
+    matrix: Callable | None = None  # E(x), (n, k): the vertex fields are f_cl + E(x) d_j (None: f_cl + d_j)
 
     def scenarios(self) -> list[ControlAffine]:
-        """The system at each disturbance vertex (f + d_j), or the system itself: what the checks cover."""
-        return [self.system] if self.vertices is None else [shifted(self.system, d) for d in self.vertices]
+        """The system at each disturbance vertex (f + d_j or f + E d_j), or the system itself: what the checks cover."""
+        if self.vertices is None:
+            return [self.system]
+        return [shifted(self.system, d, self.matrix) for d in self.vertices]
 
 
 class BackupProblem:
@@ -207,7 +210,8 @@ class BackupProblem:
     def _bind(self, p) -> Bound:
         system, backup = bind(self.system, p), bind(self.backup, p)
         return Bound(system, self.safety.bind(p), backup, self.backup_set.bind(p),
-                     self.rollout.closed_loop(system, backup, p), self.rollout.vertices)
+                     self.rollout.closed_loop(system, backup, p), self.rollout.vertices,
+                     getattr(self.rollout, "matrix", None))
 
     def bind(self, p=None) -> Bound:
         """The problem for parameters p (traced inside a filter call; None without parameters)."""

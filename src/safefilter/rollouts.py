@@ -14,6 +14,9 @@ the closed-loop field f_cl that the filters integrate with its sensitivity
   worst vertex. For a disturbance that is constant over the horizon this is
   exact; for time-varying disturbances it is sound only when the closed loop
   is monotone in d (the caller's assumption to check, e.g. issue #15).
+  ``DisturbanceVertices(w, matrix=E)``: the disturbance enters through a
+  state-dependent matrix, x' = f_cl(x) + E(x) w_j (rows w_j of a (V, k)
+  array; E(x) of shape (n, k)), e.g. a torque on a rigid body, E = [0; M^-1].
 """
 
 from __future__ import annotations
@@ -81,38 +84,62 @@ class ExactClosedLoop(NominalRollout):
 
 
 class DisturbanceVertices(NominalRollout):
-    """Constant additive disturbances d_j (rows of ``d``, shape (V, n)): constraints hold at every vertex."""
+    """Constant disturbances d_j (rows of ``d``): constraints hold at every vertex.
 
-    def __init__(self, d, base: NominalRollout | None = None):
+    Without ``matrix`` d has shape (V, n) and is added to the closed loop; with
+    ``matrix`` = E, a callable x -> (n, k), d has shape (V, k) and the vertex
+    fields are f_cl(x) + E(x) d_j.
+    """
+
+    def __init__(self, d, base: NominalRollout | None = None, *, matrix: Callable | None = None):
         d = np.asarray(d, dtype=np.float64)
         if d.ndim != 2 or d.shape[0] < 1:
-            raise ValueError(f"disturbance vertices must be an array of shape (V, n), V >= 1, got {d.shape}")
+            raise ValueError(f"disturbance vertices must be an array of shape (V, n) (or (V, k) with matrix), "
+                             f"V >= 1, got {d.shape}")
         if not np.all(np.isfinite(d)):
             raise ValueError("disturbance vertices contain NaN or inf")
+        if matrix is not None and not callable(matrix):
+            raise TypeError("DisturbanceVertices(matrix=E): E must be a callable x -> (n, k) array")
         self.vertices = d
+        self.matrix = matrix
         self.base = NominalRollout() if base is None else base
 
     def closed_loop(self, system, backup, p):
         return self.base.closed_loop(system, backup, p)
 
     def check(self, system, backup, f_cl, states) -> None:
-        if self.vertices.shape[1] != system.n:
-            raise ValueError(f"disturbance vertices must have n = {system.n} columns, got {self.vertices.shape[1]}")
+        k = self.vertices.shape[1]
+        if self.matrix is None and k != system.n:
+            raise ValueError(f"disturbance vertices must have n = {system.n} columns, got {k}")
+        if self.matrix is not None:
+            try:
+                shape = jax.eval_shape(self.matrix, jax.ShapeDtypeStruct((system.n,), jnp.float64)).shape
+            except Exception as e:
+                raise ValueError(f"the disturbance matrix E(x) failed on a state of shape ({system.n},): {e}") from e
+            if shape != (system.n, k):
+                raise ValueError(f"the disturbance matrix E(x) must have shape (n, k) = ({system.n}, {k}) "
+                                 f"(k from the vertices), got {shape}")
         self.base.check(system, backup, f_cl, states)
 
     def __repr__(self):
-        return f"DisturbanceVertices({self.vertices.shape[0]} vertices, base={self.base!r})"
+        via = "" if self.matrix is None else ", through a matrix E(x)"
+        return f"DisturbanceVertices({self.vertices.shape[0]} vertices{via}, base={self.base!r})"
 
 
-def over_vertices(fn: Callable, f_cl: Callable, vertices: np.ndarray | None):
-    """fn(f_cl), or fn(x -> f_cl(x) + d_j) for every vertex d_j stacked on a leading axis (vmap)."""
+def _push(matrix: Callable | None, x, d):
+    """The disturbance's term in x': d itself, or E(x) d."""
+    return d if matrix is None else jnp.sum(matrix(x) * d, axis=-1)
+
+
+def over_vertices(fn: Callable, f_cl: Callable, vertices: np.ndarray | None, matrix: Callable | None = None):
+    """fn(f_cl), or fn(x -> f_cl(x) + d_j) (or + E(x) d_j) for every vertex d_j stacked on a leading axis (vmap)."""
     if vertices is None:
         return fn(f_cl)
-    return jax.vmap(lambda d: fn(lambda x: f_cl(x) + d))(jnp.asarray(vertices))
+    return jax.vmap(lambda d: fn(lambda x: f_cl(x) + _push(matrix, x, d)))(jnp.asarray(vertices))
 
 
-def shifted(system, d: np.ndarray):
-    """The system x' = f(x) + d + g(x) u (one disturbance vertex), for construction-time checks."""
+def shifted(system, d: np.ndarray, matrix: Callable | None = None):
+    """The system x' = f(x) + d + g(x) u (or f(x) + E(x) d + g(x) u): one disturbance vertex, for checks."""
     f = system.f
     dj = jnp.asarray(d)
-    return system._replace(f=lambda x: f(x) + dj)
+    return system._replace(f=lambda x: f(x) + _push(matrix, x, dj))

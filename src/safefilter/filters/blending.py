@@ -92,9 +92,10 @@ class BlendingFilter(UsesBackupProblem, CompiledFilter):
 
     with the weight lambda in [0, 1] on the backup input from ``switching``:
 
-    * ``"ramp6"`` (46): lambda = (1 - min(h, 1))^6 (exactly 0 once h >= 1).
-    * ``"damped"`` (47)-(49): lambda = sat_[0,1](lam + (1 - lam) lam_d), with
-      lam = (1 - min(h, 1))^6, lam_d = -``zeta`` dh/dt, dh/dt = grad h(x) .
+    * ``"ramp6"`` (46): lambda = (1 - min(h, 1))^p (exactly 0 once h >= 1),
+      p = ``power`` (default 6 as in (46); the exoskeleton's (62) uses 3).
+    * ``"damped"`` (47)-(49), (62): lambda = sat_[0,1](lam + (1 - lam) lam_d), with
+      lam = (1 - min(h, 1))^p (``power``), lam_d = -``zeta`` dh/dt, dh/dt = grad h(x) .
       (f(x) + g(x) clip_U(u_des)). The rate is one forward-mode ``jax.jvp`` of
       the rollout-min in that single direction: the rollout carries 2n numbers
       instead of n, still O(n) and not the O(n^2) of the full sensitivity. The
@@ -136,7 +137,8 @@ class BlendingFilter(UsesBackupProblem, CompiledFilter):
 
     def __init__(self, system: ControlAffine, safety: Set | Callable, backup: Callable, backup_set: Set | Callable,
                  horizon: float, dt: float, *, switching="ramp6", scale: float = 1.0, scale_b: float | None = None,
-                 zeta: float = 0.3, delta: float = 1.0, integrator: str = "rk4", interpolate: int = 1,
+                 zeta: float = 0.3, delta: float = 1.0, power: float = 6.0, integrator: str = "rk4",
+                 interpolate: int = 1,
                  domain=None, check_backup_set: bool = True, params=None, param_range=None,
                  rollout: NominalRollout | None = None):
         self.scale = _positive(scale, "scale")
@@ -145,6 +147,7 @@ class BlendingFilter(UsesBackupProblem, CompiledFilter):
             raise ValueError(f"zeta must be a finite number >= 0, got {zeta!r}")
         self.zeta = float(zeta)
         self.delta = _positive(delta, "delta")
+        self.power = _positive(power, "power")  # 6 in (46), (48); 3 in the exoskeleton's (62)
         self.switching = switching
         self._lambda, self._uses_rate = self._switching_fn(switching)
         self.problem = BackupProblem(system, safety, backup, backup_set, horizon, dt, integrator=integrator,
@@ -159,12 +162,13 @@ class BlendingFilter(UsesBackupProblem, CompiledFilter):
         pb = self.problem.bind(p)
         one = lambda f_cl: sbi_value_fn(f_cl, pb.safety, pb.backup_set, self.dt, self.steps,  # noqa: E731
                                         self.integrator, self.interpolate)(x0)
-        hs, hb = over_vertices(one, pb.f_cl, pb.vertices)
+        hs, hb = over_vertices(one, pb.f_cl, pb.vertices, pb.matrix)
         return jnp.min(hs), jnp.min(hb)
 
     def _switching_fn(self, switching):
         """(lambda(h, dhdt), whether it needs dh/dt)."""
-        ramp = lambda h: (1.0 - jnp.minimum(h, 1.0)) ** 6  # noqa: E731  (46), (48)
+        power = self.power
+        ramp = lambda h: (1.0 - jnp.minimum(h, 1.0)) ** power  # noqa: E731  (46), (48); (62) uses power 3
         if callable(switching):
             _check_switching(switching)
             return (lambda h, d: jnp.reshape(switching(h, d), ())), True

@@ -232,7 +232,7 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
             hb = pb.backup_set.h(xT)
             return obs, xT, VT, hb, rows(hb, pb.backup_set.jacobian(xT), f_cl(xT), VT, self.alpha_b(hb))
 
-        obs, xT, VT, hb, term = over_vertices(roll, pb.f_cl, pb.vertices)  # vertices on a leading axis
+        obs, xT, VT, hb, term = over_vertices(roll, pb.f_cl, pb.vertices, pb.matrix)  # vertices on a leading axis
         lb, ub = jnp.asarray(s.u_min), jnp.asarray(s.u_max)
         if self._fold:
             folded = [_interval_total(obs), _interval_total(_interval_rows(term))]
