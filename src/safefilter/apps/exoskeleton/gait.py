@@ -51,15 +51,23 @@ def fourier_fit(keypoints, harmonics: int = HARMONICS) -> np.ndarray:
 
 
 def _series(coef: np.ndarray, c, order: int):
-    """d^order/dc^order of the Fourier series at cycle fraction c (jax.numpy)."""
+    """d^order/dc^order of the Fourier series at cycle fraction c (jax.numpy).
+
+    One cos/sin pair per call: the harmonics k = 2..K come from the angle-addition recurrence
+    (cos, sin)(k w) = (cos, sin)((k - 1) w) rotated by w, which is 5x cheaper than K trig pairs
+    inside the filter's rollout."""
+    c1, s1 = jnp.cos(2 * np.pi * c), jnp.sin(2 * np.pi * c)
+    ck, sk = c1, s1
     out = coef[0] * (1.0 if order == 0 else 0.0) + 0.0 * c
     for k in range(1, (len(coef) - 1) // 2 + 1):
+        if k > 1:
+            ck, sk = ck * c1 - sk * s1, sk * c1 + ck * s1
         w = 2 * np.pi * k
         a, b = coef[2 * k - 1], coef[2 * k]
-        # derivatives of cos and sin cycle with period 4
-        cs = [jnp.cos(w * c), -jnp.sin(w * c), -jnp.cos(w * c), jnp.sin(w * c)]
-        sn = [jnp.sin(w * c), jnp.cos(w * c), -jnp.sin(w * c), -jnp.cos(w * c)]
-        out = out + w ** order * (a * cs[order % 4] + b * sn[order % 4])
+        # derivatives of (cos, sin) cycle with period 4
+        cs = (ck, -sk, -ck, sk)[order % 4]
+        sn = (sk, ck, -sk, -ck)[order % 4]
+        out = out + w ** order * (a * cs + b * sn)
     return out
 
 
@@ -94,10 +102,12 @@ class Gait:
 
     def q(self, joint: int, t, order: int = 0, scale: float = 1.0):
         """d^order q_des / dt^order of ``joint`` at time t since toe-off (rad, rad/s, rad/s^2)."""
-        coef = self.coefficients(joint).copy()
-        coef[1:] = coef[1:] * scale
+        coef = self.coefficients(joint)
         c = self.toe_off + jnp.asarray(t) / self.cycle
-        return _series(coef, c, order) / self.cycle ** order
+        out = _series(coef, c, order) / self.cycle ** order
+        if isinstance(scale, (int, float)) and scale == 1:
+            return out
+        return coef[0] + scale * (out - coef[0]) if order == 0 else scale * out  # about the cycle mean
 
     def joints(self, t, order: int = 0, scale: float = 1.0):
         """[hip, knee] derivative ``order`` at t (jax.numpy, shape (2,) for scalar t)."""

@@ -63,8 +63,8 @@ from .leg import LegParams, joint_inertias
 JOINTS = ("hip", "knee")
 SHAPES = ("constant", "funnel", "bottleneck", "bulge")
 ROBUST = ("auto", "vertices", "bound")
-DT = 0.01  # rollout step [s]
-CONTROL_DT = 0.002  # control period of the scenarios and campaigns [s] (500 Hz)
+DT = 0.02  # rollout step [s] (RK4; h is checked at every step: 0.02 s measured 140 us per call vs 230 us at 0.01)
+CONTROL_DT = 0.005  # control period of the scenarios and campaigns [s] (200 Hz, zero-order hold)
 EXTRA = 0.05  # rollouts run this long past the end of the step, so the end-of-step backup set is always reached
 
 
@@ -75,12 +75,12 @@ def tube(shape: str, width: float) -> Callable:
     w = float(width)
     if shape == "constant":
         return lambda s: w + 0.0 * s
-    if shape == "funnel":  # wide at toe-off, half as wide at heel strike (guides the foot placement)
-        return lambda s: w * (1.0 - 0.5 * jnp.clip(s, 0.0, 1.0))
+    if shape == "funnel":  # wide at toe-off, 60 % as wide at heel strike (guides the foot placement)
+        return lambda s: w * (1.0 - 0.4 * jnp.clip(s, 0.0, 1.0))
     if shape == "bottleneck":  # narrow at mid-swing (clearance), wide at both ends
-        return lambda s: w * (1.0 - 0.5 * jnp.sin(np.pi * jnp.clip(s, 0.0, 1.0)) ** 2)
+        return lambda s: w * (1.0 - 0.4 * jnp.sin(np.pi * jnp.clip(s, 0.0, 1.0)) ** 2)
     if shape == "bulge":  # narrow at both ends, wide at mid-swing
-        return lambda s: w * (0.5 + 0.5 * jnp.sin(np.pi * jnp.clip(s, 0.0, 1.0)) ** 2)
+        return lambda s: w * (0.6 + 0.4 * jnp.sin(np.pi * jnp.clip(s, 0.0, 1.0)) ** 2)
     raise ValueError(f"unknown guide shape {shape!r}; choose from {SHAPES}")
 
 
@@ -159,14 +159,22 @@ class JointParams:
         return 0.5 * (self.w_max - self.w_min)
 
 
+#: PD natural frequencies of the backup law (61), critically damped (Kd = 2 sqrt(Kp J)) [rad/s]
+OMEGA = (8.0, 12.0)
+#: feed-forward level: the exoskeleton supplies 75 % of the gait's inertia torque ("partial assistance")
+ALPHA = 0.75
+
+
 def default_joints(leg: LegParams | None = None, gait: Gait | None = None) -> tuple[JointParams, JointParams]:
-    """Hip and knee of the default user: inertias of the leg model at mid-swing; critically damped PD gains
-    (hip 6 rad/s, knee 10 rad/s natural frequency); actuator +-80 / +-60 N m; human torque +-10 / +-6 N m."""
+    """Hip and knee of the default user: inertias of the leg model at mid-swing (leg.joint_inertias); critically
+    damped PD gains at OMEGA (hip 8 rad/s, knee 12 rad/s); actuator limits +-100 / +-70 N m; human torque
+    bounds +-15 / +-8 N m; guide widths 12 / 18 deg; partial feed-forward alpha = ALPHA."""
     Jh, Jk = joint_inertias(leg, gait)
-    hip = JointParams("hip", Jh, Kp=Jh * 6.0 ** 2, Kd=2.0 * Jh * 6.0, u_max=80.0, w_min=-10.0, w_max=10.0,
-                      width=np.deg2rad(10.0))
-    knee = JointParams("knee", Jk, Kp=Jk * 10.0 ** 2, Kd=2.0 * Jk * 10.0, u_max=60.0, w_min=-6.0, w_max=6.0,
-                       width=np.deg2rad(15.0))
+    (wh, wk) = OMEGA
+    hip = JointParams("hip", Jh, Kp=Jh * wh ** 2, Kd=2.0 * Jh * wh, u_max=100.0, w_min=-15.0, w_max=15.0,
+                      width=float(np.deg2rad(12.0)), alpha=ALPHA)
+    knee = JointParams("knee", Jk, Kp=Jk * wk ** 2, Kd=2.0 * Jk * wk, u_max=70.0, w_min=-8.0, w_max=8.0,
+                       width=float(np.deg2rad(18.0)), alpha=ALPHA)
     return hip, knee
 
 
@@ -244,7 +252,9 @@ class JointGuide:
         w = np.array([[0.0, jp.w_min / jp.J, 0.0], [0.0, jp.w_max / jp.J, 0.0]])
         vertices = w if self.robust_mode == "vertices" else np.array([[0.0, jp.w_mid / jp.J, 0.0]])
         inf = np.inf
-        self.backup_set = Box([-inf, -inf, T_end], [inf, inf, inf])  # the step is over
+        # S_b = {t >= T_swing} (the step is over): invariant (t' = 1) and inside the safety set (every row is 1
+        # there) by construction, so the library's sampled backup-set checks are skipped
+        self.backup_set = Box([-inf, -inf, T_end], [inf, inf, inf])
         width_tight = self._narrowest() * (1.0 - margin) - self.delta_q
         if width_tight <= 0:
             raise ValueError(f"{jp.name}: the guide ({shape}, narrowest {np.rad2deg(self._narrowest()):.3g} deg) is "
@@ -254,7 +264,7 @@ class JointGuide:
             warnings.filterwarnings("ignore", message="the backup law is not smooth")
             self.filter = BlendingFilter(
                 self.system, self.safety, self.law, self.backup_set, horizon, dt, switching="damped",
-                power=power, zeta=zeta, scale=1.0, scale_b=EXTRA, domain=self._box(horizon),
+                power=power, zeta=zeta, scale=1.0, scale_b=EXTRA, domain=self._box(horizon), check_backup_set=False,
                 rollout=DisturbanceVertices(vertices))
 
     def _box(self, horizon):

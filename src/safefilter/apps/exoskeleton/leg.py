@@ -132,3 +132,38 @@ def joint_inertias(lp: LegParams | None = None, gait=None) -> tuple[float, float
     q_mid = np.asarray(gait.joints(0.5 * gait.swing))
     M = np.asarray(mass_matrix(jnp.asarray(q_mid), lp))
     return float(M[0, 0]), float(M[1, 1])
+
+
+# ----------------------------------------------------------------------------- closed forms (the filter's hot path)
+
+def _absolute_terms(lp: LegParams):
+    """Constants of the double pendulum in absolute angles (th1 = q1, th2 = q1 - q2)."""
+    (m1, c1, I1), (m2, c2, I2) = lp.segment(0), lp.segment(1)
+    L1, _ = lp.lengths
+    return I1 + m1 * c1 ** 2 + m2 * L1 ** 2, m2 * L1 * c2, I2 + m2 * c2 ** 2, (m1 * c1 + m2 * L1) * GRAVITY, \
+        m2 * c2 * GRAVITY
+
+
+def dynamics_terms(q, qd, lp: LegParams = LegParams()):
+    """(M(q), C(q, q') q', g(q)) of (63) in closed form (q = [hip, knee] flexion); equal to mass_matrix,
+    coriolis and gravity (the autodiff Euler-Lagrange versions), a test checks it.
+
+    In absolute angles th = T q, T = [[1, 0], [1, -1]]: M_th = [[a, b cos(q2)], [b cos(q2), d]], the
+    velocity terms b sin(q2) [th2'^2, -th1'^2], gravity [g1 sin th1, g2 sin th2]; then M = T' M_th T etc.
+    """
+    a, b, d, g1, g2 = _absolute_terms(lp)
+    c2, s2 = jnp.cos(q[1]), jnp.sin(q[1])
+    th2 = q[0] - q[1]
+    w1, w2 = qd[0], qd[0] - qd[1]
+    bc = b * c2
+    M = jnp.array([[a + 2 * bc + d, -bc - d], [-bc - d, d]])
+    cv = b * s2 * jnp.stack([w2 ** 2, -w1 ** 2])
+    gv = jnp.stack([g1 * jnp.sin(q[0]), g2 * jnp.sin(th2)])
+    T = jnp.array([[1.0, 0.0], [1.0, -1.0]])
+    return M, T.T @ cv, T.T @ gv
+
+
+def inverse_2x2(M):
+    """M^-1 of a 2 x 2 matrix in closed form."""
+    det = M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]
+    return jnp.array([[M[1, 1], -M[0, 1]], [-M[1, 0], M[0, 0]]]) / det
