@@ -41,7 +41,7 @@ from ...rollouts import DisturbanceVertices
 from ...sets import Box, FunctionSet
 from ...systems import ControlAffine
 from .gait import Gait
-from .joint import DT, EXTRA, JointParams, default_joints
+from .joint import DT, EXTRA, JointParams, default_horizon, default_joints
 from .leg import LegParams, dynamics_terms, foot, inverse_2x2
 
 
@@ -124,7 +124,7 @@ class FootGuide:
             raise ValueError(f"margin must be a fraction of eps in [0, 1), got {margin!r}")
         self.eps_x, self.clearance, self.margin = float(eps_x), clearance, float(margin)
         self.t_end = T_end = self.gait.swing
-        horizon = round((T_end + EXTRA) / dt) * dt if horizon is None else float(horizon)
+        horizon = default_horizon(T_end, dt) if horizon is None else float(horizon)
         if horizon + 1e-9 < T_end + dt:
             raise ValueError(f"horizon {horizon:g} s must exceed the step ({T_end:g} s) by at least dt = {dt:g}")
         u_max = np.array([hip.u_max, knee.u_max])

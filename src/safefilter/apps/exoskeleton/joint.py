@@ -44,6 +44,7 @@ one that is verified) to absorb the zero-order hold of a sampled controller.
 
 from __future__ import annotations
 
+import math
 import warnings
 from dataclasses import dataclass
 from typing import Callable, NamedTuple
@@ -66,6 +67,11 @@ ROBUST = ("auto", "vertices", "bound")
 DT = 0.02  # rollout step [s] (RK4; h is checked at every step: 0.02 s measured 140 us per call vs 230 us at 0.01)
 CONTROL_DT = 0.005  # control period of the scenarios and campaigns [s] (200 Hz, zero-order hold)
 EXTRA = 0.05  # rollouts run this long past the end of the step, so the end-of-step backup set is always reached
+
+
+def default_horizon(t_end: float, dt: float) -> float:
+    """The rollout horizon: the step plus EXTRA, rounded up to whole steps of dt."""
+    return math.ceil((t_end + EXTRA) / dt - 1e-9) * dt
 
 
 def tube(shape: str, width: float) -> Callable:
@@ -223,7 +229,7 @@ class JointGuide:
         self.joint, self.shape = joint, shape
         T_end = self.gait.swing
         self.t_end = T_end
-        horizon = round((T_end + EXTRA) / dt) * dt if horizon is None else float(horizon)
+        horizon = default_horizon(T_end, dt) if horizon is None else float(horizon)
         if horizon + 1e-9 < T_end + dt:
             raise ValueError(f"horizon {horizon:g} s must exceed the step ({T_end:g} s) by at least dt = {dt:g}: "
                              "the rollout (60) runs to the end of the step")

@@ -100,63 +100,71 @@ def foot_loop(fg: FootGuide) -> Loop:
                 fg.alpha, (hip.width, knee.width), fg.t_end)
 
 
-def _simulator(loop: Loop, user: Callable, dt: float, steps: int, substeps: int):
-    lo, hi = jnp.asarray(loop.lo), jnp.asarray(loop.hi)
-    hs = dt / substeps
+class Simulator:
+    """Compiled batch simulation of a Loop for every user type (one compile: the user is a ``lax.switch``)."""
 
-    def one(z0, W_open, theta):
-        def body(z, wo):
-            u, lam, st, _ = loop.step(z)
-            q, qd = loop.q(z)
-            w_raw = user(q, qd, z[4], theta, wo)
-            w = jnp.clip(w_raw, lo, hi)
+    def __init__(self, loop: Loop, *, dt: float = CONTROL_DT, substeps: int = 2, gait: Gait | None = None):
+        self.loop, self.dt, self.substeps = loop, float(dt), int(substeps)
+        self.gait = Gait() if gait is None else gait
+        self.K = int(round(loop.t_end / dt))
+        users = [make_user(k, self.gait, loop.J, loop.alpha, loop.widths) for k in USERS]
+        lo, hi = jnp.asarray(loop.lo), jnp.asarray(loop.hi)
+        hs = self.dt / self.substeps
 
-            def sub(s, _):
-                return rk_step(lambda y: loop.plant(y, u, w), s, hs, "rk4"), None
+        def one(kind, z0, W_open, theta):
+            def body(z, wo):
+                u, lam, st, _ = loop.step(z)
+                q, qd = loop.q(z)
+                w_raw = jax.lax.switch(kind, users, q, qd, z[4], theta, wo)
+                w = jnp.clip(w_raw, lo, hi)
 
-            zn = jax.lax.scan(sub, z, None, length=substeps)[0]
-            return zn, (zn, u, w, w_raw, lam, st, loop.guide(zn))
+                def sub(s, _):
+                    return rk_step(lambda y: loop.plant(y, u, w), s, hs, "rk4"), None
 
-        _, (zs, us, ws, wr, lam, st, h) = jax.lax.scan(body, z0, W_open)
-        return (jnp.concatenate([z0[None], zs]), us, ws, wr, lam, st,
-                jnp.concatenate([loop.guide(z0)[None], h]))
+                zn = jax.lax.scan(sub, z, None, length=self.substeps)[0]
+                return zn, (zn, u, w, w_raw, lam, st, loop.guide(zn))
 
-    return jax.jit(jax.vmap(one))
+            _, (zs, us, ws, wr, lam, st, h) = jax.lax.scan(body, z0, W_open)
+            return (jnp.concatenate([z0[None], zs]), us, ws, wr, lam, st,
+                    jnp.concatenate([loop.guide(z0)[None], h]))
+
+        self._run = jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0)))
+        self._sbi = jax.jit(jax.vmap(lambda z: jnp.min(loop.step(z)[3])))
+
+    def start_states(self, rng: np.random.Generator, count: int, spread: float = 0.25, min_h: float = 0.05):
+        """``count`` toe-off states: nominal plus errors e0 ~ U(+-spread * width), de0 ~ U(+-spread rad/s), kept
+        where every filter's SBI value exceeds ``min_h`` (so each step starts inside the robust SBI)."""
+        W = np.asarray(self.loop.widths)
+        out, tries = [], 0
+        while sum(len(o) for o in out) < count:
+            e0 = rng.uniform(-1, 1, (4 * count, 2)) * spread * W
+            de0 = rng.uniform(-1, 1, (4 * count, 2)) * spread
+            Z = np.stack([self.loop.start(a, b) for a, b in zip(e0, de0)])
+            out.append(Z[np.asarray(self._sbi(jnp.asarray(Z))) > min_h])
+            tries += 1
+            if tries > 20:
+                raise RuntimeError("no toe-off state near the nominal one lies in the robust SBI: the guide is "
+                                   "too narrow for the human torque bounds")
+        return np.concatenate(out)[:count]
+
+    def run(self, kind: str, count: int = 30, *, seed: int = 0) -> Steps:
+        """``count`` steps of user ``kind`` (users.USERS)."""
+        if kind not in USERS:
+            raise ValueError(f"unknown user type {kind!r}; choose from {USERS}")
+        rng = np.random.default_rng(seed)
+        z0 = self.start_states(rng, count)
+        theta = rng.random((count, THETA))
+        W_open = (random_torques(rng, count, self.K, self.loop.lo, self.loop.hi, self.dt) if kind == "random"
+                  else np.zeros((count, self.K, 2)))
+        out = self._run(USERS.index(kind), jnp.asarray(z0), jnp.asarray(W_open), jnp.asarray(theta))
+        z, u, w, wr, lam, st, h = (np.asarray(a) for a in out)
+        h0 = np.asarray(self._sbi(jnp.asarray(z0)))
+        return Steps(np.arange(self.K + 1) * self.dt, z, u, w, wr, lam, st, h, h0)
 
 
-def start_states(loop: Loop, rng: np.random.Generator, count: int, spread: float = 0.25, min_h: float = 0.05):
-    """``count`` toe-off states: nominal plus errors e0 ~ U(+-spread * width), de0 ~ U(+-spread rad/s), kept
-    where every filter's SBI value exceeds ``min_h`` (so each step starts inside the robust SBI)."""
-    W = np.asarray(loop.widths)
-    sbi = jax.jit(jax.vmap(lambda z: jnp.min(loop.step(z)[3])))
-    out, tries = [], 0
-    while sum(len(o) for o in out) < count:
-        e0 = rng.uniform(-1, 1, (4 * count, 2)) * spread * W
-        de0 = rng.uniform(-1, 1, (4 * count, 2)) * spread
-        Z = np.stack([loop.start(a, b) for a, b in zip(e0, de0)])
-        ok = np.asarray(sbi(jnp.asarray(Z))) > min_h
-        out.append(Z[ok])
-        tries += 1
-        if tries > 20:
-            raise RuntimeError("no toe-off state near the nominal one lies in the robust SBI: the guide is too "
-                               "narrow for the human torque bounds")
-    return np.concatenate(out)[:count]
-
-
-def simulate_steps(loop: Loop, kind: str, count: int = 30, *, seed: int = 0, dt: float = CONTROL_DT,
-                   substeps: int = 2, gait: Gait | None = None) -> Steps:
-    """``count`` steps of user ``kind`` (users.USERS) with the guides of ``loop``."""
-    gait = Gait() if gait is None else gait
-    rng = np.random.default_rng(seed)
-    K = int(round(loop.t_end / dt))
-    user = make_user(kind, gait, loop.J, loop.alpha, loop.widths)
-    z0 = start_states(loop, rng, count)
-    theta = rng.random((count, THETA))
-    W_open = (random_torques(rng, count, K, loop.lo, loop.hi, dt) if kind == "random" else np.zeros((count, K, 2)))
-    sim = _simulator(loop, user, dt, K, substeps)
-    z, u, w, wr, lam, st, h = (np.asarray(a) for a in sim(jnp.asarray(z0), jnp.asarray(W_open), jnp.asarray(theta)))
-    h0 = np.asarray(jax.vmap(lambda s: jnp.min(loop.step(s)[3]))(jnp.asarray(z0)))
-    return Steps(np.arange(K + 1) * dt, z, u, w, wr, lam, st, h, h0)
+def simulate_steps(loop: Loop, kind: str, count: int = 30, *, seed: int = 0, **kw) -> Steps:
+    """``count`` steps of user ``kind`` with the guides of ``loop`` (builds a Simulator: reuse one for many)."""
+    return Simulator(loop, **kw).run(kind, count, seed=seed)
 
 
 def summarize(res: Steps) -> dict:
@@ -177,14 +185,14 @@ def summarize(res: Steps) -> dict:
     }
 
 
-def run_users(loop: Loop, users=USERS, count: int = 30, seed: int = 0, progress: bool = False) -> dict:
+def run_users(sim: Simulator, users=USERS, count: int = 30, seed: int = 0, progress: bool = False) -> dict:
     """{user: Steps} for every user type."""
     it = users
     if progress:
         from tqdm import tqdm
 
         it = tqdm(users, desc="users", unit="user")
-    return {k: simulate_steps(loop, k, count, seed=seed + i) for i, k in enumerate(it)}
+    return {k: sim.run(k, count, seed=seed + i) for i, k in enumerate(it)}
 
 
 def make_loops(shape: str = "constant", **kw) -> tuple[Loop, Loop]:

@@ -11,6 +11,7 @@ clip acts is reported.
 * ``deviating``: actively walks a different gait, the nominal one plus an offset of 1.3 guide widths.
 * ``long_steps``: walks the nominal gait with 35 % more amplitude (Fig. 25: "trying to take long steps").
 * ``random``: random bounded torques, piecewise constant, half of the steps bang-bang between the bounds.
+* ``none``: nobody in the exoskeleton (u_ext = 0): the empty exoskeleton hanging in the air (Figs. 20, 23).
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ import numpy as np
 
 from .gait import Gait
 
-USERS = ("passive", "weak", "deviating", "long_steps", "random")
+USERS = ("passive", "weak", "deviating", "long_steps", "random", "none")
 THETA = 4
 #: passive joint stiffness (N m / rad) and damping (N m s / rad), rest posture (rad): order of magnitude of
 #: measured passive hip/knee moments (small compared with the PD gains)
@@ -67,6 +68,8 @@ def make_user(kind: str, gait: Gait, J: tuple[float, float], alpha: float, width
             q_u, qd_u, qdd_u = (gait.joints(t, k, scale) for k in (0, 1, 2))
             return missing * Jv * qdd_u + K * (q_u - q) + D * (qd_u - qd)
         return long_steps
+    if kind == "none":
+        return lambda q, qd, t, th, wo: jnp.zeros(2)
     return lambda q, qd, t, th, wo: wo  # random: the open-loop signal
 
 
