@@ -36,6 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..._config import ensure_x64
 from ...filters import BlendingFilter
 from ...rollouts import DisturbanceVertices
 from ...sets import Box, FunctionSet
@@ -112,6 +113,7 @@ class FootGuide:
                  gait: Gait | None = None, eps_x: float = 0.15, clearance: float | None = None,
                  power: float = 3.0, zeta: float = 0.05, margin: float = 0.1, dt: float = DT,
                  horizon: float | None = None, alpha: float | None = None):
+        ensure_x64()  # before any jax.numpy evaluation of the gait and the leg
         self.gait = Gait() if gait is None else gait
         self.leg = LegParams() if leg is None else leg
         hip, knee = default_joints(self.leg, self.gait) if joints is None else joints

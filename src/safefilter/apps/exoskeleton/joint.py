@@ -54,6 +54,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.linalg
 
+from ..._config import ensure_x64
 from ...filters import BlendingFilter
 from ...rollouts import DisturbanceVertices
 from ...sets import Box, FunctionSet
@@ -174,13 +175,14 @@ ALPHA = 0.75
 def default_joints(leg: LegParams | None = None, gait: Gait | None = None) -> tuple[JointParams, JointParams]:
     """Hip and knee of the default user: inertias of the leg model at mid-swing (leg.joint_inertias); critically
     damped PD gains at OMEGA (hip 8 rad/s, knee 12 rad/s); actuator limits +-100 / +-70 N m; human torque
-    bounds +-15 / +-8 N m; guide widths 12 / 18 deg; partial feed-forward alpha = ALPHA."""
+    bounds +-15 / +-8 N m; guide widths 8 / 15 deg; partial feed-forward alpha = ALPHA."""
+    ensure_x64()  # the inertias come from jax.numpy: float64, as every filter computes
     Jh, Jk = joint_inertias(leg, gait)
     (wh, wk) = OMEGA
     hip = JointParams("hip", Jh, Kp=Jh * wh ** 2, Kd=2.0 * Jh * wh, u_max=100.0, w_min=-15.0, w_max=15.0,
-                      width=float(np.deg2rad(12.0)), alpha=ALPHA)
+                      width=float(np.deg2rad(8.0)), alpha=ALPHA)
     knee = JointParams("knee", Jk, Kp=Jk * wk ** 2, Kd=2.0 * Jk * wk, u_max=70.0, w_min=-8.0, w_max=8.0,
-                       width=float(np.deg2rad(18.0)), alpha=ALPHA)
+                       width=float(np.deg2rad(15.0)), alpha=ALPHA)
     return hip, knee
 
 
@@ -220,6 +222,7 @@ class JointGuide:
     def __init__(self, jp: JointParams, *, gait: Gait | None = None, joint: int | None = None,
                  shape: str = "constant", robust: str = "auto", power: float = 3.0, zeta: float = 0.05,
                  margin: float = 0.02, horizon: float | None = None, dt: float = DT):
+        ensure_x64()  # before any jax.numpy evaluation of the gait (sampling boxes, checks)
         if robust not in ROBUST:
             raise ValueError(f"robust must be one of {ROBUST}, got {robust!r}")
         if not 0 <= margin < 0.5:
@@ -307,6 +310,14 @@ class JointGuide:
     @property
     def step(self):
         return self.filter.step
+
+    def coverage(self, points: int = 61) -> np.ndarray:
+        """The filter's normalised SBI value h (>= 0: inside) on the nominal trajectory at ``points`` phases of the
+        step: where it is <= 0 the guide is too narrow there for the human torque bound (the filter can only
+        apply u_b)."""
+        ts = np.linspace(0.0, self.t_end * (1 - 1e-9), points)
+        Z = jnp.stack([self.q_des(jnp.asarray(ts)), self.qd_des(jnp.asarray(ts)), jnp.asarray(ts)], 1)
+        return np.asarray(jax.jit(jax.vmap(lambda z: self.step(z, jnp.zeros(1))[1].extra.h))(Z))
 
     def start(self, e0: float = 0.0, de0: float = 0.0) -> np.ndarray:
         """The state at toe-off with a tracking error (e0, de0) = (q - q_des, q' - q_des')."""

@@ -8,7 +8,8 @@ clip acts is reported.
 
 * ``passive``: no effort; the passive viscoelasticity of the joints pulls towards a resting posture.
 * ``weak``: tries to walk the nominal gait, with a weak, late (50 ms) and partial effort.
-* ``deviating``: actively walks a different gait, the nominal one plus an offset of 1.3 guide widths.
+* ``deviating``: actively walks a different gait, the nominal one plus a bump of 1.5 guide widths to one side
+  (random per step and joint) over the swing.
 * ``long_steps``: walks the nominal gait with 35 % more amplitude (Fig. 25: "trying to take long steps").
 * ``random``: random bounded torques, piecewise constant, half of the steps bang-bang between the bounds.
 * ``none``: nobody in the exoskeleton (u_ext = 0): the empty exoskeleton hanging in the air (Figs. 20, 23).
@@ -29,7 +30,7 @@ THETA = 4
 #: measured passive hip/knee moments (small compared with the PD gains)
 PASSIVE_K, PASSIVE_B, REST = (8.0, 3.0), (1.0, 0.3), (0.0, 0.35)
 #: the users' own tracking gains on their intended trajectory (N m / rad, N m s / rad)
-USER_K, USER_D = (60.0, 25.0), (6.0, 2.0)
+USER_K, USER_D = (150.0, 40.0), (25.0, 4.0)
 
 
 def make_user(kind: str, gait: Gait, J: tuple[float, float], alpha: float, widths: tuple[float, float]) -> Callable:
@@ -55,12 +56,13 @@ def make_user(kind: str, gait: Gait, J: tuple[float, float], alpha: float, width
         return weak
     if kind == "deviating":
         def deviating(q, qd, t, th, wo):
-            s = t / gait.swing
-            ph = 2 * jnp.pi * th[:2]
-            off = 1.3 * W * jnp.sin(2 * jnp.pi * s + ph)
-            doff = 1.3 * W * 2 * jnp.pi / gait.swing * jnp.cos(2 * jnp.pi * s + ph)
+            s, sw = t / gait.swing, gait.swing
+            amp = 1.5 * W * jnp.where(th[:2] < 0.5, -1.0, 1.0)
+            off = amp * jnp.sin(jnp.pi * s)
+            doff = amp * jnp.pi / sw * jnp.cos(jnp.pi * s)
+            ddoff = -amp * (jnp.pi / sw) ** 2 * jnp.sin(jnp.pi * s)
             q_u, qd_u = gait.joints(t) + off, gait.joints(t, 1) + doff
-            return missing * Jv * gait.joints(t, 2) + K * (q_u - q) + D * (qd_u - qd)
+            return missing * Jv * gait.joints(t, 2) + Jv * ddoff + K * (q_u - q) + D * (qd_u - qd)
         return deviating
     if kind == "long_steps":
         def long_steps(q, qd, t, th, wo):
