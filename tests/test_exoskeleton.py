@@ -58,7 +58,10 @@ def test_leg_closed_forms_match_euler_lagrange_and_conserve_energy():
     # Winter's fractions: thigh 10 % of 75 kg + 6 kg exoskeleton; segment lengths 0.245 H, 0.246 H
     assert lp.segment(0)[0] == pytest.approx(13.5) and lp.lengths[0] == pytest.approx(0.42875)
     # the unforced pendulum (no torques) conserves energy
-    f = lambda z: jnp.concatenate([z[2:], leg_mod.forward_dynamics(z[:2], z[2:], jnp.zeros(2), lp)])  # noqa: E731
+    def f(z):  # the closed forms (checked above), unforced
+        M, c, g = leg_mod.dynamics_terms(z[:2], z[2:], lp)
+        return jnp.concatenate([z[2:], leg_mod.inverse_2x2(M) @ (-c - g)])
+
     z = jnp.array([0.6, 0.9, 0.0, 0.0])
     e0 = float(leg_mod.energy(z[:2], z[2:], lp))
     z = sf.flow.integrate(f, z, 0.002, 400)[-1]
@@ -228,12 +231,14 @@ def test_users_stay_inside_the_guide_and_leave_it_without_the_filter(guides, joi
         assert _run_joint(g, kind, seed=1, filtered=False)["violation"] > 0.02
 
 
-def test_every_guide_shape_contains_the_nominal_gait_robustly():
+def test_the_guides_contain_the_nominal_gait_robustly(guides):
     for shape in exo.SHAPES:
         q = exo.tube(shape, 0.2)(jnp.linspace(0, 1, 11))
-        assert float(jnp.min(q)) >= 0.1 - 1e-12 and float(jnp.max(q)) <= 0.2 + 1e-12
-    hip, knee = exo.make_joint_guides("funnel")
-    assert hip.coverage().min() > 0.1 and knee.coverage().min() > 0.1
+        assert float(jnp.min(q)) >= 0.12 - 1e-12 and float(jnp.max(q)) <= 0.2 + 1e-12
+    assert guides[0].coverage().min() > 0.5 and guides[1].coverage().min() > 0.5
+    funnel = exo.JointGuide(guides[0].params, shape="funnel")  # the narrowest tube at heel strike
+    cov = funnel.coverage()
+    assert cov.min() > 0.1 and cov[-1] < guides[0].coverage()[-1]
 
 
 # ----------------------------------------------------------------------------- feature (foot) guide
