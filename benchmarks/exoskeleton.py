@@ -5,6 +5,7 @@
 * one joint guide (58)-(62): BlendingFilter, damped (62), power 3, two rollouts (60) at the human torque's
   extremes over the rest of the step (T = 0.66 s, dt = 0.02: 33 RK4 steps each), plus the rate's jvp;
 * both joint guides (hip and knee: two such calls);
+* both in one jitted call of the filters' pure ``step`` functions (returns u only, JAX's default device);
 * the foot guide (63)-(64): the 2-link leg, four rollouts (corners of the torque box), both torques at once.
 
 Each filter is called on ``--calls`` different states along the nominal gait with random tracking errors
@@ -54,9 +55,15 @@ def main(argv=None) -> int:
                          np.asarray(fg.gait.joints(t, 1)) + rng.uniform(-0.5, 0.5, (n, 2)), t[:, None]], 1)
     u0, u2 = np.zeros(1), np.zeros(2)
     f_h, f_k, f_f = hip.filter, knee.filter, fg.filter
+    import jax
+    import jax.numpy as jnp
+
+    both = jax.jit(lambda zh, zk: jnp.concatenate([f_h.step(zh, jnp.zeros(1))[0], f_k.step(zk, jnp.zeros(1))[0]]))
     rows = [
         ("joint guide, hip (2 rollouts of 33 steps + jvp)", median_us(lambda z: f_h(z, u0), Zh)),
         ("joint guides, hip + knee (2 calls)", median_us(lambda i: (f_h(Zh[i], u0), f_k(Zk[i], u0)), np.arange(n))),
+        ("joint guides, hip + knee in one jitted call of the pure steps (u only)",
+         median_us(lambda i: np.asarray(both(Zh[i], Zk[i])), np.arange(n))),
         ("foot guide, 2-link leg (4 rollouts of 33 steps + jvp)", median_us(lambda z: f_f(z, u2), Zf)),
     ]
     print(f"Exoskeleton guide filters, median of {n} calls on one core ({platform.processor() or platform.machine()},"

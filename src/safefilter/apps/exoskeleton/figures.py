@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from .foot import FootGuide
-from .joint import SHAPES, JointParams, default_joints, make_joint_guides
+from .joint import SHAPES, make_joint_guides
 from .leg import foot
 from .scenario import Simulator, foot_loop, joint_loop, summarize
 from .users import USERS
@@ -124,13 +124,14 @@ def run_all(out_dir, *, count: int = 30, seed: int = 0, shapes=SHAPES, progress:
                                               "params": {k: float(v) for k, v in vars(g.params).items() if k != "name"}}
                               for g in (hip, knee)}
 
-    # Fig. 20 analogue: the empty exoskeleton (no feed-forward, no user) in every shape
-    hp, kp = default_joints()
-    empty = tuple(JointParams(**{**vars(p), "alpha": 0.0}) for p in (hp, kp))
+    # Fig. 20 analogue: the empty exoskeleton (no user torque; the 75 % feed-forward leaves the leg lagging)
+    # in every shape. (The paper's empty run also had no feed-forward; with these guide widths the PD backup
+    # cannot hold the whole inertia torque inside the tube, the SBI is empty: refused, see docs.)
     shape_res, shape_guides, shape_sum = {}, {}, {}
     for shape in shapes:
-        h_, k_ = make_joint_guides(shape, joints=empty)
-        res = Simulator(joint_loop(h_, k_)).run("none", count, seed=seed + 100)
+        h_, k_ = (hip, knee) if shape == "constant" else make_joint_guides(shape)
+        s_ = sim if shape == "constant" else Simulator(joint_loop(h_, k_))
+        res = s_.run("none", count, seed=seed + 100)
         shape_res[shape], shape_guides[shape] = res, h_
         shape_sum[shape] = summarize(res)
         bar.update(1)
