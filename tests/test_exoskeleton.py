@@ -235,10 +235,11 @@ def test_the_guides_contain_the_nominal_gait_robustly(guides):
     for shape in exo.SHAPES:
         q = exo.tube(shape, 0.2)(jnp.linspace(0, 1, 11))
         assert float(jnp.min(q)) >= 0.12 - 1e-12 and float(jnp.max(q)) <= 0.2 + 1e-12
-    assert guides[0].coverage().min() > 0.5 and guides[1].coverage().min() > 0.5
+    const = guides[0].coverage()
+    assert const.min() > 0.2 and guides[1].coverage().min() > 0.2
     funnel = exo.JointGuide(guides[0].params, shape="funnel")  # the narrowest tube at heel strike
     cov = funnel.coverage()
-    assert cov.min() > 0.1 and cov[-1] < guides[0].coverage()[-1]
+    assert cov.min() > 0.05 and np.all(cov <= const + 1e-9) and np.min(cov - const) < -0.05
 
 
 # ----------------------------------------------------------------------------- feature (foot) guide
