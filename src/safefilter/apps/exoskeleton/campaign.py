@@ -23,7 +23,6 @@ from ...verify.campaign import CampaignSetup
 from .foot import FootGuide, input_matrix
 from .joint import CONTROL_DT, make_joint_guides
 
-HORIZON = None  # the rollout runs to the end of the step (+ EXTRA); the guides choose it
 PARAM_NAMES = ("hip_inertia", "knee_inertia")
 
 
@@ -52,7 +51,7 @@ class _Info(NamedTuple):
     hb: jax.Array
 
 
-def _sampler(sbi, lo, hi, q_des, qd_des, t_end, widths, speed: float, margin: float, order):
+def _sampler(sbi, q_des, qd_des, t_end, widths, speed: float, margin: float, order):
     """States at random times of the step with random tracking errors, kept where the guides' SBI > margin."""
     sbi = jax.jit(jax.vmap(sbi))
     W = np.asarray(widths)
@@ -134,7 +133,7 @@ def setup(horizon: float | None = None, dt: float = CONTROL_DT, margin: float = 
         return steps(z, jnp.zeros(2))[3]
 
     filt = GuidePair(steps, safety, dt, hip.filter.horizon, (hip, knee))
-    sample = _sampler(sbi, None, None, gait.joints, lambda t: gait.joints(t, 1), hip.t_end,
+    sample = _sampler(sbi, gait.joints, lambda t: gait.joints(t, 1), hip.t_end,
                       (ph.width, pk.width), 1.0, margin, [0, 2, 1, 3, 4])
     return CampaignSetup("exoskeleton", system, filt, plant, len(PARAM_NAMES), sample, PARAM_NAMES,
                          {"dt": dt, "horizon": hip.filter.horizon, "shape": shape, "joints": joints,
@@ -165,7 +164,7 @@ def foot_setup(horizon: float | None = None, dt: float = CONTROL_DT, margin: flo
         zd = fg.system.f(z) + E(z) @ (u[:2] + u[2:])
         return zd.at[2].set(zd[2] / theta[0]).at[3].set(zd[3] / theta[1])
 
-    sample = _sampler(lambda z: steps(z, jnp.zeros(2))[3], None, None, gait.joints, lambda t: gait.joints(t, 1),
+    sample = _sampler(lambda z: steps(z, jnp.zeros(2))[3], gait.joints, lambda t: gait.joints(t, 1),
                       fg.t_end, (hip.width, knee.width), 1.0, margin, [0, 1, 2, 3, 4])
     return CampaignSetup("exoskeleton-foot", system, filt, plant, 2, sample, ("thigh_inertia", "shank_inertia"),
                          {"dt": dt, "horizon": fg.filter.horizon, "eps_x": fg.eps_x})

@@ -79,7 +79,7 @@ def foot(q, lp: LegParams = LegParams()):
 
 
 def _com_positions(q, lp: LegParams):
-    (m1, c1, _), (m2, c2, _) = lp.segment(0), lp.segment(1)
+    (_, c1, _), (_, c2, _) = lp.segment(0), lp.segment(1)
     L1, _ = lp.lengths
     a2 = q[0] - q[1]
     p1 = jnp.stack([c1 * jnp.sin(q[0]), -c1 * jnp.cos(q[0])])
