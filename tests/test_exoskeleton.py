@@ -285,6 +285,8 @@ def test_small_campaign_of_bounded_human_torques_has_no_violation():
     assert res.trials == 6 and res.violations == 0 and res.bad_outputs == 0 and res.ok
     assert res.intervention_fraction > 0  # the adversarial u_des was filtered
     assert res.status_counts.get("OK", 0) > 0
+    with pytest.raises(ValueError, match="interpolate"):
+        campaign.setup(interpolate=2)
 
 
 def test_registry_offers_the_exoskeleton():

@@ -75,12 +75,19 @@ def _sampler(sbi, q_des, qd_des, t_end, widths, speed: float, margin: float, ord
     return sample
 
 
+def _no_interpolate(interpolate) -> None:
+    if interpolate != 1:
+        raise ValueError("the exoskeleton guides roll out on their own grid (dt = 0.02 s, h checked at every step): "
+                         "--interpolate is not supported here")
+
+
 def setup(horizon: float | None = None, dt: float = CONTROL_DT, margin: float = 1e-3, shape: str = "constant",
-          joints: str = "both", **guide_kw) -> CampaignSetup:
+          joints: str = "both", interpolate: int = 1, **guide_kw) -> CampaignSetup:
     """Joint guides (58)-(62) of hip and knee, z = [q_h, q_h', q_k, q_k', t]; ``dt`` is the control period.
 
     ``joints="hip"`` (or "knee") filters only that joint (the other one then gets no assistance but is
     still simulated and its guide not counted): a smaller campaign for tests."""
+    _no_interpolate(interpolate)
     if joints not in ("both", "hip", "knee"):
         raise ValueError(f"joints must be 'both', 'hip' or 'knee', got {joints!r}")
     hip, knee = make_joint_guides(shape, horizon=horizon, **guide_kw)
@@ -140,9 +147,10 @@ def setup(horizon: float | None = None, dt: float = CONTROL_DT, margin: float = 
                           "robust_mode": (hip.robust_mode, knee.robust_mode)})
 
 
-def foot_setup(horizon: float | None = None, dt: float = CONTROL_DT, margin: float = 1e-3,
+def foot_setup(horizon: float | None = None, dt: float = CONTROL_DT, margin: float = 1e-3, interpolate: int = 1,
                **guide_kw) -> CampaignSetup:
-    """Feature guide (63)-(64) on the leg, z = [q1, q2, q1', q2', t]; plant mismatch: segment masses scaled."""
+    """Feature guide (63)-(64) on the leg, z = [q1, q2, q1', q2', t]; plant mismatch: the accelerations scaled."""
+    _no_interpolate(interpolate)
     fg = FootGuide(horizon=horizon, **guide_kw)
     hip, knee = fg.joints
     gait, lp = fg.gait, fg.leg
