@@ -2,14 +2,17 @@
 
     taskset -c 1 .venv/bin/python benchmarks/multi_input_campaign.py [--trials 10000] [--duration 2]
 
-Systems: the 2-input double integrator of benchmarks/multi_input.py (a box and
-three round obstacles, T = 1 s, dt = 0.01), and a 3-input one (3-D double
-integrator, |u_i| <= 1, a box and two spherical obstacles, T = 1 s, dt = 0.01).
-Initial states are drawn inside the SBI; commands are max, min and bang-bang of
-every input (``run_campaign``; the batch is mapped, see sim.batch_mode); a
-violation is h < -1e-6 anywhere on the closed loop. The backup set (slow speeds)
-is not inside the safety set near the obstacles, so its construction check is
-skipped: the campaign is the evidence. Prints each campaign's summary.
+Systems: 2-D and 3-D double integrators (2 and 3 inputs, |u_i| <= 1) in a box
+with the round obstacles of benchmarks/multi_input.py (three discs) or two
+spheres, T = 1 s, dt = 0.01; backup law: saturated PD to rest at the origin;
+backup set: its Lyapunov ellipsoid, verified at construction (inside the safety
+set, invariant). Initial states are drawn inside the SBI; commands are max, min
+and bang-bang of every input (``run_campaign``; the batch is mapped, see
+sim.batch_mode); a violation is h < -1e-6 anywhere on the closed loop. (A first
+run with the benchmark's "slow speeds anywhere" rest set, which is not inside
+the safety set near the obstacles, had 86 violations in 10200 trials, min h
+-0.034: the unchecked backup set let the braking rollout end next to an
+obstacle. Hence a verified backup set here.) Prints each campaign's summary.
 """
 
 from __future__ import annotations
@@ -27,29 +30,28 @@ import numpy as np  # noqa: E402
 from safefilter.verify.campaign import run_campaign, sbi_sampler  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
-from multi_input import OBSTACLES, di_filter, double_integrator  # noqa: E402
+from multi_input import OBSTACLES, double_integrator  # noqa: E402
 
 SPHERES = ((0.6, 0.3, 0.0), (-0.5, -0.6, 0.4))
 
 
-def three_input():
-    s = double_integrator(3)
-    lo, hi = np.r_[-1.5 * np.ones(3), -np.ones(3)], np.r_[1.5 * np.ones(3), np.ones(3)]
+def point_mass(k: int, centres):
+    """k-D double integrator in the box |p_i| <= 2 (k = 2) or 1.5 (k = 3), |v_i| <= 1, round obstacles of
+    radius 0.3; backup law: a saturated PD law to rest at the origin; backup set: its verified Lyapunov
+    ellipsoid (checked inside the safety set and invariant at construction)."""
+    s = double_integrator(k)
+    edge = 2.0 if k == 2 else 1.5
+    lo, hi = np.r_[-edge * np.ones(k), -np.ones(k)], np.r_[edge * np.ones(k), np.ones(k)]
 
     def h(x):
-        obs = [jnp.sum((x[:3] - jnp.array(c)) ** 2) - 0.09 for c in SPHERES]
+        obs = [jnp.sum((x[:k] - jnp.array(c)) ** 2) - 0.09 for c in centres]
         return jnp.concatenate([x - lo, hi - x, jnp.stack(obs)])
 
-    backup = sf.saturate(lambda x: -3.0 * x[3:], s)
-    bset = sf.FunctionSet(lambda x: jnp.array([0.02 - jnp.sum(x[3:] ** 2)]), 6, bounds=(lo, hi))
-    safety = sf.FunctionSet(h, 6, bounds=(lo, hi))
-    return s, sf.ImplicitFilter(s, safety, backup, bset, 1.0, 0.01, check_backup_set=False), (safety, backup, bset, lo, hi)
-
-
-def two_input():
-    f = di_filter("active_set")
-    lo, hi = np.array([-2.0, -2.0, -1.0, -1.0]), np.array([2.0, 2.0, 1.0, 1.0])
-    return f.system, f, (f.problem.safety, f.problem.backup, f.problem.backup_set, lo, hi)
+    safety = sf.FunctionSet(h, 2 * k, bounds=(lo, hi))
+    backup = sf.saturate(lambda x: -1.0 * x[:k] - 2.0 * x[k:], s)
+    bset, _ = sf.lyapunov_backup_set(s, backup, safety, np.zeros(2 * k))
+    filt = sf.ImplicitFilter(s, safety, backup, bset, 1.0, 0.01)
+    return s, filt, (safety, backup, bset, lo, hi)
 
 
 def main() -> None:
@@ -60,7 +62,8 @@ def main() -> None:
     a = ap.parse_args()
     print(f"{len(OBSTACLES)} obstacles (2-input), {len(SPHERES)} spheres (3-input)")
     for name in a.systems:
-        system, filt, (safety, backup, bset, lo, hi) = two_input() if name == "2-input" else three_input()
+        k, centres = (2, OBSTACLES) if name == "2-input" else (3, SPHERES)
+        system, filt, (safety, backup, bset, lo, hi) = point_mass(k, centres)
         sampler = sbi_sampler(system, safety, backup, bset, 1.0, 0.01, lo, hi)
         t0 = time.perf_counter()
         res = run_campaign((system, filt, sampler), trials=a.trials, duration=a.duration, dt=0.01,
