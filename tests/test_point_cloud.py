@@ -299,3 +299,20 @@ def test_batched_and_blending_with_a_cloud(reduced):
                               params=pts, check_backup_set=False)
     u, info = blend(X[0], U[0], params=pts)
     assert info.status == OK and np.all(np.isfinite(u))
+
+
+def test_disturbance_vertices_on_the_reduced_path():
+    """Rollouts under +-d on the velocities: every component of every vertex's rollout is verified."""
+    d = np.zeros((2, 6))
+    d[0, 3:], d[1, 3:] = 0.05, -0.05
+    f = _filter(rollout=sf.DisturbanceVertices(d))
+    g = _filter(rollout=sf.DisturbanceVertices(d), rows_per_step=None, qp="daqp")
+    assert f.rows_per_step == 1 and f.num_constraint_rows == 2 * ((150 + 6) * 26 + 1)
+    X, U = _states(20)
+    pts, moved = _points(), 0
+    for x, ud in zip(X, U):
+        (u, info), (u_ref, info_ref) = f(x, ud, params=pts), g(x, ud, params=pts)
+        assert info.status == info_ref.status
+        np.testing.assert_allclose(u, u_ref, atol=1e-6)
+        moved += info.status == OK and np.abs(u - ud).max() > 1e-6
+    assert moved >= 3

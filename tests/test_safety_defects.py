@@ -301,3 +301,21 @@ def test_filters_pickle_and_rebuild():
 def test_pickling_a_lambda_built_filter_fails_loudly(pend):
     with pytest.raises((pickle.PicklingError, AttributeError, TypeError)):
         pickle.dumps(pend.filter(horizon=1.0, dt=0.01))
+
+
+def test_a_pickled_filter_rebuilds_in_a_fresh_process(pend, tmp_path):
+    """Was: unpickled with float64 still off, the sets came back in float32 and the filter failed its own
+    backup-set check (h_b = -3e-8). The construction arguments are now unpickled after float64 is on."""
+    import subprocess
+    import sys
+
+    import cloudpickle  # installed with the dev extra (ray); the pendulum's model has lambdas
+    filt = pend.filter(horizon=1.0, dt=0.01)
+    path = tmp_path / "filter.pkl"
+    path.write_bytes(cloudpickle.dumps(filt))
+    code = ("import pickle, sys, numpy as np; f = pickle.loads(open(sys.argv[1], 'rb').read()); "
+            "u, info = f(np.array([0.1, 0.2]), np.array([0.3])); print(repr(float(u[0])), int(info.status))")
+    out = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    u, info = filt(np.array([0.1, 0.2]), np.array([0.3]))
+    assert out.stdout.split() == [repr(float(u[0])), str(int(info.status))]

@@ -304,8 +304,7 @@ class CompiledFilter:
         and the library's sets and backup laws are; lambdas and closures are not
         (use cloudpickle, or define them at module level).
         """
-        args, kwargs = self._init_args
-        return _rebuild, (type(self), args, kwargs)
+        return _rebuild, (type(self), _pickled(self._init_args))
 
     def compile(self):
         """Compile now (a call on a representative input) instead of on the first call; returns self.
@@ -461,7 +460,33 @@ def _as_result(sol: QPResult) -> QPResult:
                     jnp.asarray(sol.iterations, jnp.int32))
 
 
-def _rebuild(cls, args, kwargs):
+def _pickled(obj) -> bytes:
+    """obj as pickle bytes: standard pickle, or cloudpickle (lambdas, closures) where installed."""
+    import pickle
+
+    try:
+        return pickle.dumps(obj)
+    except (pickle.PicklingError, AttributeError, TypeError):
+        try:
+            import cloudpickle
+        except ImportError:
+            raise pickle.PicklingError(
+                "this filter's construction arguments include lambdas or closures: define them at module "
+                "level, or install cloudpickle") from None
+        return cloudpickle.dumps(obj)
+
+
+def _rebuild(cls, blob: bytes):
+    """Unpickle the construction arguments only after float64 is on, then rebuild.
+
+    Arguments holding JAX arrays come back in float32 when they are unpickled
+    with float64 off (a fresh worker process): the rebuilt filter then failed
+    its own backup-set check (h_b = -3e-8). Hence the nested pickle.
+    """
+    import pickle
+
+    ensure_x64()
+    args, kwargs = pickle.loads(blob)
     return cls(*args, **kwargs)
 
 
