@@ -302,11 +302,11 @@ def test_batched_and_blending_with_a_cloud(reduced):
 
 
 def test_disturbance_vertices_on_the_reduced_path():
-    """Rollouts under +-d on the velocities: every component of every vertex's rollout is verified."""
-    d = np.zeros((2, 6))
-    d[0, 3:], d[1, 3:] = 0.05, -0.05
-    f = _filter(rollout=sf.DisturbanceVertices(d))
-    g = _filter(rollout=sf.DisturbanceVertices(d), rows_per_step=None, qp="daqp")
+    """Rollouts under +-w on the accelerations (through E = [0; I]): every vertex's components are verified."""
+    E = lambda x: jnp.concatenate([jnp.zeros((3, 3)), jnp.eye(3)])  # noqa: E731
+    w = np.array([[0.05, 0.05, 0.05], [-0.05, -0.05, -0.05]])
+    f = _filter(rollout=sf.DisturbanceVertices(w, matrix=E))
+    g = _filter(rollout=sf.DisturbanceVertices(w, matrix=E), rows_per_step=None, qp="daqp")
     assert f.rows_per_step == 1 and f.num_constraint_rows == 2 * ((150 + 6) * 26 + 1)
     X, U = _states(20)
     pts, moved = _points(), 0

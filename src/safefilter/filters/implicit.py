@@ -400,7 +400,7 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
             hb = pb.backup_set.h(xT)
             return stored, xT, VT, hb, _rows(hb, pb.backup_set.jacobian(xT), f_cl(xT), VT, self.alpha_b(hb), ub0)
 
-        stored, xT, VT, hb, term = over_vertices(roll, pb.f_cl, pb.vertices)
+        stored, xT, VT, hb, term = over_vertices(roll, pb.f_cl, pb.vertices, pb.matrix)
         X, Vs, DX = (a.reshape((-1,) + a.shape[-d:]) for a, d in zip(stored, (1, 2, 1)))
         B = X.shape[0]  # constraint times (x vertices)
 
