@@ -5,20 +5,18 @@ from __future__ import annotations
 import numbers
 from typing import Callable
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ..analysis import MANY_COMPONENTS
 from ..flow import check_interpolate, rollout_observe
 from ..problem import BackupProblem, UsesBackupProblem
-from ..qp import QPResult, QPStatus, get_backend, interval_relaxed_solve
+from ..qp import get_backend, interval_relaxed_solve
 from ..rollouts import NominalRollout, over_vertices
-from ..sets import Box, Intersection, Set
+from ..sets import Box, Set
 from ..systems import ControlAffine, matvec
-from .base import (FEASIBILITY_TOL, Assembly, FilterStatus, QPFilter, _as_result, _finish, box_target, cap_target,
-                   class_k, into_box, prepare)
-from .working_set import WorkingSetExtra
+from .base import Assembly, FilterStatus, QPFilter, class_k, into_box
+from .reduced import constraint_rows, reduced_step
 
 
 def _interval_rows(obs):
@@ -74,56 +72,6 @@ _FOLD_OPS = (jnp.minimum, jnp.maximum, jnp.minimum, jnp.maximum)
 def _interval_total(acc):
     """(min h, lo, hi, bad) over every row of an accumulator."""
     return tuple(jnp.min(v) if op is jnp.minimum else jnp.max(v) for op, v in zip(_FOLD_OPS, acc))
-
-
-def _rows(h, J, dx, V, alpha_h, ub0):
-    """Rows a u >= l of (21) at one constraint time: a = grad h Q g0, l = -(grad h Q f0 + alpha(h - eps)).
-
-    With Q f0(u) = dx + V (u - u_b(x0)) (see _assemble). Returns (h, a, l).
-    """
-    a = jnp.sum(J[:, :, None] * V[None], axis=1)  # (N, m); not a dot: XLA CPU calls out for tiny dots
-    return h, a, -(matvec(J, dx) - matvec(a, ub0) + alpha_h)
-
-
-def _smallest_rows(r, k: int, block: int = 64):
-    """(B, k) indices of small entries of each column of r (N, B), and each column's minimum (B,).
-
-    The first index is the exact argmin; the other k - 1 are the next
-    smallest within the argmin's block of ``block`` entries (a heuristic
-    choice of rows, which the caller verifies). Two stages, because a
-    variadic argmin over thousands of entries is slow on XLA CPU (measured
-    4x the cost of the min): block minima, then the argmin inside the
-    winning block. A column with NaN gives a NaN minimum (caught by the caller).
-    """
-    N, B = r.shape
-    bs = min(block, N)
-    nb = -(-N // bs)
-    blocks = jnp.pad(r, ((0, nb * bs - N), (0, 0)), constant_values=jnp.inf).reshape(nb, bs, B)
-    jb = jnp.argmin(jnp.min(blocks, axis=1), axis=0)  # (B,)
-    sub = jnp.take_along_axis(blocks, jb[None, None, :], axis=0)[0]  # (bs, B)
-    out, first = [], None
-    for j in range(k):
-        i = jnp.argmin(sub, axis=0)
-        if j == 0:
-            first = jnp.take_along_axis(sub, i[None, :], axis=0)[0]
-        out.append(jnp.minimum(jb * bs + i, N - 1))
-        sub = jnp.where(jnp.arange(bs)[:, None] == i[None, :], jnp.inf, sub)
-    return jnp.stack(out, axis=1), first
-
-
-def _parts(safety: Set, eps: np.ndarray) -> list[tuple[Set, float | np.ndarray]]:
-    """The parts of an Intersection (else the set itself), each with its margins: one number when all equal.
-
-    Parts are evaluated and reduced one by one: concatenating a point cloud's
-    (B, N) values with a box's costs more than evaluating them (measured 6x).
-    """
-    sets = list(safety.sets) if isinstance(safety, Intersection) else [safety]
-    out, start = [], 0
-    for part in sets:
-        e = np.asarray(eps[start:start + part.num_constraints], dtype=np.float64)
-        start += e.size
-        out.append((part, float(e[0]) if np.all(e == e[0]) else e))
-    return out
 
 
 def _selector(safety: Set):
@@ -296,7 +244,7 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
         h_fn, J_fn = pb.safety.h, pb.safety.jacobian
 
         def rows(h, J, dx, V, alpha):
-            return _rows(h, J, dx, V, alpha, ub0)
+            return constraint_rows(h, J, dx, V, alpha, ub0)
 
         if self._fold and self._pairs is not None:
             idx, lower, upper, eps_lo, eps_hi = self._pairs
@@ -370,111 +318,8 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
         return u, self._info(jnp, asm, status, 0.0, n_active, 0)
 
     def _step_reduced(self, x0, u_des, p=None):
-        """(21) with ``rows_per_step`` = k rows per constraint time, verified against every component.
-
-        In the rollout, each constraint time keeps the k components least
-        satisfied at the box-clipped target z0 (their residual a_i z0 - l_i
-        is one JVP of h for all N components; only the k kept get gradients,
-        Set.components). The QP is solved on those rows (and all of (21a));
-        its answer z is then checked against every component at every
-        constraint time, again one JVP each from the stored rollout states:
-        a violated component's row (the worst per constraint time) joins
-        the working set and the QP is solved again, at most
-        ``working_set_rounds`` times. An answer not verified is never used
-        (FALLBACK_SOLVER, ``info.extra.converged`` False); infeasible on the
-        kept rows is infeasible on all. Nothing of size N x (N_b + 1) is
-        stored: per constraint time only x, V, dx and the kept rows.
-        """
-        pb = self.problem.bind(p)
-        s, m, k = pb.system, self.system.m, self.rows_per_step
-        lb, ub = jnp.asarray(s.u_min), jnp.asarray(s.u_max)
-        g0, ub0 = s.g(x0), pb.backup(x0)
-        u_fb = s.clip(ub0)
-        empty = Assembly(jnp.eye(m), -u_des, jnp.zeros((0, m)), jnp.zeros(0), lb, ub, u_fb, 0.0, 0.0)
-        z0 = box_target(jnp, cap_target(jnp, empty, m))  # what prepare() will call z_box
-        alpha, parts = self.alpha, _parts(pb.safety, self.epsilon)
-
-        def roll(f_cl):  # the rollout only: components are evaluated after it, vectorised (in the scan: ~5x slower)
-            stored, (xT, VT) = rollout_observe(f_cl, x0, g0, self.dt, self.steps, lambda x, V, dx: (x, V, dx),
-                                               self.stride, self.integrator, None, self.interpolate)
-            hb = pb.backup_set.h(xT)
-            return stored, xT, VT, hb, _rows(hb, pb.backup_set.jacobian(xT), f_cl(xT), VT, self.alpha_b(hb), ub0)
-
-        stored, xT, VT, hb, term = over_vertices(roll, pb.f_cl, pb.vertices, pb.matrix)
-        X, Vs, DX = (a.reshape((-1,) + a.shape[-d:]) for a, d in zip(stored, (1, 2, 1)))
-        B = X.shape[0]  # constraint times (x vertices)
-
-        def every(z):  # per part: h and a_i z - l_i of its components at every constraint time, (N_p, B) each
-            W = DX + matvec(Vs, z - ub0)
-            return [(lambda h, dh, e: (h, dh + alpha(h - e)))(*part.rates(X, W), e if isinstance(e, float) else e[:, None])
-                    for part, e in parts]
-
-        def rows_of(idx):  # rows (B, k, m), (B, k) of the components idx (B, k) of each part, stacked over parts
-            out = []
-            for (part, eps), i in zip(parts, idx):
-                h, J = jax.vmap(part.components)(X, i)
-                e = eps if isinstance(eps, float) else jnp.asarray(eps)[i]
-                out.append(jax.vmap(lambda h, J, dx, V, e: _rows(h, J, dx, V, alpha(h - e), ub0),
-                                    in_axes=(0, 0, 0, 0, None if isinstance(e, float) else 0))(h, J, DX, Vs, e))
-            return jnp.concatenate([o[1] for o in out], 1), jnp.concatenate([o[2] for o in out], 1)
-
-        values = every(z0)
-        h_min = jnp.min(jnp.stack([jnp.min(h) for h, _ in values]))  # the exact h over every component
-        r0_min = jnp.min(jnp.stack([jnp.min(r) for _, r in values]))
-        n_kept = B * sum(min(k, part.num_constraints) for part, _ in parts)
-        rounds, grow_rows = self.working_set_rounds, B * len(parts)
-        base = n_kept + term[1].reshape(-1, m).shape[0]
-
-        def with_rows(a_k, l_k):  # kept rows, (21a), growth slots holding the trivial row 0 z >= -1
-            A = jnp.concatenate([a_k.reshape(-1, m), term[1].reshape(-1, m), jnp.zeros((rounds * grow_rows, m))])
-            return A, jnp.concatenate([l_k.reshape(-1), term[2].reshape(-1), -jnp.ones(rounds * grow_rows)])
-
-        finite = (jnp.all(jnp.isfinite(xT)) & jnp.all(jnp.isfinite(VT)) & jnp.all(jnp.isfinite(ub0))
-                  & ~jnp.isnan(r0_min) & ~jnp.isnan(h_min))
-        A, l = with_rows(jnp.zeros((n_kept, m)), -jnp.ones(n_kept))
-        asm = Assembly(H=jnp.eye(m), c=-u_des, A=A, l=l, lb=lb, ub=ub, u_fallback=u_fb,
-                       h_min=h_min, h_backup_end=jnp.min(hb), finite=finite)
-        prep = prepare(asm, m)
-        # z0 meets (21a) and every component at every constraint time: the exact answer, no rows kept, no solve
-        shortcut = prep.z_box_ok & (r0_min >= -FEASIBILITY_TOL)
-
-        def verify(z):  # (every component holds at z, per part and constraint time the worst violated row or 0 z >= -1)
-            worst = [_smallest_rows(r, 1) for _, r in every(z)]
-            bad = jnp.concatenate([~(v >= -FEASIBILITY_TOL) for _, v in worst])  # NaN counts as violated
-            a_w, l_w = rows_of([i for i, _ in worst])
-            a_w, l_w = a_w.transpose(1, 0, 2).reshape(-1, m), l_w.T.reshape(-1)  # part-major, like bad
-            return ~jnp.any(bad), jnp.where(bad[:, None], a_w, 0.0), jnp.where(bad, l_w, -1.0)
-
-        def solve(A, l):  # the QP on the working set; its answer verified when it has one
-            sol = _as_result(self.qp.solve(asm.H, prep.asm.c, A, l, lb, ub))
-            unverified = (jnp.bool_(False), jnp.zeros((grow_rows, m)), -jnp.ones(grow_rows))
-            return (sol,) + jax.lax.cond(sol.status == QPStatus.SOLVED, lambda: verify(sol.u), lambda: unverified)
-
-        def working_set():  # keep the k components least satisfied at z0 per part and time, solve, verify, grow
-            A, l = with_rows(*rows_of([_smallest_rows(r, min(k, r.shape[0]))[0] for _, r in values]))
-            state, r = (A, l, solve(A, l)), jnp.int32(1)
-            # growth rounds unrolled under lax.cond, not a while loop: XLA CPU compiles a loop with a small
-            # state into one kernel, which does not vectorise the (N, B) evaluation (measured ~10x slower)
-            for i in range(rounds):
-                def grow(state, i=i):
-                    A, l, (_, _, A_new, l_new) = state
-                    at = slice(base + i * grow_rows, base + (i + 1) * grow_rows)
-                    A, l = A.at[at].set(A_new), l.at[at].set(l_new)
-                    return A, l, solve(A, l)
-
-                more = (state[2][0].status == QPStatus.SOLVED) & ~state[2][1]
-                state, r = jax.lax.cond(more, grow, lambda st: st, state), r + more
-            A, l, (sol, ok, _, _) = state
-            return A, l, sol, ok, r
-
-        box = QPResult(prep.z_box, jnp.int32(QPStatus.SOLVED), jnp.int32(0))
-        A, l, sol, ok, r = jax.lax.cond(shortcut, lambda: (A, l, box, jnp.bool_(True), jnp.int32(0)), working_set)
-        prep = prepare(asm._replace(A=A, l=l), m)  # the rows the answer is judged on (and every component: ok)
-        status = jnp.where(ok | (sol.status != QPStatus.SOLVED), sol.status, QPStatus.FAILED)
-        u, status, slack, n_active, _ = _finish(jnp, prep, sol.u, status, m)
-        rows_used = jnp.sum(jnp.any(A != 0.0, axis=1) | (l != -1.0))
-        extra = WorkingSetExtra(rows_used.astype(jnp.int32), r, ok | (sol.status != QPStatus.SOLVED))
-        return u, self._info(jnp, asm, status, slack, n_active, sol.iterations, extra)
+        """(21) on ``rows_per_step`` rows per constraint time, verified against every component (reduced.py)."""
+        return reduced_step(self, self.problem.bind(p), x0, u_des)
 
     @property
     def relaxes(self) -> bool:
