@@ -298,9 +298,17 @@ def test_filters_pickle_and_rebuild():
         np.testing.assert_array_equal(clone(x, ud)[0], filt(x, ud)[0])
 
 
-def test_pickling_a_lambda_built_filter_fails_loudly(pend):
-    with pytest.raises((pickle.PicklingError, AttributeError, TypeError)):
-        pickle.dumps(pend.filter(horizon=1.0, dt=0.01))
+def test_pickling_a_lambda_built_filter_needs_cloudpickle(pend, monkeypatch):
+    """Lambdas in the construction arguments: pickled through cloudpickle, or a clear error without it."""
+    import sys
+
+    filt = pend.filter(horizon=1.0, dt=0.01)
+    clone = pickle.loads(pickle.dumps(filt))  # the dev extra has cloudpickle (with ray)
+    x, ud = np.array([0.1, 0.2]), np.array([0.3])
+    np.testing.assert_array_equal(clone(x, ud)[0], filt(x, ud)[0])
+    monkeypatch.setitem(sys.modules, "cloudpickle", None)  # import cloudpickle now raises ImportError
+    with pytest.raises(pickle.PicklingError, match="lambdas or closures"):
+        pickle.dumps(filt)
 
 
 def test_a_pickled_filter_rebuilds_in_a_fresh_process(pend, tmp_path):
