@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._config import ensure_x64
+from .batch import CHUNK, batch_map, batch_max, closed_loop, inside, memoized
 from .flow import check_interpolate, dense_step, integrate, rollout_observe, time_to_safety
 from .sets import Set, as_set
 from .systems import ControlAffine
@@ -68,47 +69,24 @@ def _sampling_box(safety: Set, domain) -> tuple[np.ndarray, np.ndarray]:
 
 
 def sample_set(safety: Set, count: int, *, domain=None, seed: int = 0) -> np.ndarray:
-    """Uniform samples of the set (rejection from its bounding box) plus its box corners' projections."""
+    """Uniform samples of the set: rejection from its sampling box (the domain, else its bounding box)."""
     lo, hi = _sampling_box(safety, domain)
     rng = np.random.default_rng(seed)
     X = lo + (hi - lo) * rng.random((count, lo.shape[0]))
-    inside = np.asarray(sampled_map(lambda x: jnp.min(safety.h(x)) >= 0, X))
-    if not inside.any():
+    keep = inside(safety, X)
+    if not keep.any():
         raise ValueError("no sample of the sampling box lies in the set: is the set empty?")
-    return X[inside]
-
-
-CHUNK = 1024  # states per vmapped batch in sampled_map / sampled_max: bounded memory for sets of many components
-
-
-def _chunks(X, chunk: int):
-    """X (B, n) padded with its first row to whole chunks, shaped (B', chunk, n), and B."""
-    X = jnp.asarray(X)
-    total = X.shape[0]
-    chunk = max(1, min(chunk, total))
-    pad = (-total) % chunk
-    if pad:
-        X = jnp.concatenate([X, jnp.broadcast_to(X[:1], (pad,) + X.shape[1:])])
-    return X.reshape((-1, chunk) + X.shape[1:]), total
+    return X[keep]
 
 
 def sampled_map(fn: Callable, X, chunk: int = CHUNK):
-    """fn at every row of X (one compiled call, vmapped in chunks of ``chunk``), stacked."""
-    Xc, total = _chunks(X, chunk)
-    out = jax.jit(lambda Z: jax.lax.map(jax.vmap(fn), Z))(Xc)
-    return jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:])[:total], out)
+    """fn at every row of X, stacked (batch.batch_map: one compiled chunk program per fn, reused)."""
+    return batch_map(fn, X, chunk)
 
 
 def sampled_max(fn: Callable, X, chunk: int = CHUNK):
-    """max over the rows x of X of fn(x) (a pytree of arrays), in one compiled call; memory of one chunk."""
-    Xc, _ = _chunks(X, chunk)  # padding repeats a real row: the max is unchanged
-
-    def run(Z):
-        top = lambda xs: jax.tree.map(lambda a: jnp.max(a, axis=0), jax.vmap(fn)(xs))  # noqa: E731
-        step = lambda acc, xs: (jax.tree.map(jnp.maximum, acc, top(xs)), None)  # noqa: E731
-        return jax.lax.scan(step, top(Z[0]), Z[1:])[0]
-
-    return jax.tree.map(np.asarray, jax.jit(run)(Xc))
+    """max over the rows x of X of fn(x) (a pytree of arrays); memory of one chunk (batch.batch_max)."""
+    return batch_max(fn, X, chunk)
 
 
 class Margins(NamedTuple):
@@ -145,12 +123,25 @@ class Margins(NamedTuple):
                 f"eta = {self.eta:g}{extra}")
 
 
+def _speed_and_rate(system: ControlAffine, safety: Set, backup: Callable) -> Callable:
+    """x -> (|f_cl(x)|_2, |grad h_i(x) . f_cl(x)|): L_phi's and the rate bound's integrands, one compile for both."""
+    def make():
+        f_cl = closed_loop(system, backup)
+
+        def fn(x):
+            dx = f_cl(x)
+            return jnp.linalg.norm(dx), jnp.abs(safety.jacobian(x) @ dx)
+
+        return fn
+
+    return memoized("speed_rate", (system, safety, backup), make)
+
+
 def max_backup_speed(system: ControlAffine, backup: Callable, safety: Set, *, samples: int = 20000,
                      domain=None, seed: int = 0) -> tuple[float, int]:
     """L_phi = sup over the safety set of |f(x) + g(x) u_b(x)|_2, eq. (22), by sampling x factor."""
     X = sample_set(safety, samples, domain=domain, seed=seed)
-    f_cl = system.closed_loop(backup)
-    return float(SAMPLED_SUP_FACTOR * sampled_max(lambda x: jnp.linalg.norm(f_cl(x)), X)), X.shape[0]
+    return float(SAMPLED_SUP_FACTOR * sampled_max(_speed_and_rate(system, safety, backup), X)[0]), X.shape[0]
 
 
 def lipschitz_constants(safety: Set, *, samples: int = 20000, domain=None, seed: int = 0) -> tuple[np.ndarray, bool]:
@@ -159,22 +150,25 @@ def lipschitz_constants(safety: Set, *, samples: int = 20000, domain=None, seed:
     if exact is not None:
         return np.asarray(exact, float), True
     X = sample_set(safety, samples, domain=domain, seed=seed + 1)
-    return SAMPLED_SUP_FACTOR * sampled_max(lambda x: jnp.linalg.norm(safety.jacobian(x), axis=1), X), False
+    grad_norms = memoized("grad_norms", (safety,), lambda: lambda x: jnp.linalg.norm(safety.jacobian(x), axis=1))
+    return SAMPLED_SUP_FACTOR * sampled_max(grad_norms, X), False
 
 
 def theorem1_margins(system: ControlAffine, safety: Set, backup: Callable, eta: float, *, kind: str = "rate",
                      samples: int = 20000, domain=None, seed: int = 0) -> Margins:
-    """The smallest tightening eps_i that Theorem 1 allows: R_i eta / 2 ('rate') or L_hi L_phi eta / 2 ('lipschitz')."""
+    """The smallest tightening eps_i that Theorem 1 allows: R_i eta / 2 ('rate') or L_hi L_phi eta / 2 ('lipschitz').
+
+    L_phi (max_backup_speed) and the rates R_i are suprema over the same samples: one pass computes both.
+    """
     ensure_x64()
     if kind not in ("rate", "lipschitz"):
         raise ValueError(f"kind must be 'rate' or 'lipschitz', got {kind!r}")
     safety = as_set(safety, system.n)
     L_h, exact = lipschitz_constants(safety, samples=samples, domain=domain, seed=seed)
-    L_phi, count = max_backup_speed(system, backup, safety, samples=samples, domain=domain, seed=seed)
     X = sample_set(safety, samples, domain=domain, seed=seed)
-    f_cl = system.closed_loop(backup)
-    rate = SAMPLED_SUP_FACTOR * sampled_max(lambda x: jnp.abs(safety.jacobian(x) @ f_cl(x)), X)
-    rate = np.minimum(rate, L_h * L_phi)  # never looser than the paper's bound
+    speed, rate = sampled_max(_speed_and_rate(system, safety, backup), X)
+    L_phi, count = float(SAMPLED_SUP_FACTOR * speed), X.shape[0]
+    rate = np.minimum(SAMPLED_SUP_FACTOR * rate, L_h * L_phi)  # never looser than the paper's bound
     bound = rate if kind == "rate" else L_h * L_phi
     return Margins(bound * eta / 2.0, L_h, L_phi, float(eta), exact, count, rate, kind)
 
@@ -196,7 +190,7 @@ def integration_error(system: ControlAffine, safety: Set, backup: Callable, hori
     f_cl = system.closed_loop(backup)
     steps = _steps(horizon, dt)
     X = sample_set(safety, samples, domain=domain, seed=seed)
-    D = jnp.zeros((system.n, 1))
+    D = np.zeros((system.n, 1))
 
     def error(x):  # (|h_i(x_k) - h_i(x_ref(t_k))| max over k, whether the reference stays in the safety set)
         ref = jax.vmap(safety.h)(integrate(f_cl, x, dt / 4, 4 * steps, "rk4")[::4])

@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.linalg
 
+from .batch import batch_map, h_extent, memoized
 from .params import bind, is_parametric
 from .sets import Ellipsoid, Set
 from .systems import ControlAffine, matvec
@@ -571,9 +572,8 @@ def sample_backup_set(s: Set, boundary: int = 512, interior: int = 128, *, seed:
         r = np.sqrt(s.level)
         return s.center + r * zb @ L.T, s.center + r * zi @ L.T
     lo, hi = _finite_box(s, domain)
-    value = jax.jit(jax.vmap(s.value))
     X = lo + (hi - lo) * rng.uniform(size=(int(candidates), n))
-    v = np.asarray(value(jnp.asarray(X)))
+    v = batch_map(s.value, X)
     inside = X[v >= 0]
     if center is not None:
         x_c = np.asarray(center, dtype=np.float64)
@@ -632,8 +632,9 @@ def _ellipsoid_rounding(s: Set):
     """x -> rounding bound of s.h(x) for an Ellipsoid ((n + 2) eps |d|^T |P| |d|, times 4), else None."""
     if not isinstance(s, Ellipsoid):
         return None
-    Pa, c0, k = jnp.asarray(np.abs(s.P)), jnp.asarray(s.center), 4.0 * (s.n + 2) * np.finfo(np.float64).eps
-    return lambda x: k * jnp.sum(jnp.abs(x - c0) * jnp.sum(Pa * jnp.abs(x - c0), axis=1))
+    Pa, c0, k = np.abs(s.P), s.center, 4.0 * (s.n + 2) * np.finfo(np.float64).eps
+    return memoized("ellipsoid_rounding", (s,),
+                    lambda: lambda x: k * jnp.sum(jnp.abs(x - c0) * jnp.sum(Pa * jnp.abs(x - c0), axis=1)))
 
 
 def check_backup_set_in_safety(backup_set: Set, safety: Set, *, samples: int = 512, interior: int = 128,
@@ -651,14 +652,13 @@ def check_backup_set_in_safety(backup_set: Set, safety: Set, *, samples: int = 5
         raise ValueError(f"safety set has state dimension {safety.n}, the backup set {n}")
     Xb, Xi = sample_backup_set(backup_set, samples, interior, seed=seed, domain=domain, center=center) \
         if points is None else points
-    X = jnp.asarray(np.vstack([Xb, Xi]))
-    H = np.asarray(jax.jit(jax.vmap(safety.h))(X))
-    m = H.min(axis=1)
-    scale = float(np.max(np.abs(H))) if H.size else 0.0
+    X = np.vstack([Xb, Xi])
+    m, size = batch_map(h_extent(safety), X)  # per point: min_i h_i and max_i |h_i| (the safety set's one program)
+    scale = float(np.max(size))
     rnd = _ellipsoid_rounding(safety)
-    tol = rtol * scale + (float(np.max(np.asarray(jax.vmap(rnd)(X)))) if rnd is not None else 0.0)
+    tol = rtol * scale + (float(np.max(batch_map(rnd, X))) if rnd is not None else 0.0)
     i = int(np.argmin(m))
-    return ContainmentReport(float(m[i]), tol, bool(m[i] >= -tol), np.asarray(X[i]), int(X.shape[0]))
+    return ContainmentReport(float(m[i]), tol, bool(m[i] >= -tol), X[i].copy(), int(X.shape[0]))
 
 
 @dataclass(frozen=True)
@@ -744,7 +744,7 @@ def check_backup_set_invariance(system: ControlAffine, backup: Callable[[Array],
         return jnp.min(vb, axis=1), jnp.argmin(vb, axis=1), jnp.min(jax.vmap(jax.vmap(hs))(traj)), \
             jnp.max(jnp.abs(vb[:, 0])), noise
 
-    vmin, kmin, smin, scale, noise = (np.asarray(a) for a in run(jnp.asarray(X)))
+    vmin, kmin, smin, scale, noise = (np.asarray(a) for a in run(X))
     tol = rtol * float(scale) + float(noise)
     i = int(np.argmin(vmin))
     cont = None

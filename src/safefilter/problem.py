@@ -13,6 +13,7 @@ import numpy as np
 from .analysis import (Margins, _steps, check_domain, integration_error, sample_set, sampled_map,
                        theorem1_margins)
 from .backup import check_backup_set_in_safety, check_backup_set_invariance
+from .batch import inside
 from .flow import INTEGRATORS
 from .params import ParamSpec, bind, param_spec, require_params
 from .rollouts import NominalRollout, shifted
@@ -62,10 +63,10 @@ def _slope_jump(law, X: np.ndarray, lines: int = 64, points: int = 257, refine: 
     dirs = rng.standard_normal((lines, X.shape[1])) * span
     s = np.linspace(-0.5, 0.5, points)
     h = s[1] - s[0]
-    ev = jax.jit(jax.vmap(jax.vmap(law)))
 
     def curvature(S, step):  # (L, K) line parameters -> (L, K - 2) max second difference over inputs
-        U = np.asarray(ev(jnp.asarray(starts[:, None, :] + S[:, :, None] * dirs[:, None, :])))
+        pts = starts[:, None, :] + S[:, :, None] * dirs[:, None, :]
+        U = sampled_map(law, pts.reshape(-1, X.shape[1])).reshape(pts.shape[:2] + (-1,))  # the law's one compile
         return np.max(np.abs(U[:, 2:] - 2 * U[:, 1:-1] + U[:, :-2]), axis=-1) / step**2, np.ptp(U)
 
     coarse, u_range = curvature(np.broadcast_to(s, (lines, points)), h)
@@ -96,8 +97,8 @@ def _check_backup_set(backup_set: Set, safety: Set, n: int, domain=None) -> None
     rng = np.random.default_rng(3)
     pts = [0.5 * (lo + hi), lo + (hi - lo) * rng.random((4096, n))]
     X = np.vstack([np.atleast_2d(p) for p in pts])
-    both = sampled_map(lambda x: (jnp.min(backup_set.h(x)) >= 0) & (jnp.min(safety.h(x)) >= 0), X)
-    if not bool(np.any(both)):
+    both = inside(backup_set, X) & inside(safety, X)  # one compiled program per set, shared with the other checks
+    if not both.any():
         raise ValueError(
             "the backup set does not intersect the safety set (no sampled state lies in both); "
             "the backup set must be a subset of the safety set"

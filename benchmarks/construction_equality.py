@@ -1,0 +1,92 @@
+"""Construction results of two code versions, compared (issue #11, construction cost: results must not change).
+
+    PYTHONPATH=OLD/src python benchmarks/construction_equality.py --save old.npz
+    PYTHONPATH=NEW/src python benchmarks/construction_equality.py --save new.npz
+    python benchmarks/construction_equality.py --compare old.npz new.npz
+
+Saves, for the pendulum (T = 5 s) and the Segway (T = 1 s) app filters: the
+backup set (P, level) and its report, the Theorem 1 margins (every field of
+``filt.margins``, hence ``filt.epsilon``), the SBI values on a grid of 400
+states and the filter outputs (u and every info field) on 200 random states
+of the sampling box with random commands. ``--compare`` prints the largest
+relative difference of every entry and fails above 1e-12.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import numpy as np
+
+
+def values() -> dict[str, np.ndarray]:
+    import jax
+
+    from safefilter.analysis import safe_backward_image
+    from safefilter.apps import pendulum, segway
+
+    out: dict[str, np.ndarray] = {}
+    rng = np.random.default_rng(123)
+    for name, app, filt in (("pendulum", *(lambda a: (a, a.filter(5.0, 0.01)))(pendulum.make())),
+                            ("segway", *(lambda a: (a, a.filter()))(segway.make()))):
+        out[f"{name}.backup_set.P"] = app.backup_set.P
+        out[f"{name}.backup_set.level"] = np.asarray(app.backup_set.level)
+        rep = app.report
+        for k in ("level", "level_inside_safety", "level_decrease", "max_vdot_on_boundary", "rollout_min_hb",
+                  "max_vdot_ratio", "linear_rate", "worst_boundary_state", "attempts", "verified"):
+            out[f"{name}.report.{k}"] = np.asarray(getattr(rep, k), dtype=np.float64)
+        m = filt.margins
+        for k in ("eps", "L_h", "L_phi", "eta", "rate", "samples", "lipschitz_exact"):
+            out[f"{name}.margins.{k}"] = np.asarray(getattr(m, k), dtype=np.float64)
+        out[f"{name}.epsilon"] = np.asarray(filt.epsilon)
+        lo, hi = (np.asarray(b) for b in (getattr(app, "domain", None) or app.safety.bounds()))
+        X = lo + (hi - lo) * rng.random((200, lo.size))
+        U = np.asarray(app.system.u_max) * (2 * rng.random((200, 1)) - 1)
+        us, infos = zip(*(filt(x, u) for x, u in zip(X, U)))
+        out[f"{name}.u"] = np.stack(us)
+        for k, v in zip(infos[0]._fields, zip(*infos)):
+            if k != "extra":
+                out[f"{name}.info.{k}"] = np.asarray(v, dtype=np.float64)
+        sbi = safe_backward_image(app.system, app.safety, app.backup, app.backup_set, filt.horizon, filt.dt, X[:400])
+        out[f"{name}.sbi.h_trajectory"] = np.asarray(sbi.h_trajectory)
+        out[f"{name}.sbi.h_backup_end"] = np.asarray(sbi.h_backup_end)
+        jax.clear_caches()
+    return out
+
+
+def compare(a_path: str, b_path: str, rtol: float = 1e-12) -> bool:
+    a, b = np.load(a_path), np.load(b_path)
+    ok = set(a.files) == set(b.files)
+    if not ok:
+        print("different entries:", sorted(set(a.files) ^ set(b.files)))
+    worst = 0.0
+    for k in sorted(set(a.files) & set(b.files)):
+        x, y = a[k], b[k]
+        same_nan = np.array_equal(np.isnan(x), np.isnan(y))
+        fin = np.isfinite(x) & np.isfinite(y)
+        same_inf = np.array_equal(x[~fin & ~np.isnan(x)], y[~fin & ~np.isnan(y)])
+        d = np.abs(x[fin] - y[fin]) / np.maximum(np.maximum(np.abs(x[fin]), np.abs(y[fin])), 1e-300)
+        rel = float(d.max()) if d.size else 0.0
+        exact = bool(np.array_equal(x, y, equal_nan=True))
+        worst = max(worst, rel)
+        good = x.shape == y.shape and same_nan and same_inf and rel <= rtol
+        ok &= good
+        print(f"{k:42s} shape {str(x.shape):9s} {'identical' if exact else f'max rel diff {rel:.2e}'}"
+              f"{'' if good else '  <-- DIFFERS'}")
+    print(f"largest relative difference {worst:.2e} (limit {rtol:g}): {'OK' if ok else 'FAIL'}")
+    return ok
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--save")
+    ap.add_argument("--compare", nargs=2)
+    a = ap.parse_args()
+    if a.compare:
+        sys.exit(0 if compare(*a.compare) else 1)
+    np.savez(a.save, **values())
+
+
+if __name__ == "__main__":
+    main()
