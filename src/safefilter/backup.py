@@ -183,8 +183,7 @@ def _sphere_maximiser(phi: Callable, Z: np.ndarray, keep: int, steps: int) -> Ca
     bisection. Returns (u, r, phi(u) for every start, grid max), NaN-propagating.
     """
     S, N, n = Z.shape
-    Zj = jnp.asarray(Z)
-    eye = jnp.eye(n)
+    eye = np.eye(n)
 
     vgrad = jax.vmap(jax.value_and_grad(phi), (0, None, None))
     probe = np.vstack([np.zeros(n), 1e-4 * np.eye(n), -1e-4 * np.eye(n)])
@@ -218,7 +217,7 @@ def _sphere_maximiser(phi: Callable, Z: np.ndarray, keep: int, steps: int) -> Ca
         return v / jnp.sqrt(jnp.sum(v * v))
 
     @jax.jit
-    def run(c, radii, U_warm, r_warm):
+    def run(Zj, c, radii, U_warm, r_warm):  # Z an argument, not a constant: XLA would fold through it
         F = jax.vmap(jax.vmap(phi, (0, None, None)), (0, None, 0))(Zj, c, radii)  # (S, N)
         _, idx = jax.lax.top_k(jnp.where(jnp.isnan(F), jnp.inf, F), keep)  # NaN first: it must be seen
         U0 = jnp.concatenate([jnp.take_along_axis(Zj, idx[..., None], axis=1).reshape(S * keep, n), U_warm])
@@ -242,7 +241,7 @@ def _sphere_maximiser(phi: Callable, Z: np.ndarray, keep: int, steps: int) -> Ca
         grid_max = jnp.where(jnp.any(jnp.isnan(F)), jnp.nan, jnp.max(F))
         return u, r, f, grid_max
 
-    return run
+    return lambda c, radii, U_warm, r_warm: run(Z, c, radii, U_warm, r_warm)
 
 
 def _worst(f: np.ndarray, grid_max) -> float:
@@ -347,13 +346,13 @@ def lyapunov_backup_set(
     if rollout_samples < 0:
         raise ValueError(f"rollout_samples must be >= 0, got {rollout_samples}")
     n = system.n
-    x_eq = jnp.asarray(x_eq, dtype=jnp.float64)
+    x_eq = np.asarray(x_eq, dtype=np.float64)  # NumPy: every eager JAX op would compile a program of its own
     if x_eq.shape != (n,):
         raise ValueError(f"x_eq must have shape ({n},), got {x_eq.shape}")
     f_cl = system.closed_loop(backup)
-    A = np.asarray(jax.jacfwd(f_cl)(x_eq))
-    if not np.allclose(np.asarray(f_cl(x_eq)), 0.0, atol=1e-8):
-        raise ValueError(f"x_eq is not an equilibrium of the backup closed loop: f_cl(x_eq) = {f_cl(x_eq)}")
+    f_eq, A = map(np.asarray, jax.jit(lambda x: (f_cl(x), jax.jacfwd(f_cl)(x)))(x_eq))  # one compile
+    if not np.allclose(f_eq, 0.0, atol=1e-8):
+        raise ValueError(f"x_eq is not an equilibrium of the backup closed loop: f_cl(x_eq) = {f_eq}")
     eig = np.linalg.eigvals(A)
     if np.max(eig.real) >= 0:
         raise ValueError(f"backup law does not stabilise x_eq: closed-loop eigenvalues {eig}")
@@ -379,7 +378,7 @@ def lyapunov_backup_set(
     _, evec = np.linalg.eigh(0.5 * (M + M.T))
     Z = _shell_directions(n, S, int(samples), seed, L, evec[:, ::-1][:, :min(n, 4)].T)
     pad = _unit_sphere(n, W, seed + 104729, 0.5)  # extra starts while there are few warm ones
-    Lj, Pj = jnp.asarray(L), jnp.asarray(P)
+    Lj, Pj = L, P
     radii_shells = np.sqrt(np.arange(1, S + 1) / S)  # V = c k / S
     radii_between = np.sqrt((np.arange(1, S + 1) - 0.5) / S)  # V = c (k - 1/2) / S
     radii_boundary = np.ones(S)  # S more groups of directions, all on V = c
@@ -409,14 +408,14 @@ def lyapunov_backup_set(
         u = np.vstack([wit["u"], hint["u"], pad])[:W]
         v = np.concatenate([wit["v"], hint["v"]])[:W]
         r = np.concatenate([np.minimum(1.0, np.sqrt(v / c)), np.resize(radii, W - v.size)])
-        return jnp.asarray(u), jnp.asarray(r)
+        return u, r
 
     def search(c, radii):
         """Search the shells V = c radii^2 (plus the warm starts): (max of (dV/dt)/V, grid max, u, r, values).
 
         Records every start that ended with dV/dt >= 0 (or NaN) as a witness.
         """
-        u, r, f, g = climb(jnp.float64(c), jnp.asarray(radii), *warm(c, radii))
+        u, r, f, g = climb(np.float64(c), radii, *warm(c, radii))
         u, r, f, g = np.asarray(u), np.asarray(r), np.asarray(f), float(g)
         bad = ~(f < 0)
         if bad.any():
@@ -431,14 +430,14 @@ def lyapunov_backup_set(
     aff = safety.affine()
     if aff is not None:
         C, d = aff
-        margin = C @ np.asarray(x_eq) + d
+        margin = C @ x_eq + d
         c_safe = float(np.min(np.where(margin > 0, margin**2 / np.einsum("ij,jk,ik->i", C, Pinv, C), 0.0)))
     else:
         climb_s = _sphere_maximiser(lambda u, c, r: -jnp.min(safety.h(state(u, c, r))), Z, keep, int(ascent_steps))
-        no_warm = (jnp.asarray(pad), jnp.ones(W))
+        no_warm = (pad, np.ones(W))
 
         def inside(c):
-            _, _, f, g = climb_s(jnp.float64(c), jnp.asarray(radii_boundary), *no_warm)
+            _, _, f, g = climb_s(np.float64(c), radii_boundary, *no_warm)
             return _worst(f, g) <= 0.0  # NaN -> False
 
         c_hi = 1.0
@@ -450,9 +449,9 @@ def lyapunov_backup_set(
 
     steps = int(round(verify_horizon / verify_dt))
     R = min(int(rollout_samples), Z.shape[0] * Z.shape[1])
-    Zr = jnp.asarray(Z.reshape(-1, n)[:R])
+    Zr = Z.reshape(-1, n)[:R]
 
-    Linv = jnp.asarray(np.linalg.inv(L))
+    Linv = np.linalg.inv(L)
     # rounding bound of |L^-1 (x - x_eq)|^2, relative to (|L^-1| |x - x_eq|)^2
     floor = 4.0 * (n + 2) * np.finfo(np.float64).eps
 
@@ -487,16 +486,16 @@ def lyapunov_backup_set(
         on_b = rb >= 1.0
         max_vdot = level * _worst(fb[on_b], gb)
         i_worst = int(np.argmax(np.where(on_b, np.nan_to_num(fb, nan=np.inf), -np.inf)))
-        worst = np.asarray(x_eq) + np.sqrt(level) * (L @ ub[i_worst])
+        worst = x_eq + np.sqrt(level) * (L @ ub[i_worst])
         # rollouts from the boundary: sampled directions and the directions of all maximisers
-        hb_min, slack, exits = map(np.asarray, rollouts(jnp.float64(level), jnp.concatenate([Zr, jnp.asarray(ub)])))
+        hb_min, slack, exits = map(np.asarray, rollouts(np.float64(level), np.concatenate([Zr, ub])))
         min_hb = float(np.min(hb_min))
         verified = bool(ratio < 0 and max_vdot < 0 and np.min(slack) >= 0)
         if verified or attempt == max_attempts:
             break
         out = ~(slack >= 0)
         if out.any():  # where rollouts left: warm starts for the next search
-            e = np.linalg.solve(L, (exits[out] - np.asarray(x_eq)).T).T
+            e = np.linalg.solve(L, (exits[out] - x_eq).T).T
             ne = np.linalg.norm(e, axis=1)
             remember(hint, e / np.maximum(ne, 1e-300)[:, None], level * ne**2)
         w_min = float(wit["v"].min()) if wit["v"].size else np.inf
@@ -510,7 +509,7 @@ def lyapunov_backup_set(
               f"{verify_dt:g} s from {n_roll} boundary points incl. the maximisers")
     rep = LyapunovReport(P, float(level), c_safe, c_dec, eig, S * int(samples), float(max_vdot), min_hb, verified,
                          float(ratio), linear_rate, worst, n_roll, attempt, method)
-    bset = Ellipsoid(P, float(level), np.asarray(x_eq))
+    bset = Ellipsoid(P, float(level), x_eq)
     if not verified:
         msg = (f"lyapunov_backup_set: no level set of V could be verified as a backup set after {attempt} "
                f"level(s) down to {level:.6g} (max dV/dt on the boundary {max_vdot:.3g}, max (dV/dt)/V inside "

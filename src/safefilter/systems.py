@@ -235,10 +235,9 @@ class ControlAffine:
 
     def linearize(self, x: Array, u: Array) -> tuple[np.ndarray, np.ndarray]:
         """(A, B) = (d/dx, d/du) of f(x) + g(x) u at (x, u), by forward-mode autodiff."""
-        x = jnp.asarray(x, jnp.float64)
-        u = jnp.asarray(u, jnp.float64)
-        A = jax.jacfwd(self.dynamics, argnums=0)(x, u)
-        B = jax.jacfwd(self.dynamics, argnums=1)(x, u)
+        x = np.asarray(x, np.float64)  # NumPy into one compiled program: eager JAX ops would compile one by one
+        u = np.asarray(u, np.float64)
+        A, B = jax.jit(jax.jacfwd(self.dynamics, argnums=(0, 1)))(x, u)
         return np.asarray(A), np.asarray(B)
 
     def check_state(self, x, what: str = "x") -> np.ndarray:

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -133,8 +134,9 @@ def equilibrium_pitch(P: Params | None = None) -> float:
     import scipy.optimize
 
     P = Params() if P is None else P
-    f4 = lambda psi: float(drift(jnp.array([0.0, 0.0, psi, 0.0]), P)[3])  # noqa: E731
-    return float(scipy.optimize.brentq(f4, -1.0, 1.0, xtol=1e-15, rtol=4 * np.finfo(float).eps))
+    f4 = jax.jit(lambda psi: drift(jnp.array([0.0, 0.0, psi, 0.0]), P)[3])  # one compile, not one per eager op
+    return float(scipy.optimize.brentq(lambda psi: float(f4(np.float64(psi))), -1.0, 1.0, xtol=1e-15,
+                                       rtol=4 * np.finfo(float).eps))
 
 
 def equilibrium(P: Params | None = None) -> np.ndarray:
