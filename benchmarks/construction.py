@@ -9,6 +9,10 @@ Each phase is a timing wrapper around one library function (inclusive time;
 "self" excludes the phases nested in it) and also counts the XLA backend
 compiles and the tracing/lowering time JAX reports while it runs.
 ``--profile CASE`` prints the cProfile top functions of one build instead.
+``--against SRC`` also runs every child with PYTHONPATH=SRC (another
+checkout's src/, e.g. the commit before a change), alternating with this
+one, and gives both rows: a same-period comparison on a shared machine.
+The XLA compile counts (make(), constructor, first call) are noise-free.
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ import argparse
 import cProfile
 import functools
 import json
+import os
 import pstats
 import subprocess
 import sys
@@ -54,6 +59,7 @@ class Phases:
         self.stack: list[str] = [OTHER]
         self.stats: dict[str, dict[str, float]] = {}
         self.compiled: dict[str, dict[str, tuple[int, float]]] = {}  # phase -> jitted function -> (compiles, s)
+        self.compiles = 0  # every XLA backend compile so far
 
     def _row(self, name: str) -> dict[str, float]:
         return self.stats.setdefault(name, {"calls": 0, "incl": 0.0, "self": 0.0, "xla": 0.0, "xla_n": 0,
@@ -84,6 +90,7 @@ class Phases:
             row = self._row(self.stack[-1])
             row[kind] += duration
             if kind == "xla":
+                self.compiles += 1
                 row["xla_n"] += 1
                 n, t = self.compiled.setdefault(self.stack[-1], {}).get(fun_name, (0, 0.0))
                 self.compiled[self.stack[-1]][fun_name] = (n + 1, t + duration)
@@ -100,16 +107,18 @@ class Phases:
                 owner = importlib.import_module(mod)
             except ModuleNotFoundError:  # a class inside a module
                 owner = getattr(importlib.import_module(".".join(path[:-1])), path[-1])
-            setattr(owner, attr, self.wrap(attr, getattr(owner, attr)))
+            if hasattr(owner, attr):  # a phase another version of the code lacks is not timed
+                setattr(owner, attr, self.wrap(attr, getattr(owner, attr)))
 
 
-def build(case: str):
+def build(case: str, after_make: Callable[[], None] = lambda: None):
     """(the filter of one case built from scratch, seconds of that in make(): the backup set and model)."""
     from safefilter.apps import pendulum, segway
 
     t0 = time.perf_counter()
     app = segway.make() if case == "segway" else pendulum.make()
     t_make = time.perf_counter() - t0
+    after_make()
     if case == "pendulum":
         return app.filter(5.0, 0.01), t_make
     if case == "segway":
@@ -129,8 +138,10 @@ def child(case: str, cache: str | None = None) -> dict:
     ph = Phases()
     ph.install()
     t1 = time.perf_counter()
-    filt, t_make = build(case)
+    made = []
+    filt, t_make = build(case, lambda: made.append(ph.compiles))
     t_build = time.perf_counter() - t1
+    n_build = ph.compiles
     accounted = sum(r["self"] for r in ph.stats.values())
     rest = ph._row(OTHER)
     rest["incl"] = rest["self"] = t_build - accounted
@@ -140,6 +151,7 @@ def child(case: str, cache: str | None = None) -> dict:
     t_first = time.perf_counter() - t2
     ph._row("first call")["incl"] = ph._row("first call")["self"] = t_first
     return {"import": t_import, "build": t_build, "make": t_make, "filter": t_build - t_make, "first_call": t_first,
+            "make_compiles": made[0], "filter_compiles": n_build - made[0], "first_call_compiles": ph.compiles - n_build,
             "phases": ph.stats, "compiled": ph.compiled}
 
 
@@ -165,6 +177,7 @@ def main() -> None:
     ap.add_argument("--cases", nargs="+", default=list(CASES), choices=CASES)
     ap.add_argument("--child", choices=CASES)
     ap.add_argument("--profile", choices=CASES)
+    ap.add_argument("--against", default=None, help="also run every child with PYTHONPATH=AGAINST, alternating")
     ap.add_argument("--cache", default=None, help="persistent compilation cache folder (sf.enable_compilation_cache)"
                     "; the first run of each case fills it, the table gives the later (warm) runs")
     a = ap.parse_args()
@@ -174,25 +187,36 @@ def main() -> None:
     if a.profile:
         profile(a.profile)
         return
-    runs: dict[str, list[dict]] = {c: [] for c in a.cases}
+    versions = ([("against", {**os.environ, "PYTHONPATH": a.against})] if a.against else []) + [("this", None)]
+    runs: dict[tuple[str, str], list[dict]] = {(c, v): [] for c in a.cases for v, _ in versions}
     for r in range(a.runs + (1 if a.cache else 0)):
         for case in a.cases:
-            cmd = [sys.executable, "-W", "ignore", __file__, "--child", case] + (["--cache", a.cache] if a.cache else [])
-            out = subprocess.run(cmd, capture_output=True, text=True, check=True, cwd=Path(__file__).parent.parent)
-            if a.cache and r == 0:
-                continue  # the cold run that fills the cache
-            runs[case].append(json.loads(out.stdout.strip().splitlines()[-1]))
+            for version, env in versions:
+                cmd = [sys.executable, "-W", "ignore", __file__, "--child", case] + (
+                    ["--cache", a.cache] if a.cache else [])
+                out = subprocess.run(cmd, capture_output=True, text=True, check=True, cwd=Path(__file__).parent.parent,
+                                     env=env)
+                if a.cache and r == 0:
+                    continue  # the cold run that fills the cache
+                runs[case, version].append(json.loads(out.stdout.strip().splitlines()[-1]))
         print(f"run {r + 1}/{a.runs} done", file=sys.stderr, flush=True)
     med = lambda xs: float(np.median(xs))  # noqa: E731
     warm = f" --cache {a.cache}" if a.cache else ""
+    against = f" --against {a.against}" if a.against else ""
     print(f"Construction, median of {a.runs} fresh processes (s){', compilation cache warm' if warm else ''}; "
-          f"command: `taskset -c 0 .venv/bin/python benchmarks/construction.py --runs {a.runs}{warm}`\n")
-    print("| case | import safefilter | make() (model, backup set) | filter constructor | first call (compile) |")
-    print("|---|---|---|---|---|")
-    for case, rs in runs.items():
-        print(f"| {case} | {med([r['import'] for r in rs]):.2f} | {med([r['make'] for r in rs]):.2f} | "
-              f"{med([r['filter'] for r in rs]):.2f} | {med([r['first_call'] for r in rs]):.2f} |")
-    for case, rs in runs.items():
+          f"command: `taskset -c 0 .venv/bin/python benchmarks/construction.py --runs {a.runs}{warm}{against}`\n")
+    print("| case | code | import safefilter | make() (model, backup set) | XLA compiles | filter constructor | "
+          "XLA compiles | first call (compile) | XLA compiles |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for (case, version), rs in runs.items():
+        g = lambda f: med([r.get(f, np.nan) for r in rs])  # noqa: E731
+        code = a.against if version == "against" else "this"
+        print(f"| {case} | {code} | {g('import'):.2f} | {g('make'):.2f} | {g('make_compiles'):.0f} | "
+              f"{g('filter'):.2f} | {g('filter_compiles'):.0f} | {g('first_call'):.2f} | "
+              f"{g('first_call_compiles'):.0f} |")
+    for (case, version), rs in runs.items():
+        if version != "this":
+            continue
         names = sorted({k for r in rs for k in r["phases"]}, key=lambda k: -med([r["phases"].get(k, {}).get(
             "self", 0.0) for r in rs]))
         print(f"\n{case}: phases (median s; self = without the nested phases; XLA = backend compiles inside,"

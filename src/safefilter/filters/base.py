@@ -234,8 +234,8 @@ class Packer:
     call therefore returns one packed vector, unpacked in NumPy.
     """
 
-    def __init__(self, fn, *example_args):  # noqa: D107
-        out = jax.eval_shape(fn, *example_args)
+    def __init__(self, out):
+        """``out``: the packed function's output, or its shapes (e.g. jax.eval_shape of it)."""
         leaves, self.treedef = jax.tree.flatten(out)
         self.shapes = [l.shape for l in leaves]
         self.dtypes = [np.dtype(l.dtype) for l in leaves]
@@ -275,22 +275,28 @@ class CompiledFilter:
         self._host = host_stage is not None
         stage = self._step if host_stage is None else host_stage
         self.step = None if self._host else self._step
-        fn = lambda xu, p: stage(xu[:n], xu[n:], p)  # noqa: E731
         example = None if self.param_spec is None else self.param_spec.example
-        self._packer = Packer(fn, xu, example)
-        self._fast_unpack = not self._host and self._packer.treedef == jax.tree.structure(
-            (jnp.zeros(m), FilterInfo(*([0] * 7))))
-        # packed outputs, then a flag for non-finite input (checked inside the call: cheaper than in NumPy);
+        outputs = []
+
+        def packed(xu, p):  # packed outputs, then a flag for non-finite input (cheaper inside the call than in NumPy)
+            out = stage(xu[:n], xu[n:], p)
+            outputs.append(jax.tree.map(lambda l: jax.ShapeDtypeStruct(jnp.shape(l), jnp.result_type(l)), out))
+            return jnp.concatenate([Packer.pack(out), jnp.where(jnp.all(jnp.isfinite(xu)), 0.0, 1.0)[None]])
+
         # run on the private synchronous CPU client when there is one (_config.filter_sharding)
-        packed = lambda xu, p: jnp.concatenate(  # noqa: E731
-            [Packer.pack(fn(xu, p)), jnp.where(jnp.all(jnp.isfinite(xu)), 0.0, 1.0)[None]])
         sh = filter_sharding()
         if self.param_spec is None:
             where = {} if sh is None else {"in_shardings": sh, "out_shardings": sh}
             self._compiled = jax.jit(lambda xu: packed(xu, None), **where)
+            self._compiled.trace(xu)
         else:
             where = {} if sh is None else {"in_shardings": (sh, sh), "out_shardings": sh}
             self._compiled = jax.jit(packed, **where)
+            self._compiled.trace(xu, example)
+        # the call's trace, made once here (errors show at construction) and reused by the first call's compile
+        self._packer = Packer(outputs[0])
+        self._fast_unpack = not self._host and self._packer.treedef == jax.tree.structure(
+            (np.zeros(m), FilterInfo(*([0] * 7))))
 
     def __new__(cls, *args, **kwargs):
         obj = super().__new__(cls)
