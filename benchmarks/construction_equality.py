@@ -9,7 +9,11 @@ backup set (P, level) and its report, the Theorem 1 margins (every field of
 ``filt.margins``, hence ``filt.epsilon``), the SBI values on a grid of 400
 states and the filter outputs (u and every info field) on 200 random states
 of the sampling box with random commands. ``--compare`` prints the largest
-relative difference of every entry and fails above 1e-12.
+relative difference of every entry and fails above 1e-12, except for the
+location of a maximum (``report.worst_boundary_state``, where the Lyapunov
+search found its largest dV/dt): at a smooth maximum a value rounded by
+eps moves its argmax by ~sqrt(eps), so that entry is held to 1e-6 (and the
+maximum itself, ``report.max_vdot_on_boundary``, to 1e-12).
 """
 
 from __future__ import annotations
@@ -55,6 +59,10 @@ def values() -> dict[str, np.ndarray]:
     return out
 
 
+#: entries that are locations of a maximum (conditioned like sqrt(eps)) and their tolerance
+LOCATIONS = {"report.worst_boundary_state": 1e-6}
+
+
 def compare(a_path: str, b_path: str, rtol: float = 1e-12) -> bool:
     a, b = np.load(a_path), np.load(b_path)
     ok = set(a.files) == set(b.files)
@@ -69,12 +77,14 @@ def compare(a_path: str, b_path: str, rtol: float = 1e-12) -> bool:
         d = np.abs(x[fin] - y[fin]) / np.maximum(np.maximum(np.abs(x[fin]), np.abs(y[fin])), 1e-300)
         rel = float(d.max()) if d.size else 0.0
         exact = bool(np.array_equal(x, y, equal_nan=True))
-        worst = max(worst, rel)
-        good = x.shape == y.shape and same_nan and same_inf and rel <= rtol
+        tol = next((t for suffix, t in LOCATIONS.items() if k.endswith(suffix)), rtol)
+        if tol == rtol:
+            worst = max(worst, rel)
+        good = x.shape == y.shape and same_nan and same_inf and rel <= tol
         ok &= good
         print(f"{k:42s} shape {str(x.shape):9s} {'identical' if exact else f'max rel diff {rel:.2e}'}"
-              f"{'' if good else '  <-- DIFFERS'}")
-    print(f"largest relative difference {worst:.2e} (limit {rtol:g}): {'OK' if ok else 'FAIL'}")
+              f"{'' if tol == rtol else f' (location of a maximum: limit {tol:g})'}{'' if good else '  <-- DIFFERS'}")
+    print(f"largest relative difference of a value {worst:.2e} (limit {rtol:g}): {'OK' if ok else 'FAIL'}")
     return ok
 
 
