@@ -378,17 +378,16 @@ def lyapunov_backup_set(
     _, evec = np.linalg.eigh(0.5 * (M + M.T))
     Z = _shell_directions(n, S, int(samples), seed, L, evec[:, ::-1][:, :min(n, 4)].T)
     pad = _unit_sphere(n, W, seed + 104729, 0.5)  # extra starts while there are few warm ones
-    Lj, Pj = L, P
     radii_shells = np.sqrt(np.arange(1, S + 1) / S)  # V = c k / S
     radii_between = np.sqrt((np.arange(1, S + 1) - 0.5) / S)  # V = c (k - 1/2) / S
     radii_boundary = np.ones(S)  # S more groups of directions, all on V = c
 
     def state(u, c, r):
-        return x_eq + (jnp.sqrt(c) * r) * jnp.sum(Lj * u, axis=1)
+        return x_eq + (jnp.sqrt(c) * r) * jnp.sum(L * u, axis=1)
 
     def vdot_ratio(u, c, r):  # (dV/dt) / V at x(u) on the shell V = c r^2
         x = state(u, c, r)
-        return 2.0 * jnp.sum((x - x_eq) * jnp.sum(Pj * f_cl(x), axis=1)) / (c * r * r)
+        return 2.0 * jnp.sum((x - x_eq) * jnp.sum(P * f_cl(x), axis=1)) / (c * r * r)
 
     climb = _sphere_maximiser(vdot_ratio, Z, keep, int(ascent_steps))
     # Witnesses: states (direction u, value V) where the search found dV/dt >= 0 (or NaN). No level
@@ -462,7 +461,7 @@ def lyapunov_backup_set(
         h_b = c - |L^-1 (x - x_eq)|^2 (whitened: x^T P x loses ~cond(P) eps to cancellation) and
         tol = 1e-9 c + its rounding bound.
         """
-        xb = x_eq + jnp.sqrt(c) * (U @ Lj.T)
+        xb = x_eq + jnp.sqrt(c) * (U @ L.T)
         traj = integrate(f_cl, xb, verify_dt, steps)  # (B, steps+1, n)
         w = jnp.einsum("ij,btj->bti", Linv, traj - x_eq)
         wa = jnp.einsum("ij,btj->bti", jnp.abs(Linv), jnp.abs(traj - x_eq))

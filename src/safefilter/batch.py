@@ -84,6 +84,10 @@ def _maximiser(fn: Callable) -> Callable:
 
 def batch_map(fn: Callable, X, chunk: int = CHUNK):
     """fn at every row of X (a pytree of NumPy arrays, stacked), one compiled chunk program per fn."""
+    X = np.asarray(X)
+    if X.shape[0] == 0:  # no rows: empty outputs of the right shapes, nothing compiled
+        shapes = jax.eval_shape(jax.vmap(fn), jax.ShapeDtypeStruct(X.shape, X.dtype))
+        return jax.tree.map(lambda a: np.zeros(a.shape, a.dtype), shapes)
     Xc, total = chunks(X, chunk)
     run = _mapper(fn)
     out = [jax.tree.map(np.asarray, run(Z)) for Z in Xc]
