@@ -13,12 +13,15 @@ relative difference of every entry and fails above 1e-12, except for the
 location of a maximum (``report.worst_boundary_state``, where the Lyapunov
 search found its largest dV/dt): at a smooth maximum a value rounded by
 eps moves its argmax by ~sqrt(eps), so that entry is held to 1e-6 (and the
-maximum itself, ``report.max_vdot_on_boundary``, to 1e-12).
+maximum itself, ``report.max_vdot_on_boundary``, to 1e-12). It also compares
+the compiled filter call (XLA's optimised HLO without source locations): the
+same program means the same call latency.
 """
 
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 
 import numpy as np
@@ -55,8 +58,16 @@ def values() -> dict[str, np.ndarray]:
         sbi = safe_backward_image(app.system, app.safety, app.backup, app.backup_set, filt.horizon, filt.dt, X[:400])
         out[f"{name}.sbi.h_trajectory"] = np.asarray(sbi.h_trajectory)
         out[f"{name}.sbi.h_backup_end"] = np.asarray(sbi.h_backup_end)
+        out[f"{name}.hlo"] = np.asarray(_hlo(filt))
         jax.clear_caches()
     return out
+
+
+def _hlo(filt) -> str:
+    """The filter call's optimised XLA program as text, without source locations (they name the checkout)."""
+    text = filt._compiled.lower(np.zeros(filt.system.n + filt.system.m)).compile().as_text()
+    text = re.sub(r", (metadata=\{[^}]*\}|stack_frame_id=\d+)", "", text)
+    return "\n".join(line for line in text.splitlines() if not re.match(r'^\d+ ["{]', line))
 
 
 #: entries that are locations of a maximum (conditioned like sqrt(eps)) and their tolerance
@@ -71,6 +82,12 @@ def compare(a_path: str, b_path: str, rtol: float = 1e-12) -> bool:
     worst = 0.0
     for k in sorted(set(a.files) & set(b.files)):
         x, y = a[k], b[k]
+        if k.endswith(".hlo"):
+            literals = lambda t: re.sub(r"[-+]?\d+\.\d+(e[-+]?\d+)?", "NUM", str(t))  # noqa: E731
+            same = str(x) == str(y)
+            print(f"{k:42s} compiled call {'identical' if same else 'differs'}"
+                  + ("" if same else f"; identical up to float constants: {literals(x) == literals(y)}"))
+            continue
         same_nan = np.array_equal(np.isnan(x), np.isnan(y))
         fin = np.isfinite(x) & np.isfinite(y)
         same_inf = np.array_equal(x[~fin & ~np.isnan(x)], y[~fin & ~np.isnan(y)])
