@@ -328,9 +328,12 @@ def lyapunov_backup_set(
     Hurwitz, P not a Lyapunov matrix, x_eq outside the safety set, no
     decreasing level) always raise. Sampling and local search are evidence,
     not proof; the report says what was searched and checked (``vdot_method``).
-    Deterministic for a given ``seed``. Measured on the 2-core development
-    machine (warm process): ~1.7 s for n = 2-4, ~2.5 s for n = 8, ~3 s for
-    n = 16, mostly compilation.
+    Deterministic for a given ``seed``. Three compiled programs (f_cl and its
+    Jacobian at x_eq, the sphere search, the rollouts; plus the safety search
+    for a non-affine set), NumPy everywhere else: eager JAX ops would compile
+    one program each (72 compiles before, 3 now for the pendulum). Mostly
+    compilation: ~1.9 s for the pendulum and ~2.5 s for the Segway in a fresh
+    process on one core of the development machine (BENCHMARKS.md, "Construction").
     """
     from .flow import integrate
 
