@@ -137,21 +137,23 @@ def child(case: str, cache: str | None = None) -> dict:
     t_import = time.perf_counter() - t0
     ph = Phases()
     ph.install()
-    t1 = time.perf_counter()
+    t1, c1 = time.perf_counter(), time.process_time()
     made = []
-    filt, t_make = build(case, lambda: made.append(ph.compiles))
-    t_build = time.perf_counter() - t1
+    filt, t_make = build(case, lambda: made.append((ph.compiles, time.process_time())))
+    t_build, c_build = time.perf_counter() - t1, time.process_time()
     n_build = ph.compiles
     accounted = sum(r["self"] for r in ph.stats.values())
     rest = ph._row(OTHER)
     rest["incl"] = rest["self"] = t_build - accounted
     ph.stack = ["first call"]
-    t2 = time.perf_counter()
+    t2, c2 = time.perf_counter(), time.process_time()
     filt.compile()
-    t_first = time.perf_counter() - t2
+    t_first, c_first = time.perf_counter() - t2, time.process_time() - c2
     ph._row("first call")["incl"] = ph._row("first call")["self"] = t_first
     return {"import": t_import, "build": t_build, "make": t_make, "filter": t_build - t_make, "first_call": t_first,
-            "make_compiles": made[0], "filter_compiles": n_build - made[0], "first_call_compiles": ph.compiles - n_build,
+            "make_compiles": made[0][0], "filter_compiles": n_build - made[0][0],
+            "first_call_compiles": ph.compiles - n_build,
+            "make_cpu": made[0][1] - c1, "filter_cpu": c_build - made[0][1], "first_call_cpu": c_first,
             "phases": ph.stats, "compiled": ph.compiled}
 
 
@@ -205,15 +207,17 @@ def main() -> None:
     against = f" --against {a.against}" if a.against else ""
     print(f"Construction, median of {a.runs} fresh processes (s){', compilation cache warm' if warm else ''}; "
           f"command: `taskset -c 0 .venv/bin/python benchmarks/construction.py --runs {a.runs}{warm}{against}`\n")
+    print("Wall seconds; in brackets the process's CPU seconds (all threads, pinned to one core: what a core of "
+          "its own would take, less sensitive to other processes on it)\n")
     print("| case | code | import safefilter | make() (model, backup set) | XLA compiles | filter constructor | "
           "XLA compiles | first call (compile) | XLA compiles |")
     print("|---|---|---|---|---|---|---|---|---|")
     for (case, version), rs in runs.items():
         g = lambda f: med([r.get(f, np.nan) for r in rs])  # noqa: E731
         code = a.against if version == "against" else "this"
-        print(f"| {case} | {code} | {g('import'):.2f} | {g('make'):.2f} | {g('make_compiles'):.0f} | "
-              f"{g('filter'):.2f} | {g('filter_compiles'):.0f} | {g('first_call'):.2f} | "
-              f"{g('first_call_compiles'):.0f} |")
+        print(f"| {case} | {code} | {g('import'):.2f} | {g('make'):.2f} ({g('make_cpu'):.2f}) | "
+              f"{g('make_compiles'):.0f} | {g('filter'):.2f} ({g('filter_cpu'):.2f}) | {g('filter_compiles'):.0f} | "
+              f"{g('first_call'):.2f} ({g('first_call_cpu'):.2f}) | {g('first_call_compiles'):.0f} |")
     for (case, version), rs in runs.items():
         if version != "this":
             continue
