@@ -331,9 +331,8 @@ def lyapunov_backup_set(
     Deterministic for a given ``seed``. Three compiled programs (f_cl and its
     Jacobian at x_eq, the sphere search, the rollouts; plus the safety search
     for a non-affine set), NumPy everywhere else: eager JAX ops would compile
-    one program each (72 compiles before, 3 now for the pendulum). Mostly
-    compilation: ~1.9 s for the pendulum and ~2.5 s for the Segway in a fresh
-    process on one core of the development machine (BENCHMARKS.md, "Construction").
+    one program each (72 compiles before, 3 now for the pendulum). Its time
+    is mostly compiling them: BENCHMARKS.md, "Construction", has it measured.
     """
     from .flow import integrate
 
