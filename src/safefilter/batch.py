@@ -29,7 +29,7 @@ import numpy as np
 T = TypeVar("T")
 
 CHUNK = 1024  # states per compiled vmapped batch: bounded memory for sets of many components
-MEMO_SIZE = 128  # entries kept by ``memoized`` (each holds its objects alive, so ids stay unique)
+MEMO_SIZE = 32  # entries kept by ``memoized`` (each holds its objects and program alive; one build needs ~10)
 
 _memo: OrderedDict[tuple, tuple[tuple, Any]] = OrderedDict()
 
