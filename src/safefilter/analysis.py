@@ -12,7 +12,7 @@ import numpy as np
 from ._config import ensure_x64
 from .batch import CHUNK, batch_map, batch_max, closed_loop, inside, memoized
 from .flow import check_interpolate, dense_step, integrate, rollout_observe, time_to_safety
-from .sets import Set, as_set
+from .sets import Intersection, PointCloud, Set, as_set
 from .systems import ControlAffine
 
 Array = jax.Array
@@ -79,6 +79,11 @@ def sample_set(safety: Set, count: int, *, domain=None, seed: int = 0) -> np.nda
     return X[keep]
 
 
+#: Sets with more components than this are evaluated after a rollout, vectorised over its states (inside
+#: XLA CPU's fused rollout loop thousands of components per step run ~5x slower: benchmarks/point_cloud.py).
+MANY_COMPONENTS = 64
+
+
 def sampled_map(fn: Callable, X, chunk: int = CHUNK):
     """fn at every row of X, stacked (batch.batch_map: one compiled chunk program per fn, reused)."""
     return batch_map(fn, X, chunk)
@@ -111,14 +116,20 @@ class Margins(NamedTuple):
     integration: np.ndarray | None = None  # (N_s,) rollout error of h_i included in eps (integration_error)
 
     def __str__(self):
+        def show(v, digits):  # a few values in full; many (a point cloud's) as their range
+            v = np.asarray(v, float)
+            if v.size <= 12:
+                return str(np.round(v, digits).tolist())
+            return f"{v.size} values in [{np.nanmin(v):.{digits}g}, {np.nanmax(v):.{digits}g}]"
+
         extra = ("" if self.integration is None else
                  f"; includes the rollout's integration error {np.format_float_scientific(np.max(self.integration), 2)}")
         if self.kind == "given":
-            return f"tightening eps = {np.round(self.eps, 6).tolist()} (given){extra}"
+            return f"tightening eps = {show(self.eps, 6)} (given){extra}"
         kind = "exact" if self.lipschitz_exact else f"sampled x{SAMPLED_SUP_FACTOR}"
-        return (f"Theorem 1 margins ({self.kind}): eps = {np.round(self.eps, 6).tolist()}; rate bound "
-                f"sup|grad h_i . f_cl| = {np.round(self.rate, 4).tolist()} (sampled x{SAMPLED_SUP_FACTOR}); "
-                f"paper's bound L_h L_phi with L_h {kind} = {np.round(self.L_h, 4).tolist()}, "
+        return (f"Theorem 1 margins ({self.kind}): eps = {show(self.eps, 6)}; rate bound "
+                f"sup|grad h_i . f_cl| = {show(self.rate, 4)} (sampled x{SAMPLED_SUP_FACTOR}); "
+                f"paper's bound L_h L_phi with L_h {kind} = {show(self.L_h, 4)}, "
                 f"L_phi = {self.L_phi:.4f} (sampled x{SAMPLED_SUP_FACTOR}); {self.samples} states, "
                 f"eta = {self.eta:g}{extra}")
 
@@ -137,11 +148,16 @@ def _speed_and_rate(system: ControlAffine, safety: Set, backup: Callable) -> Cal
     return memoized("speed_rate", (system, safety, backup), make)
 
 
+def _speed(system: ControlAffine, backup: Callable) -> Callable:
+    """x -> |f_cl(x)|_2, L_phi's integrand (no Jacobian of h: a point cloud has thousands of rows)."""
+    return memoized("speed", (system, backup), lambda: lambda x: jnp.linalg.norm(closed_loop(system, backup)(x)))
+
+
 def max_backup_speed(system: ControlAffine, backup: Callable, safety: Set, *, samples: int = 20000,
                      domain=None, seed: int = 0) -> tuple[float, int]:
     """L_phi = sup over the safety set of |f(x) + g(x) u_b(x)|_2, eq. (22), by sampling x factor."""
     X = sample_set(safety, samples, domain=domain, seed=seed)
-    return float(SAMPLED_SUP_FACTOR * sampled_max(_speed_and_rate(system, safety, backup), X)[0]), X.shape[0]
+    return float(SAMPLED_SUP_FACTOR * sampled_max(_speed(system, backup), X)), X.shape[0]
 
 
 def lipschitz_constants(safety: Set, *, samples: int = 20000, domain=None, seed: int = 0) -> tuple[np.ndarray, bool]:
@@ -158,18 +174,55 @@ def theorem1_margins(system: ControlAffine, safety: Set, backup: Callable, eta: 
                      samples: int = 20000, domain=None, seed: int = 0) -> Margins:
     """The smallest tightening eps_i that Theorem 1 allows: R_i eta / 2 ('rate') or L_hi L_phi eta / 2 ('lipschitz').
 
+    ``eta``: the spacing of the constraint times [s]; the rates and Lipschitz constants are sampled at
+    ``samples`` states of the safety set (``domain=(lower, upper)`` when it is unbounded), seeded by ``seed``.
     L_phi (max_backup_speed) and the rates R_i are suprema over the same samples: one pass computes both.
-    """
+    Returns Margins (eps: one entry per component of the safety set's h, in h's units)."""
     ensure_x64()
     if kind not in ("rate", "lipschitz"):
         raise ValueError(f"kind must be 'rate' or 'lipschitz', got {kind!r}")
     safety = as_set(safety, system.n)
+    parts = list(safety.sets) if isinstance(safety, Intersection) else [safety]
+    if any(isinstance(q, PointCloud) for q in parts):
+        return _cloud_margins(system, parts, safety, backup, eta, kind, samples, domain, seed)
     L_h, exact = lipschitz_constants(safety, samples=samples, domain=domain, seed=seed)
     X = sample_set(safety, samples, domain=domain, seed=seed)
     speed, rate = sampled_max(_speed_and_rate(system, safety, backup), X)
     L_phi, count = float(SAMPLED_SUP_FACTOR * speed), X.shape[0]
     rate = np.minimum(SAMPLED_SUP_FACTOR * rate, L_h * L_phi)  # never looser than the paper's bound
     bound = rate if kind == "rate" else L_h * L_phi
+    return Margins(bound * eta / 2.0, L_h, L_phi, float(eta), exact, count, rate, kind)
+
+
+def _cloud_margins(system, parts, safety, backup, eta, kind, samples, domain, seed) -> Margins:
+    """theorem1_margins for a safety set with PointCloud parts, part by part (no N x n Jacobians sampled).
+
+    A point cloud's margin inflates the radius by delta = v eta / 2, v the
+    sampled sup of the speed of its coordinates under the backup law: a
+    point at distance >= r + delta at a constraint time t_k is >= r away over
+    [t_k - eta / 2, t_k + eta / 2], i.e. eps_i = 2 r delta + delta^2 for all
+    i. Its rate is reported as 2 eps / eta, its Lipschitz constant as NaN
+    (unbounded; the rule needs none). Other parts get the usual margins.
+    """
+    X = sample_set(safety, samples, domain=domain, seed=seed)  # max_backup_speed's samples: sampled once
+    L_phi, count = float(SAMPLED_SUP_FACTOR * sampled_max(_speed(system, backup), X)), X.shape[0]
+    f_cl = closed_loop(system, backup)
+    L_h, rate, exact = [], [], True
+    for part in parts:
+        if isinstance(part, PointCloud):
+            v = SAMPLED_SUP_FACTOR * float(sampled_max(lambda x: jnp.linalg.norm(f_cl(x)[part.coords]), X))
+            delta = v * eta / 2.0
+            N = part.num_constraints
+            L_h.append(np.full(N, np.nan))
+            rate.append(np.full(N, (2.0 * part.radius + delta) * v))  # eps = rate eta / 2 = 2 r delta + delta^2
+            continue
+        lip, ex = lipschitz_constants(part, samples=samples, domain=domain, seed=seed)
+        exact &= ex
+        r = SAMPLED_SUP_FACTOR * sampled_max(lambda x: jnp.abs(part.jacobian(x) @ f_cl(x)), X)
+        L_h.append(lip)
+        rate.append(np.minimum(r, lip * L_phi))  # never looser than the paper's bound
+    L_h, rate = np.concatenate(L_h), np.concatenate(rate)
+    bound = rate if kind == "rate" else np.where(np.isnan(L_h), rate, L_h * L_phi)
     return Margins(bound * eta / 2.0, L_h, L_phi, float(eta), exact, count, rate, kind)
 
 
@@ -244,6 +297,19 @@ def sbi_value_fn(f_cl: Callable, safety: Set, backup_set: Set, dt: float, steps:
     ``safe_backward_image`` and the blending filter.
     """
     c = check_interpolate(interpolate, steps)
+    if safety.num_constraints > MANY_COMPONENTS:  # store the states, evaluate every h_i after the loop
+        def values_many(x0):
+            def body(carry, _):
+                x, fx = carry
+                x, fx, xs, _ = dense_step(f_cl, x, fx, c * dt, c, method)
+                return (x, fx), xs
+
+            (xT, _), xs = jax.lax.scan(body, (x0, f_cl(x0)), None, length=steps // c)
+            hmin = jnp.min(safety.h_batch(jnp.concatenate([x0[None], xs.reshape(-1, x0.shape[0])])))
+            ok = jnp.all(jnp.isfinite(xT))
+            return jnp.where(ok, hmin, jnp.nan), jnp.where(ok, jnp.min(backup_set.h(xT)), jnp.nan)
+
+        return values_many
 
     def values(x0):
         def body(carry, _):
@@ -315,7 +381,9 @@ def safe_backward_image(system: ControlAffine, safety: Set | Callable, backup: C
 
 
 def grid_2d(lower, upper, num: int | tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(X, Y, states) for a num x num grid over the box [lower, upper] in 2-D."""
+    """(X, Y, states) for a num x num grid over the box [lower, upper] in 2-D.
+
+    ``num``: points per axis (or (nx, ny)). X, Y: (ny, nx) meshgrid; states: (ny, nx, 2)."""
     nx, ny = (num, num) if np.isscalar(num) else num
     xs = np.linspace(lower[0], upper[0], nx)
     ys = np.linspace(lower[1], upper[1], ny)
@@ -342,7 +410,11 @@ class SBRSValues(NamedTuple):
 def safe_backward_reachable_set(system: ControlAffine, safety, backup: Callable, backup_set, horizon: float,
                                 dt: float, grid, *, eps_b: float = 0.05, method: str = "rk4", chunk: int = 256,
                                 bisect_iters: int = 40, progress: bool = False) -> SBRSValues:
-    """Evaluate the safe backward reachable set (32) of Sec. IV at every state of ``grid`` (..., n)."""
+    """Evaluate the safe backward reachable set (32) of Sec. IV at every state of ``grid`` (..., n).
+
+    Rollouts of the backup law for ``horizon`` [s] in steps of ``dt`` (``method``); ``eps_b``: the
+    transversality margin of (34); the crossing time of S_b's boundary is bisected ``bisect_iters`` times.
+    Returns SBRSValues, each field shaped grid.shape[:-1] (``.inside``: membership)."""
 
     ensure_x64()
     safety = as_set(safety, system.n)
