@@ -33,6 +33,7 @@ nav:
       - safefilter.qp: api/qp.md
       - safefilter.analysis: api/analysis.md
       - safefilter.sim: api/sim.md
+      - safefilter.batch: api/batch.md
       - safefilter.verify: api/verify.md
       - safefilter.optimal: api/optimal.md
       - safefilter.gym: api/gym.md
