@@ -130,6 +130,22 @@ class ControlAffine:
     Shapes are checked eagerly at construction. ``f(x, p)`` / ``g(x, p)`` take
     per-call parameters p (params.py): pass ``n``; shapes are checked when a
     filter binds its example parameters.
+
+    Args:
+        f: Drift ``f(x) -> (n,)`` (or ``f(x, p)``), in state units per unit time.
+        g: Input matrix ``g(x) -> (n, m)`` (or ``(n,)`` when m == 1; or ``g(x, p)``).
+            A one-input ``g`` of shape ``(n,)`` is wrapped to ``(n, 1)``.
+        u_min: Lower input bounds, shape ``(m,)`` (a scalar for m == 1); finite, in input units.
+        u_max: Upper input bounds, shape ``(m,)``; finite, elementwise ``>= u_min``.
+        n: State dimension. Default None: inferred by abstract evaluation of ``f`` and ``g``
+            on states of shape ``(n,)``, n = 1..64. Required when ``f`` or ``g`` takes parameters.
+        name: Label used in error messages and reports.
+
+    Raises:
+        TypeError: ``f`` or ``g`` is not callable.
+        ValueError: ``u_min``/``u_max`` are empty, not 1-D of equal length, non-real,
+            not finite, or ``u_min > u_max``; ``n`` is not a positive integer, cannot be
+            inferred or is ambiguous; or ``f``/``g`` return the wrong shapes.
     """
 
     f: Callable[[Array], Array]
@@ -183,7 +199,14 @@ class ControlAffine:
         object.__setattr__(self, "parametric", parametric)
 
     def bind(self, p) -> "ControlAffine":
-        """The system for parameters p (f(x, p), g(x, p) with p filled in; see params.py); self if none."""
+        """The system for parameters p (f(x, p), g(x, p) with p filled in; see params.py); self if none.
+
+        Args:
+            p: The parameters (a pytree of arrays) passed to ``f(x, p)`` and ``g(x, p)``.
+
+        Returns:
+            A non-parametric ControlAffine (``self`` when the system takes no parameters).
+        """
         if not self.parametric:
             return self
         n, m = self.n, self.m
@@ -191,7 +214,11 @@ class ControlAffine:
         return self._replace(f=bind(self.f, p), g=lambda x: jnp.reshape(g(x), (n, m)), parametric=False)
 
     def check(self) -> "ControlAffine":
-        """Shape-check f and g on a state (for a bound parametric system); returns self."""
+        """Shape-check f and g on a state (for a bound parametric system); returns self.
+
+        Raises:
+            ValueError: ``f(x)`` is not shape ``(n,)`` or ``g(x)`` not ``(n, m)``.
+        """
         _check_dynamics(self.f, self.g, self.n, self.m, "")
         return self
 
@@ -222,26 +249,67 @@ class ControlAffine:
         return int(self.u_min.shape[0])
 
     def dynamics(self, x: Array, u: Array) -> Array:
-        """x' = f(x) + g(x) u."""
+        """x' = f(x) + g(x) u.
+
+        Args:
+            x: State, shape ``(n,)``.
+            u: Input, shape ``(m,)``.
+
+        Returns:
+            The state derivative, shape ``(n,)``.
+        """
         return self.f(x) + matvec(self.g(x), u)
 
     def clip(self, u: Array) -> Array:
-        """Project u onto the input box U."""
+        """Project u onto the input box U.
+
+        Args:
+            u: Input, shape ``(m,)`` (or any shape broadcasting against ``(m,)``).
+
+        Returns:
+            ``clip(u, u_min, u_max)``, same shape as ``u``.
+        """
         return jnp.clip(u, self.u_min, self.u_max)
 
     def closed_loop(self, law: Callable[[Array], Array]) -> Callable[[Array], Array]:
-        """f_cl(x) = f(x) + g(x) law(x), the vector field under a feedback law."""
+        """f_cl(x) = f(x) + g(x) law(x), the vector field under a feedback law.
+
+        Args:
+            law: Feedback ``law(x) -> (m,)``.
+
+        Returns:
+            The closed-loop vector field ``x (n,) -> (n,)``.
+        """
         return lambda x: self.f(x) + matvec(self.g(x), law(x))
 
     def linearize(self, x: Array, u: Array) -> tuple[np.ndarray, np.ndarray]:
-        """(A, B) = (d/dx, d/du) of f(x) + g(x) u at (x, u), by forward-mode autodiff."""
+        """(A, B) = (d/dx, d/du) of f(x) + g(x) u at (x, u), by forward-mode autodiff.
+
+        Args:
+            x: State, shape ``(n,)``.
+            u: Input, shape ``(m,)``.
+
+        Returns:
+            ``(A, B)`` as float64 NumPy arrays of shapes ``(n, n)`` and ``(n, m)``.
+        """
         x = np.asarray(x, np.float64)  # NumPy into one compiled program: eager JAX ops would compile one by one
         u = np.asarray(u, np.float64)
         A, B = jax.jit(jax.jacfwd(self.dynamics, argnums=(0, 1)))(x, u)
         return np.asarray(A), np.asarray(B)
 
     def check_state(self, x, what: str = "x") -> np.ndarray:
-        """Validate a state: shape (n,), real, finite. Returns it as float64 NumPy."""
+        """Validate a state: shape (n,), real, finite. Returns it as float64 NumPy.
+
+        Args:
+            x: The state to check, shape ``(n,)``.
+            what: Name used in error messages.
+
+        Returns:
+            ``x`` as a float64 NumPy array of shape ``(n,)``.
+
+        Raises:
+            ValueError: ``x`` is None, non-real, not shape ``(n,)``, or contains NaN/inf.
+        """
         x = _real_array(x, what)
         if x.shape != (self.n,):
             raise ValueError(f"{what} must have shape ({self.n},) for system '{self.name}', got {x.shape}")
@@ -250,7 +318,18 @@ class ControlAffine:
         return x
 
     def check_input(self, u, what: str = "u_des") -> np.ndarray:
-        """Validate an input: shape (m,) (a scalar is accepted when m == 1), real, finite."""
+        """Validate an input: shape (m,) (a scalar is accepted when m == 1), real, finite.
+
+        Args:
+            u: The input to check, shape ``(m,)``.
+            what: Name used in error messages.
+
+        Returns:
+            ``u`` as a float64 NumPy array of shape ``(m,)``.
+
+        Raises:
+            ValueError: ``u`` is None, non-real, not shape ``(m,)``, or contains NaN/inf.
+        """
         u = _real_array(u, what)
         if u.shape == () and self.m == 1:
             u = u.reshape(1)
