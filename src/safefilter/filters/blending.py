@@ -133,6 +133,35 @@ class BlendingFilter(UsesBackupProblem, CompiledFilter):
     clipped into U; ``info.extra`` a BlendingExtra: **weight** lambda on u_b
     (1 under fallback), the normalised h and its rate dh/dt (0 when the
     switching does not use it).
+
+    Args:
+        system: The control-affine system (1).
+        safety: Safety set S (4): a Set, or a callable ``h(x) -> (N_s,)``.
+        backup: Backup law ``u_b(x) -> (m,)`` (or ``u_b(x, p)``), smooth and into U.
+        backup_set: Backup set S_b: a Set or a callable ``h_b(x)``.
+        horizon: Rollout horizon T, in seconds.
+        dt: Rollout step, in seconds; ``horizon / dt`` must be a whole number of steps.
+        switching: ``'ramp6'`` (default), ``'damped'``, ``'exp'`` or a callable ``(h, dhdt) -> lambda``.
+        scale: Positive normaliser of the safety functions h_i (their units). Default 1.0.
+        scale_b: Positive normaliser of h_b; default None: ``scale``.
+        zeta: Rate gain of ``'damped'``, in seconds, >= 0. Default 0.3.
+        delta: Width of ``'exp'`` in units of the normalised h, > 0. Default 1.0.
+        power: Exponent p of ``'ramp6'``/``'damped'``, > 0. Default 6.0.
+        integrator: ``'rk4'`` (default), ``'heun'`` or ``'euler'``.
+        interpolate: Dense-output factor (RK steps of c dt, h checked every dt); a positive divisor
+            of the steps. Default 1.
+        domain: Sampling box ``(lower, upper)`` of two ``(n,)`` arrays for the checks; default None:
+            the safety set's bounding box.
+        check_backup_set: Sample S_b at construction (in S, invariant). Default True.
+        params: Example pytree of per-call parameters; default None: none.
+        param_range: ``(lower, upper)`` pytrees bounding the parameters; default None.
+        rollout: NominalRollout (default), ExactClosedLoop or DisturbanceVertices.
+
+    Raises:
+        ValueError: Non-positive ``scale``/``scale_b``/``delta``/``power``, negative ``zeta``, an unknown
+            or invalid ``switching``, a bad ``interpolate``/``integrator``/``domain``, or a failed
+            backup-set check.
+        TypeError: ``rollout`` is not a rollout strategy.
     """
 
     def __init__(self, system: ControlAffine, safety: Set | Callable, backup: Callable, backup_set: Set | Callable,
@@ -158,7 +187,15 @@ class BlendingFilter(UsesBackupProblem, CompiledFilter):
         self._compile()
 
     def values(self, x0, p=None):
-        """(h_{S_T}(x0) (17), h_b(phi_T(x0)) (14)), unnormalised: the least over disturbance vertices."""
+        """(h_{S_T}(x0) (17), h_b(phi_T(x0)) (14)), unnormalised: the least over disturbance vertices.
+
+        Args:
+            x0: State, shape ``(n,)``.
+            p: Per-call parameters (when built with ``params``), else None.
+
+        Returns:
+            ``(h_S_T, h_b_end)``, two scalar JAX arrays.
+        """
         pb = self.problem.bind(p)
         one = lambda f_cl: sbi_value_fn(f_cl, pb.safety, pb.backup_set, self.dt, self.steps,  # noqa: E731
                                         self.integrator, self.interpolate)(x0)
