@@ -59,6 +59,37 @@ class FiniteTimeFilter(UsesBackupProblem, QPFilter):
     'active_set' or 'qpax' otherwise). ``params``/``param_range`` as for ImplicitFilter;
     ``rollout`` may be an ExactClosedLoop, not disturbance vertices (the event
     time T_b would differ per vertex).
+
+    Call: ``u, info = filt(x, u_des[, params=p])`` with ``x`` shape ``(n,)``,
+    ``u_des`` shape ``(m,)``; returns ``u`` shape ``(m,)`` in U and a FilterInfo;
+    ``filt.step`` is the pure JAX form.
+
+    Args:
+        system: The control-affine system (1).
+        safety: Safety set S (4): a Set, or a callable ``h(x) -> (N_s,)``.
+        backup: Backup law ``u_b(x) -> (m,)`` (or ``u_b(x, p)``), into U.
+        backup_set: Backup set S_b given by ONE twice-differentiable function h_b; it must be
+            reached, not invariant.
+        horizon: Horizon T within which S_b must be reached, in seconds.
+        dt: Rollout step, in seconds; ``horizon / dt`` must be a whole number of steps.
+        alpha: Class-K function of the safety rows (35a): a positive gain or a callable. Default 1.0.
+        beta: Class-K function of the time-to-safety row (35b). Default 1.0.
+        gamma: Class-K function of the transversality row (35c). Default 1.0.
+        eps_b: Transversality threshold on cos~ (33), in (0, 1). Default 0.05.
+        epsilon: Tightening of (35a): ``'theorem1'`` (default), ``'theorem1-lipschitz'`` or a number /
+            ``(N_s,)`` array.
+        integrator: ``'rk4'`` (default), ``'heun'`` or ``'euler'``.
+        qp: ``'auto'`` (interval for m == 1, else active set), or an in-JAX backend name / instance.
+        bisect_iters: Bisection steps refining the event time T_b to dt / 2^bisect_iters. Default 40.
+        domain: Sampling box ``(lower, upper)`` of two ``(n,)`` arrays; default None: S's bounding box.
+        check_backup_set: Sample S_b at construction (it must lie in S). Default True.
+        params: Example pytree of per-call parameters; default None: none.
+        param_range: ``(lower, upper)`` pytrees bounding the parameters; default None.
+        rollout: NominalRollout (default) or ExactClosedLoop.
+
+    Raises:
+        ValueError: ``eps_b`` not in (0, 1); ``rollout`` is DisturbanceVertices; S_b has more than one
+            function; a host (not in-JAX) QP backend; or an invalid class-K gain, integrator or domain.
     """
 
     def __init__(self, system: ControlAffine, safety: Set | Callable, backup: Callable, backup_set: Set | Callable,
