@@ -54,6 +54,25 @@ class ExplicitCBFFilter(_ExplicitBase):
     ``safety`` must be a control invariant set for the guarantee. On an
     infeasible QP the output is ``backup(x)`` clipped if a backup law is given,
     else the centre of U, and info.status says so.
+
+    Call: ``u, info = filt(x, u_des[, params=p])`` with ``x`` shape ``(n,)``,
+    ``u_des`` shape ``(m,)``; returns ``u`` shape ``(m,)`` in U and a FilterInfo
+    (h_min = min_i h_i(x), h_backup_end = inf); ValueError on bad shapes or
+    NaN/inf. ``filt.step`` is the pure JAX form (None with a host QP backend).
+
+    Args:
+        system: The control-affine system (1).
+        safety: Safety set: a Set, or a callable ``h(x) -> (N,)``; control invariant for the guarantee.
+        alpha: Extended class-K function of (8): a positive gain (``alpha * h``) or a callable.
+            Default 1.0.
+        backup: Optional fallback law ``u_b(x) -> (m,)`` (or ``u_b(x, p)``), clipped into U;
+            default None: the centre of U.
+        qp: QP backend name (``'auto'``: interval for m == 1, else active set) or a QPBackend instance.
+        params: Example pytree of per-call parameters; default None: none.
+
+    Raises:
+        ValueError: Invalid ``alpha`` or ``qp``, or parameter/shape mismatches of the parametric parts.
+        TypeError: ``safety`` is neither a Set nor callable.
     """
 
     def __init__(self, system: ControlAffine, safety: Set | Callable, *, alpha=1.0, backup=None, qp="auto",
@@ -79,6 +98,22 @@ class RelaxedCBFFilter(_ExplicitBase):
     wherever the sub-tangentiality condition can be met; the chosen gain is
     reported in ``info.extra.barrier_gain`` (info.slack stays 0: the rows of
     (11) hold exactly). Decision variables: m + 1 (default solver daqp).
+
+    Call contract as ExplicitCBFFilter: ``u, info = filt(x, u_des)``, ``u``
+    shape ``(m,)``, ``info.extra`` a RelaxedCBFExtra.
+
+    Args:
+        system: The control-affine system (1).
+        safety: Safety set: a Set, or a callable ``h(x) -> (N,)``.
+        M: Positive weight of the gain term M a^2. Default 100.0.
+        backup: Optional fallback law ``u_b(x) -> (m,)``, clipped into U; default None: the centre of U.
+        qp: QP backend name or QPBackend instance (for m + 1 decision variables). Default ``'auto'``.
+        a_max: Upper bound of the barrier gain a. Default 1e6.
+        params: Example pytree of per-call parameters; default None: none.
+
+    Raises:
+        ValueError: ``M`` is not positive and finite, or ``qp`` is invalid.
+        TypeError: ``safety`` is neither a Set nor callable.
     """
 
     def __init__(self, system: ControlAffine, safety: Set | Callable, *, M: float = 100.0,
