@@ -18,7 +18,18 @@ from .base import CompiledFilter, FilterStatus
 
 
 class FaultTolerant:
-    """Wrap a filter so that invalid input returns the backup law with status FAULT_INPUT."""
+    """Wrap a filter so that invalid input returns the backup law with status FAULT_INPUT.
+
+    Call: ``u, info = ft(x, u_des[, params=p])`` as the wrapped filter, but
+    never raising on bad input: ``u`` is always finite, shape ``(m,)``, in U.
+    Other attributes (``step``, ``margins``, ...) are the wrapped filter's.
+
+    Args:
+        filt: The safefilter filter to wrap (any CompiledFilter).
+
+    Raises:
+        TypeError: ``filt`` is not a safefilter filter.
+    """
 
     def __init__(self, filt: CompiledFilter):
         if not isinstance(filt, CompiledFilter):
@@ -52,6 +63,16 @@ class FaultTolerant:
         return p, True
 
     def __call__(self, x, u_des, params=None):
+        """u, info = ft(x, u_des[, params=p]), never raising on bad input.
+
+        Args:
+            x: State, shape ``(n,)``; invalid: the last valid state is used.
+            u_des: Desired input, shape ``(m,)`` (a scalar when m == 1); invalid: the backup law is used.
+            params: Per-call parameters when the filter takes them; invalid: the last valid ones.
+
+        Returns:
+            ``(u, info)``: ``u`` of shape ``(m,)`` in U and a FilterInfo (status FAULT_INPUT on bad input).
+        """
         s = self.system
         xv, uv = self._valid(x, (s.n,)), self._valid(u_des, (s.m,))
         p, p_ok = self._valid_params(params)
