@@ -59,7 +59,7 @@ class Set:
         return jax.jacfwd(self.h)(x)
 
     def components(self, x: Array, idx: Array) -> tuple[Array, Array]:
-        """(h_i(x), grad h_i(x)) for the components ``idx`` only, shapes (k,) and (k, n).
+        """(h_i(x), grad h_i(x)) for the components ``idx`` (shape (k,)) only, shapes (k,) and (k, n).
 
         Sets with many components (PointCloud) override it so that filters
         which keep only a few rows per constraint time never form all N gradients.
@@ -85,7 +85,14 @@ class Set:
         return jax.vmap(lambda x, w: jax.jvp(self.h, (x,), (w,)), out_axes=1)(X, W)
 
     def value(self, x: Array) -> Array:
-        """min_i h_i(x): >= 0 exactly on the set."""
+        """min_i h_i(x): >= 0 exactly on the set.
+
+        Args:
+            x: State, shape ``(n,)``.
+
+        Returns:
+            A scalar JAX array.
+        """
         return jnp.min(self.h(x))
 
     def contains(self, x: Array) -> Array:
@@ -109,6 +116,13 @@ class Box(Set):
     """lower <= x <= upper; infinite bounds are dropped (no constraint).
 
     h = [x_j - lower_j (finite lower), upper_j - x_j (finite upper)], each 1-Lipschitz.
+
+    Args:
+        lower: Lower bounds, shape ``(n,)``, in state units; ``-inf`` for none.
+        upper: Upper bounds, shape ``(n,)``; ``inf`` for none.
+
+    Raises:
+        ValueError: Shapes differ or are not 1-D, a bound is NaN, ``lower > upper``, or every bound is infinite.
     """
 
     def __init__(self, lower: Sequence[float], upper: Sequence[float]):
@@ -149,7 +163,17 @@ class Box(Set):
 
 
 class Ellipsoid(Set):
-    """(x - c)^T P (x - c) <= level, as h(x) = level - (x - c)^T P (x - c) (one function)."""
+    """(x - c)^T P (x - c) <= level, as h(x) = level - (x - c)^T P (x - c) (one function).
+
+    Args:
+        P: Symmetric positive definite matrix, shape ``(n, n)``.
+        level: Positive, finite level of the sublevel set. Default 1.0.
+        center: Centre c, shape ``(n,)``; default None: the origin.
+
+    Raises:
+        ValueError: ``P`` is not square, symmetric or positive definite; ``level`` is not positive and
+            finite; or ``center`` has the wrong shape.
+    """
 
     def __init__(self, P, level: float = 1.0, center=None):
         P = np.asarray(P, dtype=np.float64)
@@ -193,6 +217,17 @@ class FunctionSet(Set):
     ``h(x, p)`` (two positional arguments) makes a parametric set: it is
     evaluated for the per-call parameters p of the filter that uses it
     (``bind(p)``; see params.py), and its shape is checked then.
+
+    Args:
+        h: ``h(x) -> ()`` or ``(N,)`` (or ``h(x, p)``), written in ``jax.numpy``; x has shape ``(n,)``.
+        n: State dimension.
+        bounds: Optional box ``(lo, hi)`` of two ``(n,)`` arrays containing the set (where states are
+            sampled for margins and checks); default None: unbounded.
+        lipschitz: Optional exact global Lipschitz constant of each h_i (scalar or ``(N,)``); default None.
+
+    Raises:
+        TypeError: ``h`` is not callable.
+        ValueError: ``h`` fails on a state of shape ``(n,)`` or does not return a scalar or 1-D array.
     """
 
     def __init__(self, h: Callable[[Array], Array], n: int, *, bounds=None, lipschitz=None):
@@ -238,7 +273,14 @@ class FunctionSet(Set):
 
 
 class Intersection(Set):
-    """Intersection of sets: h is the concatenation of their h."""
+    """Intersection of sets: h is the concatenation of their h.
+
+    Args:
+        *sets: The sets (nested Intersections are flattened); all of the same state dimension n.
+
+    Raises:
+        ValueError: No set is given, or the sets' dimensions differ.
+    """
 
     def __init__(self, *sets: Set):
         sets = tuple(s for st in sets for s in (st.sets if isinstance(st, Intersection) else (st,)))
@@ -296,6 +338,14 @@ class Embedded(Set):
     What a state augmented with time (t' = 1, paper eq. (51)) needs: a safety
     or backup set that does not constrain t. Bounds are infinite outside
     ``coords``; Lipschitz constants and affinity carry over.
+
+    Args:
+        inner: The set on the ``len(coords)`` coordinates.
+        coords: Distinct integer indices into ``0..n-1``, one per inner coordinate.
+        n: Dimension of the full state.
+
+    Raises:
+        ValueError: ``coords`` is not ``inner.n`` distinct integer indices in ``0..n-1``.
     """
 
     def __init__(self, inner: Set, coords: Sequence[int], n: int):
@@ -357,6 +407,17 @@ class PointCloud(Set):
     never form N x n Jacobians. Theorem 1's margin for it is the radius
     inflated by half the distance travelled between constraint times
     (problem.tightening).
+
+    Args:
+        points: ``(N, k)`` array of points, or a callable ``p -> (N, k)`` of per-call parameters.
+        radius: Clearance, finite and >= 0, in the units of ``x[coords]``.
+        coords: Distinct integer indices (``k`` of them) of the coordinates compared with the points.
+        n: State dimension.
+        bounds: Optional ``(lo, hi)`` sampling box of two ``(n,)`` arrays; default None.
+
+    Raises:
+        ValueError: Bad ``coords``, a negative or non-finite ``radius``, or points that are not finite
+            or not shape ``(N, k)`` with N >= 1.
     """
 
     def __init__(self, points, radius: float, coords: Sequence[int], n: int, *, bounds=None):
