@@ -24,6 +24,14 @@ def smooth_saturation(v: Array, lo, hi) -> Array:
 
     Slope 1 at the box centre c, so a linear law keeps its gain near the
     equilibrium; C-infinity, as the sensitivity ODE (19) needs.
+
+    Args:
+        v: Input(s) to saturate, shape ``(m,)`` (or broadcasting against ``lo``/``hi``).
+        lo: Lower bounds, shape ``(m,)``.
+        hi: Upper bounds, shape ``(m,)``; where ``hi == lo`` the output is that bound.
+
+    Returns:
+        The saturated input, same shape as ``v``, strictly inside ``(lo, hi)``.
     """
     lo = jnp.asarray(lo)
     hi = jnp.asarray(hi)
@@ -38,7 +46,15 @@ class LinearBackup:
     """u = u_ref - K (x - x_ref), eq. (27) with an optional operating point.
 
     Call ``.saturated(system)`` for the smooth, input-bounded version the
-    implicit filter needs.
+    implicit filter needs. ``law(x)`` maps a state ``(n,)`` to an input ``(m,)``.
+
+    Args:
+        K: Gain matrix, shape ``(m, n)`` (a 1-D gain is read as ``(1, n)``).
+        x_ref: Operating-point state, shape ``(n,)``; default None: zeros.
+        u_ref: Operating-point input, shape ``(m,)``; default None: zeros.
+
+    Raises:
+        ValueError: ``x_ref`` or ``u_ref`` does not match the shape of ``K``.
     """
 
     K: np.ndarray
@@ -65,7 +81,13 @@ class LinearBackup:
 
 @dataclass(frozen=True)
 class SaturatedBackup:
-    """smooth_saturation(law(x)) into [lo, hi]: any law made smooth and admissible."""
+    """smooth_saturation(law(x)) into [lo, hi]: any law made smooth and admissible.
+
+    Args:
+        law: ``law(x) -> (m,)`` (or ``law(x, p)``), written in ``jax.numpy``.
+        lo: Lower input bounds, shape ``(m,)``.
+        hi: Upper input bounds, shape ``(m,)``.
+    """
 
     law: Callable[[Array], Array]
     lo: np.ndarray
@@ -84,7 +106,15 @@ class SaturatedBackup:
 
 
 def saturate(law: Callable[[Array], Array], system: ControlAffine) -> SaturatedBackup:
-    """Wrap any smooth callable law(x) into the system's input box, smoothly."""
+    """Wrap any smooth callable law(x) into the system's input box, smoothly.
+
+    Args:
+        law: ``law(x) -> (m,)`` (or ``law(x, p)``) in ``jax.numpy``.
+        system: The system whose ``u_min``/``u_max`` bound the output.
+
+    Returns:
+        A SaturatedBackup, callable ``x (n,) -> u (m,)`` with u inside the input box.
+    """
     return SaturatedBackup(law, system.u_min, system.u_max)
 
 
@@ -333,6 +363,32 @@ def lyapunov_backup_set(
     for a non-affine set), NumPy everywhere else: eager JAX ops would compile
     one program each (72 compiles before, 3 now for the pendulum). Its time
     is mostly compiling them: BENCHMARKS.md, "Construction", has it measured.
+
+    Args:
+        system: The control-affine system.
+        backup: Smooth, input-bounded backup law ``u_b(x) -> (m,)`` (e.g. ``saturate(...)``).
+        safety: The safety set the backup set must lie in.
+        x_eq: Equilibrium of the closed loop f + g u_b, shape ``(n,)``.
+        Q: Positive definite ``(n, n)`` right-hand side of A^T P + P A = -Q; default None: identity.
+        P: Given Lyapunov matrix ``(n, n)`` (skips the Lyapunov solve); default None.
+        samples: Directions sampled per shell (positive). Default 2048.
+        shells: Number of shells 0 < V <= c checked for decrease (positive). Default 8.
+        shrink: Factor in (0, 1) applied to the decreasing level. Default 0.98.
+        verify_horizon: Length of the verification rollouts, in seconds. Default 5.0.
+        verify_dt: RK4 step of the verification rollouts, in seconds. Default 0.01.
+        seed: Random seed (the result is deterministic for a given seed). Default 0.
+        starts: Newton-search starts (positive). Default 64.
+        ascent_steps: Trust-region Newton steps per start. Default 20.
+        rollout_samples: Boundary points rolled out in step 4. Default 256.
+        max_attempts: Levels verified at most (positive). Default 6.
+        on_unverified: ``'raise'`` (default), ``'warn'`` or ``'ignore'``: what to do when no level verifies.
+
+    Returns:
+        ``(backup_set, report)``: the Ellipsoid {(x - x_eq)^T P (x - x_eq) <= c} and a LyapunovReport.
+
+    Raises:
+        ValueError: Invalid options; x_eq not an equilibrium or outside the safety set; A not Hurwitz;
+            P not a Lyapunov matrix; no decreasing level; or (``on_unverified='raise'``) no level verified.
     """
     from .flow import integrate
 
