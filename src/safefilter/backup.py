@@ -702,6 +702,23 @@ def check_backup_set_in_safety(backup_set: Set, safety: Set, *, samples: int = 5
     of an Ellipsoid's h). ``points``: already sampled (X_boundary, X_interior).
     Sampled: evidence, not proof (for a Box safety set and an Ellipsoid S_b the
     exact support-function test is what ``lyapunov_backup_set`` uses).
+
+    Args:
+        backup_set: The backup set S_b (sampled).
+        safety: The safety set S, of the same state dimension.
+        samples: Boundary points of S_b. Default 512.
+        interior: Interior points of S_b. Default 128.
+        seed: Random seed. Default 0.
+        rtol: Relative tolerance on h_safety. Default 1e-9.
+        domain: Sampling box ``(lower, upper)`` of two ``(n,)`` arrays for an unbounded S_b; default None.
+        center: A point inside S_b, shape ``(n,)``, for the ray bisection; default None.
+        points: Already sampled ``(X_boundary, X_interior)``, shapes ``(B1, n)``, ``(B2, n)``; default None.
+
+    Returns:
+        A ContainmentReport (least h_safety, tolerance, inside, worst point, number of points).
+
+    Raises:
+        ValueError: The two sets have different state dimensions, or S_b cannot be sampled.
     """
     n = backup_set.n
     if safety.n != n:
@@ -769,6 +786,27 @@ def check_backup_set_invariance(system: ControlAffine, backup: Callable[[Array],
     along the rollouts. Deterministic for a given seed. Sampling is evidence,
     not proof: a set that fails is certainly not invariant (up to the
     integration error); one that passes was not caught.
+
+    Args:
+        system: The control-affine system.
+        backup: Backup law ``u_b(x) -> (m,)``.
+        backup_set: The backup set S_b (a Set or callable ``h_b(x)``).
+        horizon: Rollout length, in seconds, > 0.
+        dt: Integration step, in seconds, ``0 < dt <= horizon``.
+        safety: Optional safety set, also checked (containment and min h along rollouts); default None.
+        samples: Boundary points of S_b. Default 512.
+        interior: Interior points of S_b. Default 128.
+        seed: Random seed. Default 0.
+        rtol: Relative tolerance on h_b. Default 1e-9.
+        domain: Sampling box ``(lower, upper)`` of two ``(n,)`` arrays; default None: S_b's bounds.
+        center: A point inside S_b, shape ``(n,)``; default None.
+        method: Integrator, ``'rk4'`` (default), ``'heun'`` or ``'euler'``.
+
+    Returns:
+        An InvarianceReport (``report.ok``: invariant, and inside ``safety`` where checked).
+
+    Raises:
+        ValueError: ``horizon``/``dt`` not positive and finite, ``dt > horizon``, or nothing to sample.
     """
     from .flow import integrate
     from .sets import as_set
