@@ -186,6 +186,30 @@ def simulate(system: ControlAffine, controller, x0, duration: float, dt: float, 
 
     Returns a SimResult: t (N + 1,) [s], x (N + 1, n), u_des and u (N, m), info (per step, or None without a
     filter), with N = duration / dt (a whole number, checked).
+
+    Args:
+        system: The system the controller is designed for.
+        controller (CompiledFilter | None): A filter called as ``u, info = controller(x, u_des)``,
+            or None: the nominal input clipped to U.
+        x0 (array_like): Initial state, shape ``(n,)``.
+        duration: Simulated time, in seconds; a whole multiple of ``dt``.
+        dt: Control period (zero-order hold), in seconds.
+        nominal (Callable | array_like | None): ``nominal(t, x) -> (m,)``, an ``(N, m)`` input sequence
+            (``(N,)`` when m == 1), or None: zeros.
+        plant: The system integrated; default None: ``system``.
+        substeps: RK4 steps per control period. Default 4.
+        progress: Show a tqdm progress bar. Default False.
+        params (Any): The filter's per-call parameters (the same every step), or a callable
+            ``t -> params``; default None.
+
+    Returns:
+        The SimResult (shapes above).
+
+    Raises:
+        ValueError: ``duration``/``dt`` not positive or not a whole number of steps, a bad ``substeps``,
+            ``x0`` not shape ``(n,)`` or not finite, a plant that does not match ``system``, or a nominal
+            input of the wrong shape or length.
+        TypeError: ``nominal`` is neither None, callable nor an array.
     """
     steps = check_steps(duration, dt)
     dt = float(dt)
@@ -291,6 +315,24 @@ def simulate_batch(system: ControlAffine, filt, x0s, u_des, dt: float, *, plant:
 
     ``x0s``: (B, n). Returns a SimResult with a leading batch axis: t (N + 1,), x (B, N + 1, n),
     u_des and u (B, N, m), info fields (B, N, ...).
+
+    Args:
+        system: The system the filter is designed for.
+        filt (CompiledFilter): A filter with ``filt.step`` (in-JAX QP backend).
+        x0s (array_like): Initial states, shape ``(B, n)``.
+        u_des (array_like): Nominal input sequences, shape ``(B, N, m)``, N >= 1 control periods.
+        dt: Control period (zero-order hold), in seconds.
+        plant: The system integrated; default None: ``system``.
+        substeps: RK4 steps per control period. Default 4.
+        params (Any): The filter's per-call parameters, exactly when the filter takes them; default None.
+
+    Returns:
+        The batched SimResult (shapes above).
+
+    Raises:
+        ValueError: ``filt.step`` is None; bad ``dt`` or ``substeps``; ``x0s``/``u_des`` of the wrong shape
+            or not finite; a mismatched plant; or ``params`` given without the filter taking them (or the
+            other way round) or malformed.
     """
     if getattr(filt, "step", None) is None:
         raise ValueError("simulate_batch needs a filter with an in-JAX QP backend (qp='interval', 'active_set' or 'qpax')")
