@@ -177,7 +177,25 @@ def theorem1_margins(system: ControlAffine, safety: Set, backup: Callable, eta: 
     ``eta``: the spacing of the constraint times [s]; the rates and Lipschitz constants are sampled at
     ``samples`` states of the safety set (``domain=(lower, upper)`` when it is unbounded), seeded by ``seed``.
     L_phi (max_backup_speed) and the rates R_i are suprema over the same samples: one pass computes both.
-    Returns Margins (eps: one entry per component of the safety set's h, in h's units)."""
+    Returns Margins (eps: one entry per component of the safety set's h, in h's units).
+
+    Args:
+        system: The control-affine system.
+        safety: The safety set (a Set or callable ``h(x)``).
+        backup: Backup law ``u_b(x) -> (m,)``.
+        eta: Spacing of the constraint times, in seconds.
+        kind: ``'rate'`` (default: R_i) or ``'lipschitz'`` (the paper's L_{h_i} L_phi).
+        samples: States sampled in the safety set. Default 20000.
+        domain (tuple | None): Sampling box ``(lower, upper)`` of two ``(n,)`` arrays; needed when the
+            safety set is unbounded. Default None: its bounding box.
+        seed: Random seed. Default 0.
+
+    Returns:
+        Margins: ``eps`` of shape ``(N_s,)`` and the bounds behind it.
+
+    Raises:
+        ValueError: ``kind`` is unknown, or the safety set is unbounded and no ``domain`` is given.
+    """
     ensure_x64()
     if kind not in ("rate", "lipschitz"):
         raise ValueError(f"kind must be 'rate' or 'lipschitz', got {kind!r}")
@@ -335,6 +353,17 @@ class SafeBackwardImage:
     and h is evaluated every dt. States are vmapped in chunks of ``chunk``:
     small chunks keep the scan's working set in cache (256 was fastest on the
     benchmark machine, 4x faster than 4096).
+
+    Args:
+        system: The control-affine system.
+        safety: Safety set S (a Set or callable ``h(x)``).
+        backup: Backup law ``u_b(x) -> (m,)``.
+        backup_set: Backup set S_b (a Set or callable ``h_b(x)``).
+        horizon: Horizon T, in seconds; a whole number of ``dt`` steps.
+        dt: Rollout step, in seconds (h evaluated every dt).
+        method: Integrator, ``'rk4'`` (default), ``'heun'`` or ``'euler'``.
+        interpolate: Dense-output factor (RK steps of interpolate * dt). Default 1.
+        chunk: States per vmapped chunk. Default 256.
     """
 
     def __init__(self, system: ControlAffine, safety: Set | Callable, backup: Callable, backup_set: Set | Callable,
@@ -348,7 +377,18 @@ class SafeBackwardImage:
         self.chunk = max(1, int(chunk))
 
     def __call__(self, grid, progress: bool = False) -> SBIValues:
-        """h_{S_T} (17) and h_b o phi_T (14) at every state of ``grid`` (shape (..., n)), each shaped grid.shape[:-1]."""
+        """h_{S_T} (17) and h_b o phi_T (14) at every state of ``grid`` (shape (..., n)), each shaped grid.shape[:-1].
+
+        Args:
+            grid (array_like): States, shape ``(..., n)``.
+            progress: Show a tqdm progress bar over the chunks. Default False.
+
+        Returns:
+            SBIValues with ``h_trajectory`` and ``h_backup_end``, each of shape ``grid.shape[:-1]``.
+
+        Raises:
+            ValueError: The last axis of ``grid`` is not of size n.
+        """
         grid = jnp.asarray(grid, dtype=jnp.float64)
         if grid.shape[-1] != self.n:
             raise ValueError(f"grid must have last axis of size n = {self.n}, got shape {grid.shape}")
@@ -375,6 +415,25 @@ def safe_backward_image(system: ControlAffine, safety: Set | Callable, backup: C
 
     Returns h_{S_T} (17) and h_b o phi_T (14), each shaped grid.shape[:-1];
     a state is in the SBI where both are >= 0.
+
+    Args:
+        system: The control-affine system.
+        safety: Safety set S (a Set or callable ``h(x)``).
+        backup: Backup law ``u_b(x) -> (m,)``.
+        backup_set: Backup set S_b (a Set or callable ``h_b(x)``).
+        horizon: Horizon T, in seconds; a whole number of ``dt`` steps.
+        dt: Rollout step, in seconds.
+        grid (array_like): States, shape ``(..., n)``.
+        method: Integrator, ``'rk4'`` (default), ``'heun'`` or ``'euler'``.
+        interpolate: Dense-output factor. Default 1.
+        chunk: States per vmapped chunk. Default 256.
+        progress: Show a tqdm progress bar. Default False.
+
+    Returns:
+        SBIValues, each field of shape ``grid.shape[:-1]`` (``.inside``: membership).
+
+    Raises:
+        ValueError: The last axis of ``grid`` is not of size n, or ``horizon``/``dt`` are invalid.
     """
     return SafeBackwardImage(system, safety, backup, backup_set, horizon, dt, method=method,
                              interpolate=interpolate, chunk=chunk)(grid, progress)
@@ -383,7 +442,16 @@ def safe_backward_image(system: ControlAffine, safety: Set | Callable, backup: C
 def grid_2d(lower, upper, num: int | tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(X, Y, states) for a num x num grid over the box [lower, upper] in 2-D.
 
-    ``num``: points per axis (or (nx, ny)). X, Y: (ny, nx) meshgrid; states: (ny, nx, 2)."""
+    ``num``: points per axis (or (nx, ny)). X, Y: (ny, nx) meshgrid; states: (ny, nx, 2).
+
+    Args:
+        lower (array_like): Lower corner ``(x_lo, y_lo)``, shape ``(2,)``.
+        upper (array_like): Upper corner ``(x_hi, y_hi)``, shape ``(2,)``.
+        num: Points per axis, or ``(nx, ny)``.
+
+    Returns:
+        ``(X, Y, states)`` with X, Y of shape ``(ny, nx)`` and states of shape ``(ny, nx, 2)``.
+    """
     nx, ny = (num, num) if np.isscalar(num) else num
     xs = np.linspace(lower[0], upper[0], nx)
     ys = np.linspace(lower[1], upper[1], ny)
@@ -414,7 +482,25 @@ def safe_backward_reachable_set(system: ControlAffine, safety, backup: Callable,
 
     Rollouts of the backup law for ``horizon`` [s] in steps of ``dt`` (``method``); ``eps_b``: the
     transversality margin of (34); the crossing time of S_b's boundary is bisected ``bisect_iters`` times.
-    Returns SBRSValues, each field shaped grid.shape[:-1] (``.inside``: membership)."""
+    Returns SBRSValues, each field shaped grid.shape[:-1] (``.inside``: membership).
+
+    Args:
+        system: The control-affine system.
+        safety (Set | Callable): Safety set S.
+        backup: Backup law ``u_b(x) -> (m,)``.
+        backup_set (Set | Callable): Backup set S_b, given by one function h_b.
+        horizon: Horizon T, in seconds.
+        dt: Rollout step, in seconds.
+        grid (array_like): States, shape ``(..., n)``.
+        eps_b: Transversality margin of (34). Default 0.05.
+        method: Integrator. Default ``'rk4'``.
+        chunk: States per vmapped chunk. Default 256.
+        bisect_iters: Bisection steps of the crossing time. Default 40.
+        progress: Show a tqdm progress bar. Default False.
+
+    Returns:
+        SBRSValues, each array field of shape ``grid.shape[:-1]``.
+    """
 
     ensure_x64()
     safety = as_set(safety, system.n)

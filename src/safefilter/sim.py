@@ -209,7 +209,7 @@ def simulate(system: ControlAffine, controller, x0, duration: float, dt: float, 
         ValueError: ``duration``/``dt`` not positive or not a whole number of steps, a bad ``substeps``,
             ``x0`` not shape ``(n,)`` or not finite, a plant that does not match ``system``, or a nominal
             input of the wrong shape or length.
-        TypeError: ``nominal`` is neither None, callable nor an array.
+        TypeError: ``nominal`` is neither None, callable nor an array, or ``plant`` has no ``dynamics``.
     """
     steps = check_steps(duration, dt)
     dt = float(dt)
