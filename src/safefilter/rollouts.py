@@ -33,11 +33,21 @@ Array = jax.Array
 
 
 class NominalRollout:
-    """f_cl = f + g u_b, the closed loop of the model (today's rollout)."""
+    """f_cl = f + g u_b, the closed loop of the model (today's rollout). Takes no arguments."""
 
     vertices: np.ndarray | None = None
 
     def closed_loop(self, system, backup, p) -> Callable[[Array], Array]:
+        """The closed-loop field the filters roll out.
+
+        Args:
+            system (ControlAffine): The (parameter-bound) system.
+            backup (Callable): The (parameter-bound) backup law ``u_b(x) -> (m,)``.
+            p (Any): Per-call parameters, or None.
+
+        Returns:
+            ``f_cl(x) -> (n,)`` for states of shape ``(n,)``.
+        """
         return system.closed_loop(backup)
 
     def check(self, system, backup, f_cl: Callable, states: np.ndarray) -> None:
@@ -53,6 +63,14 @@ class ExactClosedLoop(NominalRollout):
     It must equal f + g u_b (the filter's constraints linearise f + g u around
     it): checked at construction on sampled states of the safety set to
     ``atol + rtol |f + g u_b|``, ValueError otherwise.
+
+    Args:
+        f_cl: ``f_cl(x) -> (n,)`` (or ``f_cl(x, p)``) in ``jax.numpy``, in state units per second.
+        rtol: Relative tolerance of the construction check. Default 1e-8.
+        atol: Absolute tolerance of the construction check. Default 1e-10.
+
+    Raises:
+        TypeError: ``f_cl`` is not callable.
     """
 
     def __init__(self, f_cl: Callable, *, rtol: float = 1e-8, atol: float = 1e-10):
@@ -89,6 +107,17 @@ class DisturbanceVertices(NominalRollout):
     Without ``matrix`` d has shape (V, n) and is added to the closed loop; with
     ``matrix`` = E, a callable x -> (n, k), d has shape (V, k) and the vertex
     fields are f_cl(x) + E(x) d_j.
+
+    Args:
+        d (array_like): Vertices, shape ``(V, n)`` (or ``(V, k)`` with ``matrix``), V >= 1, finite,
+            in state units per second (or the units of w).
+        base: The rollout the disturbances are added to; default None: NominalRollout().
+        matrix: Optional ``E(x) -> (n, k)``; default None: d is added directly.
+
+    Raises:
+        ValueError: ``d`` is not 2-D with V >= 1 rows, or contains NaN/inf; (at filter construction)
+            its columns do not match n or E(x)'s shape.
+        TypeError: ``matrix`` is given but not callable.
     """
 
     def __init__(self, d, base: NominalRollout | None = None, *, matrix: Callable | None = None):
