@@ -220,7 +220,15 @@ def _bangbang(rng, B, steps, m, lo, hi, min_hold: int, max_hold: int) -> np.ndar
 
 @dataclass
 class CampaignResult:
-    """Outcome of run_campaign (see ``summary()``)."""
+    """Outcome of run_campaign (see ``summary()``).
+
+    Main fields: ``trials`` and ``simulations`` run; ``violations``: trials with min h < -``tol``;
+    ``min_h``: the least safety value over all trials (``min_h_per_trial``: shape ``(trials,)``);
+    ``intervention_fraction`` and ``mean_abs_du``: how much the filter changed the command;
+    ``status_counts``: filter statuses over all steps; ``bad_outputs``: non-finite outputs or outputs
+    outside U; ``settings``: the campaign arguments; ``wall_s``/``per_trial_s``: timings in seconds;
+    ``worst_path``/``figure_path``: files written under ``out`` (None without).
+    """
 
     app: str
     trials: int
@@ -349,6 +357,44 @@ def run_campaign(app, *, trials: int = 1024, duration: float = 3.0, dt: float | 
     the chunk's inputs) and reloaded by a rerun with the same arguments, which runs only the rest.
     ``on_chunk(stage, i)``: called after chunk i of a stage ('fixed', 'cem0', 'cem1', ...) is finished
     and stored (an exception there stops the campaign; stored chunks stay).
+
+    Args:
+        app (str | Any): Registered app name, app bundle, CampaignSetup or ``(system, filt, sampler)``.
+        trials: Number of trials (>= one per adversary). Default 1024.
+        duration: Simulated time per trial, in seconds. Default 3.0.
+        dt: Control period, in seconds; default None: the filter's rollout step.
+        adversaries (tuple[str, ...]): Subset of ``('max', 'min', 'bangbang', 'cem')`` (default: all).
+        mismatch: Plant-parameter perturbation in [0, 1). Default 0.0.
+        noise: Std of the measurement noise, in state units, >= 0. Default 0.0.
+        delay: Apply the previous step's filtered input. Default False.
+        chunk: Closed loops per compiled batch. Default 256.
+        seed: Random seed (>= 0), or None for fresh entropy. Default 0.
+        progress: Show progress bars. Default True.
+        tol: A trial violates when min h < -tol. Default 1e-6.
+        segments: Piecewise-constant segments of a CEM command. Default 12.
+        cem_population: CEM candidates per trial and round. Default 16.
+        cem_iterations: CEM rounds. Default 3.
+        cem_elite: Elite fraction of CEM, in (0, 1]. Default 0.25.
+        bangbang_hold (tuple[float, float]): ``(min, max)`` hold times of the bang-bang adversary, in
+            seconds. Default (0.1, 1.0).
+        out: Output folder for worst.npz, campaign.png, campaign.json; default None: nothing written.
+        substeps: RK4 plant steps per control period. Default 4.
+        setup_kw: Keyword arguments for building the app's setup; default None.
+        backend: ``'local'`` (default) or ``'ray'``.
+        workers: Ray actors; default None: one per cluster CPU.
+        ray_address: Ray cluster address; default None: ``$RAY_ADDRESS`` or a local Ray.
+        ray_init_kwargs: Extra ``ray.init`` keyword arguments; default None.
+        resume: Folder of stored chunks to reuse and extend; default None.
+        on_chunk: Callback ``on_chunk(stage, i)`` after each stored chunk; default None.
+
+    Returns:
+        CampaignResult (``.ok``, ``.summary()``, ``.to_dict()``).
+
+    Raises:
+        ValueError: Any argument out of range (non-positive counts or times, unknown adversary or backend,
+            mismatch not in [0, 1), cem_elite not in (0, 1], bad bangbang_hold, fewer trials than
+            adversaries, duration not a whole number of dt steps, mismatch on a setup without plant
+            parameters).
     """
     t_start = time.perf_counter()
     # arguments first (cheap), before the setup builds its filter
