@@ -27,8 +27,8 @@ def smooth_saturation(v: Array, lo, hi) -> Array:
 
     Args:
         v: Input(s) to saturate, shape ``(m,)`` (or broadcasting against ``lo``/``hi``).
-        lo: Lower bounds, shape ``(m,)``.
-        hi: Upper bounds, shape ``(m,)``; where ``hi == lo`` the output is that bound.
+        lo (array_like): Lower bounds, shape ``(m,)``.
+        hi (array_like): Upper bounds, shape ``(m,)``; where ``hi == lo`` the output is that bound.
 
     Returns:
         The saturated input, same shape as ``v``, strictly inside ``(lo, hi)``.
@@ -368,9 +368,9 @@ def lyapunov_backup_set(
         system: The control-affine system.
         backup: Smooth, input-bounded backup law ``u_b(x) -> (m,)`` (e.g. ``saturate(...)``).
         safety: The safety set the backup set must lie in.
-        x_eq: Equilibrium of the closed loop f + g u_b, shape ``(n,)``.
-        Q: Positive definite ``(n, n)`` right-hand side of A^T P + P A = -Q; default None: identity.
-        P: Given Lyapunov matrix ``(n, n)`` (skips the Lyapunov solve); default None.
+        x_eq (array_like): Equilibrium of the closed loop f + g u_b, shape ``(n,)``.
+        Q (array_like | None): Positive definite ``(n, n)`` right-hand side of A^T P + P A = -Q; default None: identity.
+        P (array_like | None): Given Lyapunov matrix ``(n, n)`` (skips the Lyapunov solve); default None.
         samples: Directions sampled per shell (positive). Default 2048.
         shells: Number of shells 0 < V <= c checked for decrease (positive). Default 8.
         shrink: Factor in (0, 1) applied to the decreasing level. Default 0.98.
@@ -710,8 +710,8 @@ def check_backup_set_in_safety(backup_set: Set, safety: Set, *, samples: int = 5
         interior: Interior points of S_b. Default 128.
         seed: Random seed. Default 0.
         rtol: Relative tolerance on h_safety. Default 1e-9.
-        domain: Sampling box ``(lower, upper)`` of two ``(n,)`` arrays for an unbounded S_b; default None.
-        center: A point inside S_b, shape ``(n,)``, for the ray bisection; default None.
+        domain (tuple | None): Sampling box ``(lower, upper)`` of two ``(n,)`` arrays for an unbounded S_b; default None.
+        center (array_like | None): A point inside S_b, shape ``(n,)``, for the ray bisection; default None.
         points: Already sampled ``(X_boundary, X_interior)``, shapes ``(B1, n)``, ``(B2, n)``; default None.
 
     Returns:
@@ -798,8 +798,8 @@ def check_backup_set_invariance(system: ControlAffine, backup: Callable[[Array],
         interior: Interior points of S_b. Default 128.
         seed: Random seed. Default 0.
         rtol: Relative tolerance on h_b. Default 1e-9.
-        domain: Sampling box ``(lower, upper)`` of two ``(n,)`` arrays; default None: S_b's bounds.
-        center: A point inside S_b, shape ``(n,)``; default None.
+        domain (tuple | None): Sampling box ``(lower, upper)`` of two ``(n,)`` arrays; default None: S_b's bounds.
+        center (array_like | None): A point inside S_b, shape ``(n,)``; default None.
         method: Integrator, ``'rk4'`` (default), ``'heun'`` or ``'euler'``.
 
     Returns:

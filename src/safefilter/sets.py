@@ -166,9 +166,9 @@ class Ellipsoid(Set):
     """(x - c)^T P (x - c) <= level, as h(x) = level - (x - c)^T P (x - c) (one function).
 
     Args:
-        P: Symmetric positive definite matrix, shape ``(n, n)``.
+        P (array_like): Symmetric positive definite matrix, shape ``(n, n)``.
         level: Positive, finite level of the sublevel set. Default 1.0.
-        center: Centre c, shape ``(n,)``; default None: the origin.
+        center (array_like | None): Centre c, shape ``(n,)``; default None: the origin.
 
     Raises:
         ValueError: ``P`` is not square, symmetric or positive definite; ``level`` is not positive and
@@ -221,9 +221,9 @@ class FunctionSet(Set):
     Args:
         h: ``h(x) -> ()`` or ``(N,)`` (or ``h(x, p)``), written in ``jax.numpy``; x has shape ``(n,)``.
         n: State dimension.
-        bounds: Optional box ``(lo, hi)`` of two ``(n,)`` arrays containing the set (where states are
+        bounds (tuple | None): Optional box ``(lo, hi)`` of two ``(n,)`` arrays containing the set (where states are
             sampled for margins and checks); default None: unbounded.
-        lipschitz: Optional exact global Lipschitz constant of each h_i (scalar or ``(N,)``); default None.
+        lipschitz (float | array_like | None): Optional exact global Lipschitz constant of each h_i (scalar or ``(N,)``); default None.
 
     Raises:
         TypeError: ``h`` is not callable.
@@ -409,11 +409,11 @@ class PointCloud(Set):
     (problem.tightening).
 
     Args:
-        points: ``(N, k)`` array of points, or a callable ``p -> (N, k)`` of per-call parameters.
+        points (array_like | Callable): ``(N, k)`` array of points, or a callable ``p -> (N, k)`` of per-call parameters.
         radius: Clearance, finite and >= 0, in the units of ``x[coords]``.
         coords: Distinct integer indices (``k`` of them) of the coordinates compared with the points.
         n: State dimension.
-        bounds: Optional ``(lo, hi)`` sampling box of two ``(n,)`` arrays; default None.
+        bounds (tuple | None): Optional ``(lo, hi)`` sampling box of two ``(n,)`` arrays; default None.
 
     Raises:
         ValueError: Bad ``coords``, a negative or non-finite ``radius``, or points that are not finite

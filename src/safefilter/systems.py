@@ -132,11 +132,11 @@ class ControlAffine:
     filter binds its example parameters.
 
     Args:
-        f: Drift ``f(x) -> (n,)`` (or ``f(x, p)``), in state units per unit time.
-        g: Input matrix ``g(x) -> (n, m)`` (or ``(n,)`` when m == 1; or ``g(x, p)``).
+        f (Callable): Drift ``f(x) -> (n,)`` (or ``f(x, p)``), in state units per unit time.
+        g (Callable): Input matrix ``g(x) -> (n, m)`` (or ``(n,)`` when m == 1; or ``g(x, p)``).
             A one-input ``g`` of shape ``(n,)`` is wrapped to ``(n, 1)``.
-        u_min: Lower input bounds, shape ``(m,)`` (a scalar for m == 1); finite, in input units.
-        u_max: Upper input bounds, shape ``(m,)``; finite, elementwise ``>= u_min``.
+        u_min (array_like): Lower input bounds, shape ``(m,)`` (a scalar for m == 1); finite, in input units.
+        u_max (array_like): Upper input bounds, shape ``(m,)``; finite, elementwise ``>= u_min``.
         n: State dimension. Default None: inferred by abstract evaluation of ``f`` and ``g``
             on states of shape ``(n,)``, n = 1..64. Required when ``f`` or ``g`` takes parameters.
         name: Label used in error messages and reports.
@@ -202,7 +202,7 @@ class ControlAffine:
         """The system for parameters p (f(x, p), g(x, p) with p filled in; see params.py); self if none.
 
         Args:
-            p: The parameters (a pytree of arrays) passed to ``f(x, p)`` and ``g(x, p)``.
+            p (Any): The parameters (a pytree of arrays) passed to ``f(x, p)`` and ``g(x, p)``.
 
         Returns:
             A non-parametric ControlAffine (``self`` when the system takes no parameters).
@@ -301,7 +301,7 @@ class ControlAffine:
         """Validate a state: shape (n,), real, finite. Returns it as float64 NumPy.
 
         Args:
-            x: The state to check, shape ``(n,)``.
+            x (array_like): The state to check, shape ``(n,)``.
             what: Name used in error messages.
 
         Returns:
@@ -321,7 +321,7 @@ class ControlAffine:
         """Validate an input: shape (m,) (a scalar is accepted when m == 1), real, finite.
 
         Args:
-            u: The input to check, shape ``(m,)``.
+            u (array_like): The input to check, shape ``(m,)``.
             what: Name used in error messages.
 
         Returns:

@@ -141,7 +141,7 @@ class BlendingFilter(UsesBackupProblem, CompiledFilter):
         backup_set: Backup set S_b: a Set or a callable ``h_b(x)``.
         horizon: Rollout horizon T, in seconds.
         dt: Rollout step, in seconds; ``horizon / dt`` must be a whole number of steps.
-        switching: ``'ramp6'`` (default), ``'damped'``, ``'exp'`` or a callable ``(h, dhdt) -> lambda``.
+        switching (str | Callable): ``'ramp6'`` (default), ``'damped'``, ``'exp'`` or a callable ``(h, dhdt) -> lambda``.
         scale: Positive normaliser of the safety functions h_i (their units). Default 1.0.
         scale_b: Positive normaliser of h_b; default None: ``scale``.
         zeta: Rate gain of ``'damped'``, in seconds, >= 0. Default 0.3.
@@ -150,11 +150,11 @@ class BlendingFilter(UsesBackupProblem, CompiledFilter):
         integrator: ``'rk4'`` (default), ``'heun'`` or ``'euler'``.
         interpolate: Dense-output factor (RK steps of c dt, h checked every dt); a positive divisor
             of the steps. Default 1.
-        domain: Sampling box ``(lower, upper)`` of two ``(n,)`` arrays for the checks; default None:
+        domain (tuple | None): Sampling box ``(lower, upper)`` of two ``(n,)`` arrays for the checks; default None:
             the safety set's bounding box.
         check_backup_set: Sample S_b at construction (in S, invariant). Default True.
-        params: Example pytree of per-call parameters; default None: none.
-        param_range: ``(lower, upper)`` pytrees bounding the parameters; default None.
+        params (Any): Example pytree of per-call parameters; default None: none.
+        param_range (tuple | None): ``(lower, upper)`` pytrees bounding the parameters; default None.
         rollout: NominalRollout (default), ExactClosedLoop or DisturbanceVertices.
 
     Raises:
@@ -190,11 +190,11 @@ class BlendingFilter(UsesBackupProblem, CompiledFilter):
         """(h_{S_T}(x0) (17), h_b(phi_T(x0)) (14)), unnormalised: the least over disturbance vertices.
 
         Args:
-            x0: State, shape ``(n,)``.
-            p: Per-call parameters (when built with ``params``), else None.
+            x0 (array_like): State, shape ``(n,)``.
+            p (Any): Per-call parameters (when built with ``params``), else None.
 
         Returns:
-            ``(h_S_T, h_b_end)``, two scalar JAX arrays.
+            (tuple[Array, Array]): ``(h_S_T, h_b_end)``, two scalar JAX arrays.
         """
         pb = self.problem.bind(p)
         one = lambda f_cl: sbi_value_fn(f_cl, pb.safety, pb.backup_set, self.dt, self.steps,  # noqa: E731

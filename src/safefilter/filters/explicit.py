@@ -63,12 +63,12 @@ class ExplicitCBFFilter(_ExplicitBase):
     Args:
         system: The control-affine system (1).
         safety: Safety set: a Set, or a callable ``h(x) -> (N,)``; control invariant for the guarantee.
-        alpha: Extended class-K function of (8): a positive gain (``alpha * h``) or a callable.
+        alpha (float | Callable): Extended class-K function of (8): a positive gain (``alpha * h``) or a callable.
             Default 1.0.
-        backup: Optional fallback law ``u_b(x) -> (m,)`` (or ``u_b(x, p)``), clipped into U;
+        backup (Callable | None): Optional fallback law ``u_b(x) -> (m,)`` (or ``u_b(x, p)``), clipped into U;
             default None: the centre of U.
-        qp: QP backend name (``'auto'``: interval for m == 1, else active set) or a QPBackend instance.
-        params: Example pytree of per-call parameters; default None: none.
+        qp (str | QPBackend): QP backend name (``'auto'``: interval for m == 1, else active set) or a QPBackend instance.
+        params (Any): Example pytree of per-call parameters; default None: none.
 
     Raises:
         ValueError: Invalid ``alpha`` or ``qp``, or parameter/shape mismatches of the parametric parts.
@@ -106,10 +106,10 @@ class RelaxedCBFFilter(_ExplicitBase):
         system: The control-affine system (1).
         safety: Safety set: a Set, or a callable ``h(x) -> (N,)``.
         M: Positive weight of the gain term M a^2. Default 100.0.
-        backup: Optional fallback law ``u_b(x) -> (m,)``, clipped into U; default None: the centre of U.
-        qp: QP backend name or QPBackend instance (for m + 1 decision variables). Default ``'auto'``.
+        backup (Callable | None): Optional fallback law ``u_b(x) -> (m,)``, clipped into U; default None: the centre of U.
+        qp (str | QPBackend): QP backend name or QPBackend instance (for m + 1 decision variables). Default ``'auto'``.
         a_max: Upper bound of the barrier gain a. Default 1e6.
-        params: Example pytree of per-call parameters; default None: none.
+        params (Any): Example pytree of per-call parameters; default None: none.
 
     Raises:
         ValueError: ``M`` is not positive and finite, or ``qp`` is invalid.

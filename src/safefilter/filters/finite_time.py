@@ -72,19 +72,19 @@ class FiniteTimeFilter(UsesBackupProblem, QPFilter):
             reached, not invariant.
         horizon: Horizon T within which S_b must be reached, in seconds.
         dt: Rollout step, in seconds; ``horizon / dt`` must be a whole number of steps.
-        alpha: Class-K function of the safety rows (35a): a positive gain or a callable. Default 1.0.
-        beta: Class-K function of the time-to-safety row (35b). Default 1.0.
-        gamma: Class-K function of the transversality row (35c). Default 1.0.
+        alpha (float | Callable): Class-K function of the safety rows (35a): a positive gain or a callable. Default 1.0.
+        beta (float | Callable): Class-K function of the time-to-safety row (35b). Default 1.0.
+        gamma (float | Callable): Class-K function of the transversality row (35c). Default 1.0.
         eps_b: Transversality threshold on cos~ (33), in (0, 1). Default 0.05.
-        epsilon: Tightening of (35a): ``'theorem1'`` (default), ``'theorem1-lipschitz'`` or a number /
+        epsilon (str | float | array_like): Tightening of (35a): ``'theorem1'`` (default), ``'theorem1-lipschitz'`` or a number /
             ``(N_s,)`` array.
         integrator: ``'rk4'`` (default), ``'heun'`` or ``'euler'``.
-        qp: ``'auto'`` (interval for m == 1, else active set), or an in-JAX backend name / instance.
+        qp (str | QPBackend): ``'auto'`` (interval for m == 1, else active set), or an in-JAX backend name / instance.
         bisect_iters: Bisection steps refining the event time T_b to dt / 2^bisect_iters. Default 40.
-        domain: Sampling box ``(lower, upper)`` of two ``(n,)`` arrays; default None: S's bounding box.
+        domain (tuple | None): Sampling box ``(lower, upper)`` of two ``(n,)`` arrays; default None: S's bounding box.
         check_backup_set: Sample S_b at construction (it must lie in S). Default True.
-        params: Example pytree of per-call parameters; default None: none.
-        param_range: ``(lower, upper)`` pytrees bounding the parameters; default None.
+        params (Any): Example pytree of per-call parameters; default None: none.
+        param_range (tuple | None): ``(lower, upper)`` pytrees bounding the parameters; default None.
         rollout: NominalRollout (default) or ExactClosedLoop.
 
     Raises:

@@ -160,34 +160,34 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
         backup_set: Backup set S_b: a Set or a callable ``h_b(x)``; must lie in S and be invariant under u_b.
         horizon: Rollout horizon T, in seconds (time units of the dynamics).
         dt: Rollout step, in seconds; ``horizon / dt`` must be a whole number of steps.
-        alpha: Class-K function of (21b): a positive gain (``alpha * h``) or a callable. Default 1.0.
-        alpha_b: Class-K function of (21a); default None: the same as ``alpha``.
-        epsilon: Tightening eps_i of (21b): ``'theorem1'`` (default), ``'theorem1-lipschitz'``,
+        alpha (float | Callable): Class-K function of (21b): a positive gain (``alpha * h``) or a callable. Default 1.0.
+        alpha_b (float | Callable | None): Class-K function of (21a); default None: the same as ``alpha``.
+        epsilon (str | float | array_like): Tightening eps_i of (21b): ``'theorem1'`` (default), ``'theorem1-lipschitz'``,
             or a number / array of shape ``(N_s,)``.
         integrator: Rollout integrator, ``'rk4'`` (default), ``'heun'`` or ``'euler'``.
         stride: Constraint times every ``stride`` rollout steps (eta = stride * dt); a positive divisor
             of the number of steps. Default 1.
         interpolate: Dense-output factor c: RK steps of c dt with Hermite-interpolated constraint times;
             a positive divisor of the steps, not combined with ``stride > 1``. Default 1 (off).
-        qp: QP backend name (``'auto'``: interval for m == 1, active set otherwise; or ``'active_set'``,
+        qp (str | QPBackend): QP backend name (``'auto'``: interval for m == 1, active set otherwise; or ``'active_set'``,
             ``'qpax'``, ``'daqp'``, ``'interval'``, ...) or a QPBackend instance.
         relax: Slack weight M > 0 of the relaxed QP; default None: no relaxation (infeasible QP falls back).
         max_slack: Largest slack s (input units) accepted from the relaxed QP; default inf.
         integration_margin: Add the sampled integration error of each h_i to eps. Default None: on with
             the Theorem 1 margins when interpolate > 1 or the integrator is not RK4.
-        domain: Sampling box ``(lower, upper)``, two ``(n,)`` arrays, for the margins and checks;
+        domain (tuple | None): Sampling box ``(lower, upper)``, two ``(n,)`` arrays, for the margins and checks;
             default None: the safety set's bounding box (required when S is unbounded).
         check_backup_set: Sample S_b at construction (in S, invariant over the horizon). Default True.
-        params: Example pytree of per-call parameters (params.py); every call then takes ``params=p``.
+        params (Any): Example pytree of per-call parameters (params.py); every call then takes ``params=p``.
             Default None: no parameters.
-        param_range: ``(lower, upper)`` pytrees like ``params``: the parameter values the checks and
+        param_range (tuple | None): ``(lower, upper)`` pytrees like ``params``: the parameter values the checks and
             margins cover; calls outside it are refused. Default None: the example only.
         rollout: Rollout strategy (rollouts.py): NominalRollout (default), ExactClosedLoop or
             DisturbanceVertices.
-        working_set: Rows per working-set round: ``'auto'`` (4 (m + 1) for qpax with over 200 rows,
+        working_set (str | int | None): Rows per working-set round: ``'auto'`` (4 (m + 1) for qpax with over 200 rows,
             else None), None (all rows) or a positive integer (in-JAX QP backends only).
         working_set_rounds: Most rounds of growing the working set, an integer >= 0. Default 3.
-        rows_per_step: Constraint rows kept per constraint time: ``'auto'`` (1 for sets of over 64
+        rows_per_step (str | int | None): Constraint rows kept per constraint time: ``'auto'`` (1 for sets of over 64
             components with an in-JAX hard QP, else all), None (all) or a positive integer; needs an in-JAX
             QP and no relax/working_set.
 
