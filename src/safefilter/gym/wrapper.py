@@ -63,6 +63,12 @@ class SafetyWrapper(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
     ``safety_intervened``, ``safety_fallback`` (bools), ``safety_u_des`` (the policy's action); on the last step
     of an episode (terminated or truncated) also ``safety_episode`` (``EpisodeStats.to_dict()``).
     ``last_filter_info`` is the filter's full ``FilterInfo`` of the last step.
+
+    Raises:
+        TypeError: The action space is not a ``Box``, ``filt`` is not a safefilter filter, ``state_fn`` is not
+            callable, or ``reset_options`` is not a dict.
+        ValueError: The action space's shape is not ``(m,)``, the filter's input box is not inside it, or
+            ``intervention_tol`` is negative or not finite.
     """
 
     def __init__(self, env: gym.Env, filt: Callable, state_fn: Callable[[Any], np.ndarray], *,
