@@ -20,7 +20,14 @@ import numpy as np
 
 
 def takes_params(fn: Callable) -> bool:
-    """True when ``fn`` is called as fn(x, p): at least two positional parameters without defaults."""
+    """True when ``fn`` is called as fn(x, p): at least two positional parameters without defaults.
+
+    Args:
+        fn: Any callable (builtins without a signature count as one-argument).
+
+    Returns:
+        Whether ``fn`` takes per-call parameters.
+    """
     try:
         sig = inspect.signature(fn)
     except (TypeError, ValueError):  # builtins, C extensions: called with x only
@@ -31,7 +38,14 @@ def takes_params(fn: Callable) -> bool:
 
 
 def is_parametric(obj) -> bool:
-    """Whether obj needs p: a library object that says so, or a callable of (x, p)."""
+    """Whether obj needs p: a library object that says so, or a callable of (x, p).
+
+    Args:
+        obj (Any): A library object with a boolean ``parametric`` attribute, or a callable.
+
+    Returns:
+        Whether ``obj`` needs per-call parameters.
+    """
     flag = getattr(obj, "parametric", None)
     if isinstance(flag, bool):
         return flag
@@ -39,7 +53,15 @@ def is_parametric(obj) -> bool:
 
 
 def require_params(parts: dict, spec) -> None:
-    """ValueError when some named part takes (x, p) but the filter was built without params=."""
+    """ValueError when some named part takes (x, p) but the filter was built without params=.
+
+    Args:
+        parts: Name (for the message) -> object (None entries are skipped).
+        spec (ParamSpec | None): The filter's parameter spec, None without parameters.
+
+    Raises:
+        ValueError: A part takes parameters and ``spec`` is None.
+    """
     uses = [name for name, obj in parts.items() if obj is not None and is_parametric(obj)]
     if uses and spec is None:
         raise ValueError(f"{uses[0]} takes per-call parameters (x, p): give the filter params=<an example "
@@ -48,7 +70,15 @@ def require_params(parts: dict, spec) -> None:
 
 def bind(obj, p):
     """obj with the parameters p filled in: ``obj.bind(p)`` for library objects, ``x -> obj(x, p)`` for a
-    callable of (x, p), obj itself otherwise."""
+    callable of (x, p), obj itself otherwise.
+
+    Args:
+        obj (Any): A library object with ``bind``, a callable of ``(x, p)``, or anything else.
+        p (Any): The parameters (a pytree of arrays, possibly traced).
+
+    Returns:
+        (Any): The parameter-free object for ``p``.
+    """
     if hasattr(obj, "bind") and not isinstance(obj, type):
         return obj.bind(p)
     if callable(obj) and takes_params(obj):
@@ -67,7 +97,15 @@ class _Bound:
 
 
 class ParamSpec:
-    """The structure, shapes and dtypes of a filter's parameters (from the example), and the call check."""
+    """The structure, shapes and dtypes of a filter's parameters (from the example), and the call check.
+
+    Args:
+        example: A pytree with at least one leaf, every leaf an array of bool/int/float (floats are
+            stored as float64).
+
+    Raises:
+        ValueError: The pytree has no leaves or a leaf is not numeric.
+    """
 
     def __init__(self, example: Any):
         leaves, self.treedef = jax.tree.flatten(example)
@@ -84,7 +122,17 @@ class ParamSpec:
         self.example = jax.tree.unflatten(self.treedef, arrays)
 
     def check(self, p):
-        """p as NumPy leaves of the example's dtypes; ValueError naming what differs (structure, shape, dtype, NaN)."""
+        """p as NumPy leaves of the example's dtypes; ValueError naming what differs (structure, shape, dtype, NaN).
+
+        Args:
+            p (Any): Parameters with the example's structure and leaf shapes.
+
+        Returns:
+            (Any): ``p`` with NumPy leaves cast to the example's dtypes.
+
+        Raises:
+            ValueError: The structure, a shape or a dtype differs, or a float leaf is NaN/inf.
+        """
         leaves, treedef = jax.tree.flatten(p)
         if treedef != self.treedef:
             raise ValueError(f"params must have the structure of the example given at construction: "
@@ -105,5 +153,15 @@ class ParamSpec:
 
 
 def param_spec(params) -> ParamSpec | None:
-    """ParamSpec of an example, or None for a filter without parameters."""
+    """ParamSpec of an example, or None for a filter without parameters.
+
+    Args:
+        params (Any): The example pytree, or None.
+
+    Returns:
+        ``ParamSpec(params)``, or None when ``params`` is None.
+
+    Raises:
+        ValueError: As ParamSpec.
+    """
     return None if params is None else ParamSpec(params)
