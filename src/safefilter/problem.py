@@ -164,6 +164,29 @@ class BackupProblem:
     only be reached, Sec. IV) stay invariant under u_b over the horizon, at
     every disturbance vertex and every parameter sample. Shared by the
     implicit, finite-time and blending filters (``filt.problem``).
+
+    Args:
+        system: The control-affine system (1).
+        safety: Safety set S: a Set, or a callable ``h(x) -> (N_s,)`` (or ``h(x, p)``).
+        backup: Backup law ``u_b(x) -> (m,)`` (or ``u_b(x, p)``), smooth and into U.
+        backup_set: Backup set S_b: a Set or a callable ``h_b(x)``.
+        horizon: Horizon T, in seconds, > 0.
+        dt: Rollout step, in seconds; ``0 < dt <= horizon`` and ``horizon / dt`` a whole number.
+        integrator: ``'rk4'`` (default), ``'heun'`` or ``'euler'``.
+        domain (tuple | None): Sampling box ``(lower, upper)`` of two ``(n,)`` arrays; default None: the
+            safety set's bounding box (required when S is unbounded).
+        check_backup_set: Sample S_b (in S; invariant when ``invariant``). Default True.
+        invariant: Require S_b to be invariant under u_b (False: only reached, Sec. IV). Default True.
+        params (Any): Example pytree of per-call parameters; default None: none.
+        param_range (tuple | None): ``(lower, upper)`` pytrees like ``params``; default None.
+        rollout: NominalRollout (default), ExactClosedLoop or DisturbanceVertices.
+
+    Raises:
+        ValueError: Unknown ``integrator``; bad ``horizon``/``dt``/``domain``; a part takes parameters
+            without ``params``; a backup law that is not finite or leaves U on S; a backup set outside S or
+            not invariant (with ``check_backup_set``); or an exact closed loop / disturbance vertices that
+            do not fit the system.
+        TypeError: ``rollout`` is not a rollout strategy, or a set is neither a Set nor callable.
     """
 
     def __init__(self, system: ControlAffine, safety: Set | Callable, backup: Callable, backup_set: Set | Callable,
@@ -215,7 +238,14 @@ class BackupProblem:
                      getattr(self.rollout, "matrix", None))
 
     def bind(self, p=None) -> Bound:
-        """The problem for parameters p (traced inside a filter call; None without parameters)."""
+        """The problem for parameters p (traced inside a filter call; None without parameters).
+
+        Args:
+            p (Any): Per-call parameters, or None.
+
+        Returns:
+            Bound: the parameter-free system, sets, backup law and closed loop.
+        """
         return self._fixed if self._fixed is not None else self._bind(p)
 
     def samples(self) -> list[Bound]:
@@ -226,7 +256,17 @@ class BackupProblem:
         return [self._bind(p) for p in values]
 
     def check_params(self, p):
-        """p checked against the example (structure, shapes) and the declared range; as NumPy leaves."""
+        """p checked against the example (structure, shapes) and the declared range; as NumPy leaves.
+
+        Args:
+            p (Any): Parameters with the example's structure.
+
+        Returns:
+            (Any): ``p`` as NumPy leaves of the example's dtypes.
+
+        Raises:
+            ValueError: Structure, shape or dtype differs, NaN/inf, or ``p`` is outside ``param_range``.
+        """
         p = self.params.check(p)
         if self.param_range is not None:
             self.param_range.check(p)
@@ -234,7 +274,16 @@ class BackupProblem:
 
     def margins(self, epsilon, eta: float) -> Margins:
         """Theorem 1 tightening for constraint times eta apart (see ``tightening``): the largest over every
-        parameter sample and disturbance vertex."""
+        parameter sample and disturbance vertex.
+
+        Args:
+            epsilon (str | float | array_like): ``'theorem1'``, ``'theorem1-lipschitz'``, or given numbers
+                (scalar or ``(N_s,)``).
+            eta: Spacing of the constraint times, in seconds.
+
+        Returns:
+            Margins with ``eps`` of shape ``(N_s,)``.
+        """
         out = None
         for b in self.samples():
             for sys_j in b.scenarios():
@@ -243,7 +292,14 @@ class BackupProblem:
         return out
 
     def integration_error(self, interpolate: int) -> np.ndarray:
-        """analysis.integration_error, the largest over parameter samples and disturbance vertices."""
+        """analysis.integration_error, the largest over parameter samples and disturbance vertices.
+
+        Args:
+            interpolate: The filter's dense-output factor.
+
+        Returns:
+            The sampled integration error of each h_i, shape ``(N_s,)``.
+        """
         return np.max([integration_error(sys_j, b.safety, b.backup, self.horizon, self.dt, self.integrator,
                                          interpolate, domain=self.domain)
                        for b in self.samples() for sys_j in b.scenarios()], axis=0)
