@@ -138,7 +138,11 @@ def warn_if_untuned() -> None:
 
 
 def ensure_x64() -> None:
-    """Enable float64 in JAX (or raise if SAFEFILTER_X64=error and it is off)."""
+    """Enable float64 in JAX (or raise if SAFEFILTER_X64=error and it is off).
+
+    Raises:
+        RuntimeError: float64 is off and SAFEFILTER_X64=error forbids enabling it.
+    """
     import jax
 
     if jax.config.jax_enable_x64:
@@ -161,6 +165,13 @@ def enable_compilation_cache(path: str | os.PathLike | None = None) -> str | Non
     so ``import safefilter`` does not turn it on: the CLI does, and so may you.
     ``path`` defaults to $SAFEFILTER_CACHE_DIR or ~/.cache/safefilter/jax;
     SAFEFILTER_COMPILATION_CACHE=0 turns it off. Returns the folder, or None when off.
+
+    Args:
+        path: Cache folder (created if missing); default None: $SAFEFILTER_CACHE_DIR or
+            ~/.cache/safefilter/jax.
+
+    Returns:
+        The cache folder, or None when SAFEFILTER_COMPILATION_CACHE=0.
     """
     import jax
 

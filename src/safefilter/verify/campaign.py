@@ -647,7 +647,19 @@ def replay(path, setup: CampaignSetup | None = None) -> dict:
     """Re-simulate a stored worst case; returns {'x', 'u', 'u_applied', 'status', 'h', 'stored': npz dict}.
 
     ``setup``: the CampaignSetup used (default: rebuilt from the stored app name with the stored
-    horizon and filter step; pass it for custom setups)."""
+    horizon and filter step; pass it for custom setups).
+
+    Args:
+        path (str | Path): The worst.npz written by ``run_campaign(..., out=...)``.
+        setup: The CampaignSetup of the campaign; default None: rebuilt from the stored app name.
+
+    Returns:
+        A dict of the re-simulated trajectory (``'x'``, ``'u'``, ``'u_applied'``, ``'status'``, ``'h'``)
+        plus ``'stored'``, the npz contents.
+
+    Raises:
+        ValueError: ``setup`` is None and the stored app is not a registered app with a campaign setup.
+    """
     d = dict(np.load(path, allow_pickle=False))
     if setup is None:
         from ..apps import registry
