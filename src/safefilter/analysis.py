@@ -30,6 +30,16 @@ def check_domain(safety: Set, domain):
     A domain that does not cover the safety set's bounding box samples only
     part of the set, and Theorem 1's margins are suprema over all of it: that
     is warned about (the margins may be under-estimated).
+
+    Args:
+        safety: The safety set the domain is for.
+        domain (tuple | None): ``(lower, upper)``, two ``(n,)`` arrays, or None.
+
+    Returns:
+        ``(lower, upper)`` as float64 arrays, or None.
+
+    Raises:
+        ValueError: Not a pair of ``(n,)`` arrays, not finite, or not ``lower < upper``.
     """
     if domain is None:
         return None
@@ -69,7 +79,21 @@ def _sampling_box(safety: Set, domain) -> tuple[np.ndarray, np.ndarray]:
 
 
 def sample_set(safety: Set, count: int, *, domain=None, seed: int = 0) -> np.ndarray:
-    """Uniform samples of the set: rejection from its sampling box (the domain, else its bounding box)."""
+    """Uniform samples of the set: rejection from its sampling box (the domain, else its bounding box).
+
+    Args:
+        safety: The set to sample.
+        count: Candidate points drawn in the box (those inside the set are kept).
+        domain (tuple | None): Sampling box ``(lower, upper)`` of two ``(n,)`` arrays; default None:
+            the set's bounding box.
+        seed: Random seed. Default 0.
+
+    Returns:
+        The samples inside the set, shape ``(k, n)`` with ``k <= count``.
+
+    Raises:
+        ValueError: The box is unbounded (pass ``domain``), or no sample lies in the set.
+    """
     lo, hi = _sampling_box(safety, domain)
     rng = np.random.default_rng(seed)
     X = lo + (hi - lo) * rng.random((count, lo.shape[0]))
@@ -155,13 +179,35 @@ def _speed(system: ControlAffine, backup: Callable) -> Callable:
 
 def max_backup_speed(system: ControlAffine, backup: Callable, safety: Set, *, samples: int = 20000,
                      domain=None, seed: int = 0) -> tuple[float, int]:
-    """L_phi = sup over the safety set of |f(x) + g(x) u_b(x)|_2, eq. (22), by sampling x factor."""
+    """L_phi = sup over the safety set of |f(x) + g(x) u_b(x)|_2, eq. (22), by sampling x factor.
+
+    Args:
+        system: The control-affine system.
+        backup: Backup law ``u_b(x) -> (m,)``.
+        safety: The safety set sampled.
+        samples: Candidate states. Default 20000.
+        domain (tuple | None): Sampling box ``(lower, upper)``; default None: the set's bounding box.
+        seed: Random seed. Default 0.
+
+    Returns:
+        ``(L_phi, count)``: the speed bound (state units per second) and the number of states used.
+    """
     X = sample_set(safety, samples, domain=domain, seed=seed)
     return float(SAMPLED_SUP_FACTOR * sampled_max(_speed(system, backup), X)), X.shape[0]
 
 
 def lipschitz_constants(safety: Set, *, samples: int = 20000, domain=None, seed: int = 0) -> tuple[np.ndarray, bool]:
-    """Per-component Lipschitz constants of h_i: exact if the set knows them, else sampled |grad h_i| x factor."""
+    """Per-component Lipschitz constants of h_i: exact if the set knows them, else sampled |grad h_i| x factor.
+
+    Args:
+        safety: The set.
+        samples: Candidate states when sampling. Default 20000.
+        domain (tuple | None): Sampling box ``(lower, upper)``; default None: the set's bounding box.
+        seed: Random seed. Default 0.
+
+    Returns:
+        ``(L_h, exact)``: constants of shape ``(N,)`` and whether they are exact.
+    """
     exact = safety.lipschitz()
     if exact is not None:
         return np.asarray(exact, float), True
@@ -256,6 +302,21 @@ def integration_error(system: ControlAffine, safety: Set, backup: Callable, hori
     Theorem 1 is stated for the exact flow; adding this to eps covers the
     difference between the exact and the computed flow at the constraint
     times (as far as sampling shows).
+
+    Args:
+        system: The control-affine system.
+        safety: The safety set (sampled for initial states).
+        backup: Backup law ``u_b(x) -> (m,)``.
+        horizon: Horizon T, in seconds.
+        dt: Constraint-time spacing, in seconds.
+        method: The filter's integrator. Default ``'rk4'``.
+        interpolate: The filter's dense-output factor. Default 1.
+        samples: Candidate initial states. Default 2048.
+        domain (tuple | None): Sampling box ``(lower, upper)``; default None: the set's bounding box.
+        seed: Random seed. Default 0.
+
+    Returns:
+        The error bound of each h_i, shape ``(N_s,)``, in h's units.
     """
     ensure_x64()
     f_cl = system.closed_loop(backup)
@@ -313,6 +374,18 @@ def sbi_value_fn(f_cl: Callable, safety: Set, backup_set: Set, dt: float, steps:
     c dt and the times in between come from the cubic Hermite interpolant
     (flow.dense_step). Nothing is stored per step; used by
     ``safe_backward_image`` and the blending filter.
+
+    Args:
+        f_cl: Closed-loop field ``f_cl(x) -> (n,)``.
+        safety: Safety set S.
+        backup_set: Backup set S_b.
+        dt: Step at which h is checked, in seconds.
+        steps: Number of dt steps (the horizon is ``steps * dt``).
+        method: Integrator. Default ``'rk4'``.
+        interpolate: Dense-output factor, dividing ``steps``. Default 1.
+
+    Returns:
+        (Callable): ``x0 (n,) -> (h_S_T, h_b_end)``, two scalars (NaN where the rollout is not finite).
     """
     c = check_interpolate(interpolate, steps)
     if safety.num_constraints > MANY_COMPONENTS:  # store the states, evaluate every h_i after the loop
