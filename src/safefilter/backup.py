@@ -76,6 +76,14 @@ class LinearBackup:
         return self.u_ref - matvec(self.K, x - self.x_ref)
 
     def saturated(self, system: ControlAffine) -> "SaturatedBackup":
+        """This law smoothly saturated into ``system``'s input box (see ``saturate``).
+
+        Args:
+            system: The system whose ``u_min``/``u_max`` bound the output.
+
+        Returns:
+            A SaturatedBackup, ``x (n,) -> u (m,)``.
+        """
         return SaturatedBackup(self, system.u_min, system.u_max)
 
 

@@ -25,6 +25,14 @@ class Set:
     n: int
 
     def h(self, x: Array) -> Array:  # pragma: no cover - abstract
+        """The safety functions at a state.
+
+        Args:
+            x: State, shape ``(n,)``.
+
+        Returns:
+            h(x), shape ``(N,)``; the set is where every entry is >= 0.
+        """
         raise NotImplementedError
 
     def __call__(self, x: Array) -> Array:
@@ -104,11 +112,29 @@ class Set:
     parametric: bool = False  # h takes per-call parameters (bind(p) first)
 
     def bind(self, p) -> "Set":
-        """The set for parameters p (params.py); a set without parameters is returned as is."""
+        """The set for parameters p (params.py); a set without parameters is returned as is.
+
+        Args:
+            p (Any): The per-call parameters (a pytree, possibly traced).
+
+        Returns:
+            The parameter-free set.
+        """
         return self
 
     def on(self, coords: Sequence[int], n: int) -> "Embedded":
-        """This set as a set of R^n that constrains only the coordinates ``coords`` (e.g. not time)."""
+        """This set as a set of R^n that constrains only the coordinates ``coords`` (e.g. not time).
+
+        Args:
+            coords: ``self.n`` distinct indices into ``0..n-1``.
+            n: Dimension of the full state.
+
+        Returns:
+            The Embedded set.
+
+        Raises:
+            ValueError: ``coords`` are not ``self.n`` distinct indices in ``0..n-1``.
+        """
         return Embedded(self, coords, n)
 
 
