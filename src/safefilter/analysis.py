@@ -36,7 +36,7 @@ def check_domain(safety: Set, domain):
         domain (tuple | None): ``(lower, upper)``, two ``(n,)`` arrays, or None.
 
     Returns:
-        ``(lower, upper)`` as float64 arrays, or None.
+        (tuple | None): ``(lower, upper)`` as float64 arrays, or None.
 
     Raises:
         ValueError: Not a pair of ``(n,)`` arrays, not finite, or not ``lower < upper``.
