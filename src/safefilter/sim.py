@@ -58,7 +58,18 @@ def _real(name: str, value) -> float:
 
 
 def check_finite_float(name: str, value) -> float:
-    """``value`` as a float; ValueError naming ``name`` unless it is a finite number."""
+    """``value`` as a float; ValueError naming ``name`` unless it is a finite number.
+
+    Args:
+        name: Argument name used in the error message.
+        value (Any): The value to check.
+
+    Returns:
+        ``value`` as a float.
+
+    Raises:
+        ValueError: ``value`` is not a finite real number (bools rejected).
+    """
     v = _real(name, value)
     if not math.isfinite(v):
         raise ValueError(f"{name} must be finite, got {value!r}")
@@ -66,7 +77,18 @@ def check_finite_float(name: str, value) -> float:
 
 
 def check_positive_float(name: str, value) -> float:
-    """``value`` as a float; ValueError naming ``name`` unless it is a finite number > 0."""
+    """``value`` as a float; ValueError naming ``name`` unless it is a finite number > 0.
+
+    Args:
+        name: Argument name used in the error message.
+        value (Any): The value to check.
+
+    Returns:
+        ``value`` as a float.
+
+    Raises:
+        ValueError: ``value`` is not a finite real number > 0.
+    """
     v = _real(name, value)
     if not (math.isfinite(v) and v > 0):
         raise ValueError(f"{name} must be positive and finite, got {value!r}")
@@ -74,7 +96,18 @@ def check_positive_float(name: str, value) -> float:
 
 
 def check_nonnegative_float(name: str, value) -> float:
-    """``value`` as a float; ValueError naming ``name`` unless it is a finite number >= 0."""
+    """``value`` as a float; ValueError naming ``name`` unless it is a finite number >= 0.
+
+    Args:
+        name: Argument name used in the error message.
+        value (Any): The value to check.
+
+    Returns:
+        ``value`` as a float.
+
+    Raises:
+        ValueError: ``value`` is not a finite real number >= 0.
+    """
     v = _real(name, value)
     if not (math.isfinite(v) and v >= 0):
         raise ValueError(f"{name} must be >= 0 and finite, got {value!r}")
@@ -83,7 +116,19 @@ def check_nonnegative_float(name: str, value) -> float:
 
 def check_positive_int(name: str, value, minimum: int = 1) -> int:
     """``value`` as an int; ValueError naming ``name`` unless it is an integer >= ``minimum``
-    (bools and non-integral floats such as 2.7 are rejected; 4.0 is accepted)."""
+    (bools and non-integral floats such as 2.7 are rejected; 4.0 is accepted).
+
+    Args:
+        name: Argument name used in the error message.
+        value (Any): The value to check.
+        minimum: Smallest accepted value. Default 1.
+
+    Returns:
+        ``value`` as an int.
+
+    Raises:
+        ValueError: ``value`` is not an integer >= ``minimum``.
+    """
     bad = ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
     if isinstance(value, (bool, np.bool_)):
         raise bad
@@ -104,7 +149,19 @@ def check_positive_int(name: str, value, minimum: int = 1) -> int:
 
 def check_steps(duration, dt, what: str = "duration") -> int:
     """Number of steps dt in ``duration``: both positive and finite, duration a whole number of
-    steps (within 1e-9 relative). ValueError naming the argument otherwise."""
+    steps (within 1e-9 relative). ValueError naming the argument otherwise.
+
+    Args:
+        duration (float): Total time, in seconds.
+        dt (float): Step, in seconds.
+        what: Name of ``duration`` in error messages. Default ``'duration'``.
+
+    Returns:
+        The number of steps, ``round(duration / dt)`` >= 1.
+
+    Raises:
+        ValueError: Either is not positive and finite, or ``duration`` is not a whole number of steps.
+    """
     dt = check_positive_float("dt", dt)
     duration = check_positive_float(what, duration)
     steps = round(duration / dt)
@@ -117,7 +174,19 @@ def check_steps(duration, dt, what: str = "duration") -> int:
 
 
 def check_plant(system: ControlAffine, plant) -> ControlAffine:
-    """The plant to integrate (``system`` when None): needs ``dynamics`` and the same n and m."""
+    """The plant to integrate (``system`` when None): needs ``dynamics`` and the same n and m.
+
+    Args:
+        system: The model the filter uses.
+        plant (ControlAffine | None): The system integrated, or None.
+
+    Returns:
+        ``plant``, or ``system`` when it is None.
+
+    Raises:
+        TypeError: ``plant`` has no callable ``dynamics``.
+        ValueError: ``plant``'s (n, m) differ from ``system``'s.
+    """
     if plant is None:
         return system
     if not callable(getattr(plant, "dynamics", None)):
