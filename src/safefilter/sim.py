@@ -319,13 +319,28 @@ def batch_mode(filt) -> str:
     steps/s vmapped and 19k steps/s mapped (benchmarks/multi_input.py). So on
     the CPU, filters with an iterative in-JAX QP are mapped; everything else
     (one-input folds, blending, other devices) is vmapped.
+
+    Args:
+        filt (Any): A safefilter filter.
+
+    Returns:
+        ``'map'`` or ``'vmap'``.
     """
     iterative = getattr(filt, "qp", None) is not None and not getattr(filt, "_fold", False)
     return "map" if iterative and jax.default_backend() == "cpu" else "vmap"
 
 
 def batched(fn, filt, in_axes: tuple):
-    """fn over a leading trial axis of the arguments whose ``in_axes`` entry is 0 (None: shared), by batch_mode."""
+    """fn over a leading trial axis of the arguments whose ``in_axes`` entry is 0 (None: shared), by batch_mode.
+
+    Args:
+        fn (Callable): The per-trial function.
+        filt (Any): The filter that decides ``batch_mode``.
+        in_axes: One entry per argument of ``fn``: 0 (batched along axis 0) or None (shared).
+
+    Returns:
+        (Callable): ``fn`` over the batch (``jax.vmap`` or ``jax.lax.map``), outputs stacked along axis 0.
+    """
     if batch_mode(filt) == "vmap":
         return jax.vmap(fn, in_axes=in_axes)
 
