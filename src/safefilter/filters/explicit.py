@@ -97,7 +97,7 @@ class RelaxedCBFFilter(_ExplicitBase):
     The barrier gain a is a decision variable, so the QP stays feasible
     wherever the sub-tangentiality condition can be met; the chosen gain is
     reported in ``info.extra.barrier_gain`` (info.slack stays 0: the rows of
-    (11) hold exactly). Decision variables: m + 1 (default solver daqp).
+    (11) hold exactly). Decision variables: m + 1 (``qp='auto'``: the in-JAX active-set method).
 
     Call contract as ExplicitCBFFilter: ``u, info = filt(x, u_des)``, ``u``
     shape ``(m,)``, ``info.extra`` a RelaxedCBFExtra.
@@ -107,7 +107,8 @@ class RelaxedCBFFilter(_ExplicitBase):
         safety: Safety set: a Set, or a callable ``h(x) -> (N,)``.
         M: Positive weight of the gain term M a^2. Default 100.0.
         backup (Callable | None): Optional fallback law ``u_b(x) -> (m,)``, clipped into U; default None: the centre of U.
-        qp (str | QPBackend): QP backend name or QPBackend instance (for m + 1 decision variables). Default ``'auto'``.
+        qp (str | QPBackend): QP backend name or QPBackend instance (for m + 1 decision variables). Default
+            ``'auto'``: ``'active_set'``.
         a_max: Upper bound of the barrier gain a. Default 1e6.
         params (Any): Example pytree of per-call parameters; default None: none.
 
