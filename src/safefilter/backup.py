@@ -718,7 +718,8 @@ def check_backup_set_in_safety(backup_set: Set, safety: Set, *, samples: int = 5
         interior: Interior points of S_b. Default 128.
         seed: Random seed. Default 0.
         rtol: Relative tolerance on h_safety. Default 1e-9.
-        domain (tuple | None): Sampling box ``(lower, upper)`` of two ``(n,)`` arrays for an unbounded S_b; default None.
+        domain (tuple | None): Sampling box ``(lower, upper)`` of two ``(n,)`` arrays for an unbounded S_b; default
+            None.
         center (array_like | None): A point inside S_b, shape ``(n,)``, for the ray bisection; default None.
         points: Already sampled ``(X_boundary, X_interior)``, shapes ``(B1, n)``, ``(B2, n)``; default None.
 

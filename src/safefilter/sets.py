@@ -249,7 +249,8 @@ class FunctionSet(Set):
         n: State dimension.
         bounds (tuple | None): Optional box ``(lo, hi)`` of two ``(n,)`` arrays containing the set (where states are
             sampled for margins and checks); default None: unbounded.
-        lipschitz (float | array_like | None): Optional exact global Lipschitz constant of each h_i (scalar or ``(N,)``); default None.
+        lipschitz (float | array_like | None): Optional exact global Lipschitz constant of each h_i (scalar or
+            ``(N,)``); default None.
 
     Raises:
         TypeError: ``h`` is not callable.
@@ -435,7 +436,8 @@ class PointCloud(Set):
     (problem.tightening).
 
     Args:
-        points (array_like | Callable): ``(N, k)`` array of points, or a callable ``p -> (N, k)`` of per-call parameters.
+        points (array_like | Callable): ``(N, k)`` array of points, or a callable ``p -> (N, k)`` of per-call
+            parameters.
         radius: Clearance, finite and >= 0, in the units of ``x[coords]``.
         coords: Distinct integer indices (``k`` of them) of the coordinates compared with the points.
         n: State dimension.

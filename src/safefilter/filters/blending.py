@@ -141,7 +141,8 @@ class BlendingFilter(UsesBackupProblem, CompiledFilter):
         backup_set: Backup set S_b: a Set or a callable ``h_b(x)``.
         horizon: Rollout horizon T, in seconds.
         dt: Rollout step, in seconds; ``horizon / dt`` must be a whole number of steps.
-        switching (str | Callable): ``'ramp6'`` (default), ``'damped'``, ``'exp'`` or a callable ``(h, dhdt) -> lambda``.
+        switching (str | Callable): ``'ramp6'`` (default), ``'damped'``, ``'exp'`` or a callable ``(h, dhdt) ->
+            lambda``.
         scale: Positive normaliser of the safety functions h_i (their units). Default 1.0.
         scale_b: Positive normaliser of h_b; default None: ``scale``.
         zeta: Rate gain of ``'damped'``, in seconds, >= 0. Default 0.3.

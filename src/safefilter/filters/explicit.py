@@ -67,7 +67,8 @@ class ExplicitCBFFilter(_ExplicitBase):
             Default 1.0.
         backup (Callable | None): Optional fallback law ``u_b(x) -> (m,)`` (or ``u_b(x, p)``), clipped into U;
             default None: the centre of U.
-        qp (str | QPBackend): QP backend name (``'auto'``: interval for m == 1, else active set) or a QPBackend instance.
+        qp (str | QPBackend): QP backend name (``'auto'``: interval for m == 1, else active set) or a QPBackend
+            instance.
         params (Any): Example pytree of per-call parameters; default None: none.
 
     Raises:
@@ -106,7 +107,8 @@ class RelaxedCBFFilter(_ExplicitBase):
         system: The control-affine system (1).
         safety: Safety set: a Set, or a callable ``h(x) -> (N,)``.
         M: Positive weight of the gain term M a^2. Default 100.0.
-        backup (Callable | None): Optional fallback law ``u_b(x) -> (m,)``, clipped into U; default None: the centre of U.
+        backup (Callable | None): Optional fallback law ``u_b(x) -> (m,)``, clipped into U; default None: the centre
+            of U.
         qp (str | QPBackend): QP backend name or QPBackend instance (for m + 1 decision variables). Default
             ``'auto'``: ``'active_set'``.
         a_max: Upper bound of the barrier gain a. Default 1e6.

@@ -76,7 +76,8 @@ class FiniteTimeFilter(UsesBackupProblem, QPFilter):
         beta (float | Callable): Class-K function of the time-to-safety row (35b). Default 1.0.
         gamma (float | Callable): Class-K function of the transversality row (35c). Default 1.0.
         eps_b: Transversality threshold on cos~ (33), in (0, 1). Default 0.05.
-        epsilon (str | float | array_like): Tightening of (35a): ``'theorem1'`` (default), ``'theorem1-lipschitz'`` or a number /
+        epsilon (str | float | array_like): Tightening of (35a): ``'theorem1'`` (default), ``'theorem1-lipschitz'``
+            or a number /
             ``(N_s,)`` array.
         integrator: ``'rk4'`` (default), ``'heun'`` or ``'euler'``.
         qp (str | QPBackend): ``'auto'`` (interval for m == 1, else active set), or an in-JAX backend name / instance.

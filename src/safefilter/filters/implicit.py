@@ -162,14 +162,16 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
         dt: Rollout step, in seconds; ``horizon / dt`` must be a whole number of steps.
         alpha (float | Callable): Class-K function of (21b): a positive gain (``alpha * h``) or a callable. Default 1.0.
         alpha_b (float | Callable | None): Class-K function of (21a); default None: the same as ``alpha``.
-        epsilon (str | float | array_like): Tightening eps_i of (21b): ``'theorem1'`` (default), ``'theorem1-lipschitz'``,
+        epsilon (str | float | array_like): Tightening eps_i of (21b): ``'theorem1'`` (default),
+            ``'theorem1-lipschitz'``,
             or a number / array of shape ``(N_s,)``.
         integrator: Rollout integrator, ``'rk4'`` (default), ``'heun'`` or ``'euler'``.
         stride: Constraint times every ``stride`` rollout steps (eta = stride * dt); a positive divisor
             of the number of steps. Default 1.
         interpolate: Dense-output factor c: RK steps of c dt with Hermite-interpolated constraint times;
             a positive divisor of the steps, not combined with ``stride > 1``. Default 1 (off).
-        qp (str | QPBackend): QP backend name (``'auto'``: interval for m == 1, active set otherwise; or ``'active_set'``,
+        qp (str | QPBackend): QP backend name (``'auto'``: interval for m == 1, active set otherwise; or
+            ``'active_set'``,
             ``'qpax'``, ``'daqp'``, ``'interval'``, ...) or a QPBackend instance.
         relax: Slack weight M > 0 of the relaxed QP; default None: no relaxation (infeasible QP falls back).
         max_slack: Largest slack s (input units) accepted from the relaxed QP; default inf.
