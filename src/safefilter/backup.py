@@ -621,6 +621,24 @@ def sample_backup_set(s: Set, boundary: int = 512, interior: int = 128, *, seed:
     bisection steps (the inside end, so h >= 0 there) or where the ray leaves
     the box if the set reaches it. Star-shaped sets are covered fully; for
     others this finds part of the boundary.
+
+    Args:
+        s: The set to sample.
+        boundary: Boundary points, >= 0. Default 512.
+        interior: Interior points at most, >= 0. Default 128.
+        seed: Random seed. Default 0.
+        domain (tuple | None): Box ``(lower, upper)`` of two ``(n,)`` arrays intersected with the set's
+            bounds; needed when those are infinite. Default None.
+        center (array_like | None): A point inside the set, shape ``(n,)``: the first interior point and
+            the origin of the rays. Default None.
+        candidates: Box points tried (non-Ellipsoid sets). Default 4096.
+
+    Returns:
+        ``(X_boundary, X_interior)``, shapes ``(boundary, n)`` and ``(k, n)`` with ``k <= interior``.
+
+    Raises:
+        ValueError: Negative counts; ``center`` of the wrong shape or outside the set; an unbounded or
+            empty sampling box; or no candidate inside the set.
     """
     n = s.n
     rng = np.random.default_rng(seed)

@@ -161,14 +161,33 @@ def _push(matrix: Callable | None, x, d):
 
 
 def over_vertices(fn: Callable, f_cl: Callable, vertices: np.ndarray | None, matrix: Callable | None = None):
-    """fn(f_cl), or fn(x -> f_cl(x) + d_j) (or + E(x) d_j) for every vertex d_j stacked on a leading axis (vmap)."""
+    """fn(f_cl), or fn(x -> f_cl(x) + d_j) (or + E(x) d_j) for every vertex d_j stacked on a leading axis (vmap).
+
+    Args:
+        fn: Maps a closed-loop field ``x (n,) -> (n,)`` to a pytree of arrays.
+        f_cl: The closed-loop field.
+        vertices: Disturbance vertices, shape ``(V, n)`` (or ``(V, k)`` with ``matrix``), or None.
+        matrix: Optional ``E(x) -> (n, k)``; default None.
+
+    Returns:
+        (Any): ``fn(f_cl)`` without vertices, else its outputs stacked along a leading axis of size V.
+    """
     if vertices is None:
         return fn(f_cl)
     return jax.vmap(lambda d: fn(lambda x: f_cl(x) + _push(matrix, x, d)))(jnp.asarray(vertices))
 
 
 def shifted(system, d: np.ndarray, matrix: Callable | None = None):
-    """The system x' = f(x) + d + g(x) u (or f(x) + E(x) d + g(x) u): one disturbance vertex, for checks."""
+    """The system x' = f(x) + d + g(x) u (or f(x) + E(x) d + g(x) u): one disturbance vertex, for checks.
+
+    Args:
+        system (ControlAffine): The system.
+        d: One disturbance vertex, shape ``(n,)`` (or ``(k,)`` with ``matrix``).
+        matrix: Optional ``E(x) -> (n, k)``; default None.
+
+    Returns:
+        (ControlAffine): The shifted system.
+    """
     f = system.f
     dj = jnp.asarray(d)
     return system._replace(f=lambda x: f(x) + _push(matrix, x, dj))
