@@ -60,6 +60,12 @@ class Set:
 
         The constant matters: inside the rollout loop XLA does not always fold
         jacfwd of an affine map (measured: a 13-state box, 539 vs 99 us per rollout).
+
+        Args:
+            x: State, shape ``(n,)``.
+
+        Returns:
+            The Jacobian of h at x, shape ``(N, n)``.
         """
         aff = self.affine()
         if aff is not None:
@@ -71,6 +77,13 @@ class Set:
 
         Sets with many components (PointCloud) override it so that filters
         which keep only a few rows per constraint time never form all N gradients.
+
+        Args:
+            x: State, shape ``(n,)``.
+            idx: Integer component indices, shape ``(k,)``.
+
+        Returns:
+            ``(h_idx, J_idx)`` of shapes ``(k,)`` and ``(k, n)``.
         """
         return self.h(x)[idx], self.jacobian(x)[idx]
 
@@ -81,6 +94,12 @@ class Set:
         leading axis, vectorised over states (XLA CPU: ~1.5x faster than
         over the trailing axis). Sets with many components override it with
         a closed form.
+
+        Args:
+            X: States, shape ``(B, n)``.
+
+        Returns:
+            h at every state, shape ``(N, B)``.
         """
         return jax.vmap(self.h, out_axes=1)(X)
 
@@ -89,6 +108,13 @@ class Set:
 
         What a filter verifying every component along a rollout needs; sets
         with many components override it with a cheaper closed form.
+
+        Args:
+            X: States, shape ``(B, n)``.
+            W: Directions (e.g. state derivatives), shape ``(B, n)``.
+
+        Returns:
+            ``(h, dh)``, each of shape ``(N, B)``: the values and their directional derivatives along W.
         """
         return jax.vmap(lambda x, w: jax.jvp(self.h, (x,), (w,)), out_axes=1)(X, W)
 
@@ -104,6 +130,14 @@ class Set:
         return jnp.min(self.h(x))
 
     def contains(self, x: Array) -> Array:
+        """Whether x is in the set (min_i h_i(x) >= 0).
+
+        Args:
+            x: State, shape ``(n,)``.
+
+        Returns:
+            A scalar boolean JAX array.
+        """
         return self.value(x) >= 0
 
     def __and__(self, other: "Set") -> "Intersection":

@@ -233,6 +233,9 @@ class ControlAffine:
 
         f and g receive the original state x (and p when they take it); use
         ``Set.on(range(n), n + 1)`` for sets that do not depend on t.
+
+        Returns:
+            A ControlAffine with state dimension n + 1 (time last, in seconds) and the same input box.
         """
         n, m, f, g = self.n, self.m, self.f, self.g
         if self.parametric:
