@@ -112,6 +112,15 @@ class SafetyWrapper(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
         return self._stats
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """Reset the env (``options`` merged over ``reset_options``) and start new episode statistics.
+
+        Args:
+            seed: Passed to the env's ``reset``. Default None.
+            options: Reset options; override the wrapper's ``reset_options``. Default None.
+
+        Returns:
+            (tuple): ``(obs, info)`` of the env.
+        """
         merged = {**self.reset_options, **(options or {})}
         obs, info = self.env.reset(seed=seed, options=merged or options)
         self._obs, self._stats, self.last_filter_info = obs, EpisodeStats(), None
@@ -137,10 +146,34 @@ class SafetyWrapper(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
         return a.astype(self.action_space.dtype), u_des, finfo
 
     def action(self, action):
-        """The filtered action for the last observation (ActionWrapper contract; ``step`` also reports)."""
+        """The filtered action for the last observation (ActionWrapper contract; ``step`` also reports).
+
+        Args:
+            action (array_like): The policy's action u_des, ``m`` numbers.
+
+        Returns:
+            The filtered action, shape ``(m,)``, in the action space's dtype.
+
+        Raises:
+            ValueError: ``action`` is not ``m`` numbers, or (plain filters) the state or action is invalid.
+            RuntimeError: ``reset()`` was not called first.
+        """
         return self._filter(action)[0]
 
     def step(self, action):
+        """Filter ``action``, step the env with the result, and add the ``safety_*`` keys to ``info``.
+
+        Args:
+            action (array_like): The policy's action u_des, ``m`` numbers.
+
+        Returns:
+            (tuple): ``(obs, reward, terminated, truncated, info)`` of the env, ``info`` extended as in the
+                class docstring.
+
+        Raises:
+            ValueError: ``action`` is not ``m`` numbers, or (plain filters) the state or action is invalid.
+            RuntimeError: ``reset()`` was not called first.
+        """
         a, u_des, finfo = self._filter(action)
         obs, reward, terminated, truncated, info = self.env.step(a)
         status = int(finfo.status)
