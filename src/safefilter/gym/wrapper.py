@@ -152,7 +152,7 @@ class SafetyWrapper(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
             action (array_like): The policy's action u_des, ``m`` numbers.
 
         Returns:
-            The filtered action, shape ``(m,)``, in the action space's dtype.
+            (np.ndarray): The filtered action, shape ``(m,)``, in the action space's dtype.
 
         Raises:
             ValueError: ``action`` is not ``m`` numbers, or (plain filters) the state or action is invalid.
