@@ -8,7 +8,36 @@ import jax  # noqa: E402
 jax.config.update("jax_enable_x64", True)
 
 
+import contextlib  # noqa: E402
+
 import pytest  # noqa: E402
+
+
+@contextlib.contextmanager
+def _xla_compiles():
+    """Count XLA compilations inside the block: ``with xla_compiles() as n: ...; assert n[0] == 0``.
+
+    Tests of "no recompile" count compilations rather than read a jitted function's ``_cache_size()``:
+    JAX's C++ dispatch cache is a process-wide LRU, so after a few thousand jitted functions (the whole
+    suite) an entry can be evicted and the size read 0 although nothing was recompiled.
+    """
+    count = [0]
+
+    def listener(event, secs, **kw):
+        if event.endswith("backend_compile_duration"):
+            count[0] += 1
+
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        yield count
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+
+
+@pytest.fixture
+def xla_compiles():
+    """The compile counter above, as a fixture."""
+    return _xla_compiles
 
 
 @pytest.fixture(scope="session")

@@ -36,11 +36,14 @@ def test_batch_map_of_no_rows_is_empty_and_max_propagates_nan():
     assert np.isnan(batch.batch_max(_fn, X)[0])
 
 
-def test_a_function_given_again_reuses_its_program():
+def test_a_function_given_again_reuses_its_program(xla_compiles):
     box = sf.Box([-1.0, -1.0], [1.0, 1.0])
-    for rows in (10, 2000, 5000):  # every call pads to whole chunks: one shape
-        batch.batch_map(box.h, np.zeros((rows, 2)))  # a bound method: a new object at every access
-    assert batch._mapper(box.h)._cache_size() == 1
+    batch.batch_map(box.h, np.zeros((10, 2)))
+    with xla_compiles() as n:
+        for rows in (10, 2000, 5000):  # every call pads to whole chunks: one shape
+            batch.batch_map(box.h, np.zeros((rows, 2)))  # a bound method: a new object at every access
+    assert n[0] == 0
+    assert batch._mapper(box.h) is batch._mapper(box.h)
     assert batch.h_extent(box) is batch.h_extent(box)
     assert batch.h_extent(box) is not batch.h_extent(sf.Box([-1.0, -1.0], [1.0, 1.0]))
     m, size = batch.batch_map(batch.h_extent(box), np.array([[0.5, 0.0], [2.0, 0.0]]))

@@ -156,7 +156,7 @@ def test_damped_rate_is_the_time_derivative_of_h(pend, filters):
     assert info.extra.weight == pytest.approx(-f.zeta * fd, rel=1e-5)
 
 
-def test_step_is_pure_jax_and_matches_the_call(pend, filters):
+def test_step_is_pure_jax_and_matches_the_call(pend, filters, xla_compiles):
     f = filters["damped"]
     rng = np.random.default_rng(6)
     X, U = rng.uniform(-3, 3, (20, 2)), rng.uniform(-2, 2, (20, 1))
@@ -165,8 +165,9 @@ def test_step_is_pure_jax_and_matches_the_call(pend, filters):
         u, info = f(X[k], U[k])
         assert u[0] == pytest.approx(float(ub[k, 0]), abs=1e-13)
         assert info.extra.weight == pytest.approx(float(ib.extra.weight[k]), abs=1e-13) and info.status == int(ib.status[k])
-    f([0.1, 0.2], 0.3)  # lists and a scalar u_des
-    assert f._compiled._cache_size() == 1
+    with xla_compiles() as n:
+        f([0.1, 0.2], 0.3)  # lists and a scalar u_des: the compiled call, not a new one
+    assert n[0] == 0
     x0, Useq = np.array([1.0, -0.5]), np.full((1, 150, 1), 0.8)
     rb = sf.simulate_batch(pend.system, f, x0[None], Useq, DT)
     rs = sf.simulate(pend.system, f, x0, 1.5, DT, nominal=Useq[0])

@@ -57,30 +57,35 @@ CENTRES = [np.array([1.0, 0.0]), np.array([0.9, -0.3]), np.array([0.6, -0.45])]
 X0 = np.array([0.0, 0.0, 0.4, 0.1])
 
 
-def test_params_change_every_call_one_compile_and_equal_a_fresh_filter(di_param):
+def test_params_change_every_call_one_compile_and_equal_a_fresh_filter(di_param, xla_compiles):
     """Obstacle centre changed on every call: one jit entry; outputs equal filters built with those centres."""
     outs = []
+    di_param(X0, np.array([1.0, 0.0]), params={"c": CENTRES[0]})  # compiled once
     for c in CENTRES:
-        u, info = di_param(X0, np.array([1.0, 0.0]), params={"c": c})
+        with xla_compiles() as n:
+            u, info = di_param(X0, np.array([1.0, 0.0]), params={"c": c})
+        assert n[0] == 0  # a new value of p: no recompile
         fresh = _di_filter(c)
         u2, info2 = fresh(X0, np.array([1.0, 0.0]))
         np.testing.assert_allclose(u, u2, atol=1e-12)
         assert info.status == info2.status == 0 and info.h_min == pytest.approx(info2.h_min, abs=1e-12)
         outs.append((u, info.h_min))
-    assert di_param._compiled._cache_size() == 1
     assert len({round(float(h), 9) for _, h in outs}) == len(CENTRES)  # the set really moved
 
 
-def test_params_in_jax_path_and_step_under_jit(di_param):
+def test_params_in_jax_path_and_step_under_jit(di_param, xla_compiles):
     """qpax (in JAX): filt.step(x, u, p) traced with p; equals the host path."""
     f = _di_filter(qp="qpax")
     step = jax.jit(f.step)
+    step(jnp.asarray(X0), jnp.array([1.0, 0.0]), {"c": jnp.asarray(CENTRES[0])})  # compiled once
     for c in CENTRES:
-        u, info = step(jnp.asarray(X0), jnp.array([1.0, 0.0]), {"c": jnp.asarray(c)})
+        with xla_compiles() as n:
+            u, info = step(jnp.asarray(X0), jnp.array([1.0, 0.0]), {"c": jnp.asarray(c)})
+            jax.block_until_ready(u)
+        assert n[0] == 0
         u_h, info_h = di_param(X0, np.array([1.0, 0.0]), params={"c": c})
         assert int(info.status) == info_h.status == 0
         np.testing.assert_allclose(np.asarray(u), u_h, atol=1e-6)
-    assert step._cache_size() == 1
 
 
 def test_simulate_with_moving_obstacle(di_param):

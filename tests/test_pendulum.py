@@ -144,12 +144,14 @@ def test_solver_failure_gives_the_backup_law(pend, mode):
     assert u[0] != ud[0]
 
 
-def test_no_recompilation_between_calls(filt):
+def test_no_recompilation_between_calls(filt, xla_compiles):
     rng = np.random.default_rng(2)
-    for _ in range(20):
-        filt(rng.uniform(-3, 3, 2), rng.uniform(-2, 2, 1))
-    filt([0.1, 0.2], 0.3)  # lists and a scalar u_des: same shapes after conversion
-    assert filt._compiled._cache_size() == 1
+    filt(rng.uniform(-3, 3, 2), rng.uniform(-2, 2, 1))
+    with xla_compiles() as n:
+        for _ in range(20):
+            filt(rng.uniform(-3, 3, 2), rng.uniform(-2, 2, 1))
+        filt([0.1, 0.2], 0.3)  # lists and a scalar u_des: same shapes after conversion
+    assert n[0] == 0
 
 
 @pytest.mark.parametrize("qp", ["daqp", "qpax"])

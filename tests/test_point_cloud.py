@@ -235,18 +235,20 @@ def test_faults_on_the_reduced_path(reduced):
     assert info.status == OK
 
 
-def test_a_new_cloud_every_call_without_recompiling(corner):
+def test_a_new_cloud_every_call_without_recompiling(corner, xla_compiles):
     f, _, full = corner
     x, ud = np.r_[0.0, 0.0, 0.0, 0.0, 1.0, 0.0], np.r_[0.0, 3.0, 0.0]  # towards the wall y = 0.6 (+ shift)
     outs = []
+    f(x, ud, params=_corner())
     for shift in (0.0, 0.1, 0.2):
         pts = _corner() + np.r_[0.0, shift, 0.0]
-        u, info = f(x, ud, params=pts)
+        with xla_compiles() as n:
+            u, info = f(x, ud, params=pts)
+        assert n[0] == 0
         u_ref, info_ref = full(x, ud, params=pts)
         np.testing.assert_allclose(u, u_ref, atol=1e-6)
         assert info.status == info_ref.status
         outs.append(u)
-    assert f._compiled._cache_size() == 1
     fixed = _filter(points=pts)  # a cloud fixed at construction gives the same answer
     np.testing.assert_allclose(fixed(x, ud)[0], outs[-1], atol=1e-9)
     assert np.abs(outs[0] - outs[2]).max() > 1e-3

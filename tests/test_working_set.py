@@ -106,7 +106,7 @@ def test_step_and_batch_for_two_inputs(filters):
     assert np.all(np.abs(res.u) <= 1 + 1e-12)
 
 
-def test_batches_compile_once_and_map_where_faster(filters, monkeypatch):
+def test_batches_compile_once_and_map_where_faster(filters, monkeypatch, xla_compiles):
     """simulate_batch reuses its program (it recompiled on every call); mapped and vmapped batches agree."""
     from safefilter import sim
 
@@ -115,10 +115,10 @@ def test_batches_compile_once_and_map_where_faster(filters, monkeypatch):
     x0 = np.array([[-1.2, 0.2, 0.3, 0.0], [0.0, -1.5, 0.0, 0.4], [1.0, 1.0, -0.3, -0.3]])
     u_des = np.stack([np.tile(s, (40, 1)) for s in ([1, 0], [0, 1], [-1, -1])])
     mapped = sf.simulate_batch(ws.system, ws, x0, u_des, 0.01)
-    run = sim._PROGRAMS[ws][(id(ws.system), 0.01 / 4, 4)][1]
-    compiled = run._cache_size()
-    sf.simulate_batch(ws.system, ws, x0 + 0.01, u_des, 0.01)
-    assert run._cache_size() == compiled  # same shapes, same program: no recompile
+    assert (id(ws.system), 0.01 / 4, 4) in sim._PROGRAMS[ws]
+    with xla_compiles() as n:
+        sf.simulate_batch(ws.system, ws, x0 + 0.01, u_des, 0.01)
+    assert n[0] == 0  # same shapes, same program: no recompile
     monkeypatch.setattr(sim, "batch_mode", lambda filt: "vmap")
     sim._PROGRAMS.clear()
     vmapped = sf.simulate_batch(ws.system, ws, x0, u_des, 0.01)
