@@ -39,6 +39,11 @@ class FilterStatus(enum.IntEnum):
 class FilterInfo(NamedTuple):
     """Diagnostics of one filter call (a pytree: batches stack along axis 0); the same fields for every filter.
 
+    ``status`` is a FilterStatus code; ``slack`` the relaxation in input units (0 unless RELAXED);
+    ``h_min`` min over the backup rollout of every h_i (17); ``h_backup_end`` h_b(x_T) (14);
+    ``n_active`` the rows and input bounds active at u; ``qp_iterations``; ``u_backup`` (m,) the backup
+    input u_b(x) clipped into U (what a fallback returns).
+
     ``extra`` holds what only one filter computes, as a named record
     (FiniteTimeExtra, BlendingExtra, RelaxedCBFExtra; ``()`` for the others).
     """
@@ -333,7 +338,22 @@ class CompiledFilter:
         return problem.check_params(params) if problem is not None else self.param_spec.check(params)
 
     def __call__(self, x, u_des, params=None):
-        """u, info = filt(x, u_des[, params=p]): NumPy in, NumPy out. ValueError on bad shapes, NaN/inf or params."""
+        """u, info = filt(x, u_des[, params=p]): the filtered input for one state, NumPy in, NumPy out.
+
+        Args:
+            x (array_like): (n,) state.
+            u_des (array_like): (m,) desired input (a scalar when m = 1).
+            params (pytree | None): the per-call parameters, of the structure and shapes of the
+                ``params=`` example given at construction; None for a filter built without it.
+
+        Returns:
+            tuple: u, a (m,) float64 array inside the input box U, and a FilterInfo (status, slack,
+            h_min, h_backup_end, n_active, qp_iterations, u_backup, extra).
+
+        Raises:
+            ValueError: x or u_des of the wrong shape, non-finite, or not real; params missing,
+                unexpected, malformed or outside the declared ``param_range``.
+        """
         p = None if self.param_spec is None and params is None else self._check_params(params)
         return self._call(x, u_des, p)
 

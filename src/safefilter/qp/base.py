@@ -166,7 +166,19 @@ BACKENDS = {"interval": IntervalBackend, "active_set": ActiveSetBackend, "daqp":
 
 
 def get_backend(qp, m: int) -> QPBackend:
-    """Resolve a backend name ('auto' picks interval for m == 1, active_set otherwise) or instance."""
+    """Resolve a backend name ('auto' picks interval for m == 1, active_set otherwise) or instance.
+
+    Args:
+        qp (str | QPBackend): 'auto', a name in ``BACKENDS`` ('interval', 'active_set', 'daqp', 'qpax',
+            'quadprog') or a QPBackend instance (used as is).
+        m: The QP's number of decision variables.
+
+    Returns:
+        QPBackend: The backend.
+
+    Raises:
+        ValueError: An unknown name, or 'interval' with m != 1.
+    """
     if isinstance(qp, QPBackend):
         backend = qp
     else:
