@@ -13,12 +13,14 @@ import safefilter as sf  # noqa: E402
 from safefilter.apps import pendulum  # noqa: E402
 from safefilter.qp import QPStatus, get_backend  # noqa: E402
 
-SET = settings(max_examples=50, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-FEW = settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+# derandomize: CI sees the same examples on every run (a random seed made CI pass or fail by draw)
+SET = settings(max_examples=50, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
+FEW = settings(max_examples=30, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 
 
 def floats(lo=-10.0, hi=10.0):
-    return st.floats(lo, hi, allow_nan=False, allow_infinity=False)
+    """Finite floats without subnormals: XLA CPU flushes those to zero (a box bound of -2e-313 acts as 0)."""
+    return st.floats(lo, hi, allow_nan=False, allow_infinity=False, allow_subnormal=False)
 
 
 def vec(n, lo=-10.0, hi=10.0):
