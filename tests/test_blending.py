@@ -320,3 +320,35 @@ def test_interpolated_rollout_gives_the_same_blend(pend, switching):
     lam = np.array([a[1].extra.weight for a, _ in out])
     assert np.sum((lam > 0) & (lam < 1)) > 30  # most states really blend
     assert max(abs(a[0][0] - b[0][0]) for a, b in out) < 1e-4  # measured 1.2e-5 (ramp6), 3.5e-5 (damped)
+
+
+def test_damped_rate_with_disturbance_vertices_is_the_rate_of_the_min(pend):
+    """With vertices only the active vertex's rollout is differentiated: the rate still equals a finite
+    difference of h = min over vertices along f(x) + g(x) u_des, and the weight follows from it."""
+    V = np.array([[0.0, -0.3], [0.0, 0.3], [0.0, 0.05]])
+    f = pb.blending_filter(pend, T, DT, "damped", rollout=sf.DisturbanceVertices(V), check_backup_set=False)
+    nominal = pb.blending_filter(pend, T, DT, "damped", check_backup_set=False)
+    rng = np.random.default_rng(3)
+    s, checked = pend.system, 0
+    for x in rng.uniform([-1.5, -1.0], [1.5, 1.0], (40, 2)):
+        ud = np.array([0.7])
+        _, info = f(x, ud)
+        H = float(info.extra.h)
+        if not 0.05 < H:
+            continue
+        v = s.dynamics(jnp.asarray(x), jnp.asarray(ud))
+        eps = 1e-6
+        fd = (float(f._h_scaled(jnp.asarray(x) + eps * v)[0]) - float(f._h_scaled(jnp.asarray(x) - eps * v)[0])) / (2 * eps)
+        assert float(info.extra.dhdt) == pytest.approx(fd, rel=1e-4, abs=1e-6)
+        assert H <= float(nominal(x, ud)[1].extra.h) + 1e-12  # the vertices can only lower h
+        checked += 1
+    assert checked >= 10
+
+
+def test_nonfinite_vertex_rollout_falls_back(pend):
+    """A vertex whose rollout blows up makes the filter fall back to u_b with FALLBACK_NONFINITE."""
+    V = np.array([[0.0, 0.0], [0.0, 1e308]])
+    f = pb.blending_filter(pend, T, DT, "damped", rollout=sf.DisturbanceVertices(V), check_backup_set=False)
+    u, info = f(np.array([0.2, 0.0]), np.array([1.0]))
+    assert info.status == FilterStatus.FALLBACK_NONFINITE and info.extra.weight == 1.0
+    assert np.all(np.isfinite(u)) and u[0] == pytest.approx(info.u_backup[0])

@@ -16,7 +16,7 @@ from .backup import check_backup_set_in_safety, check_backup_set_invariance
 from .batch import inside
 from .flow import INTEGRATORS
 from .params import ParamSpec, bind, param_spec, require_params
-from .rollouts import NominalRollout, shifted
+from .rollouts import NominalRollout, over_vertices, shifted, vertex_field
 from .sets import Set, as_set
 from .systems import ControlAffine
 
@@ -134,6 +134,14 @@ class Bound(NamedTuple):
     f_cl: Callable  # the closed loop the rollout integrates (rollout strategy)
     vertices: np.ndarray | None  # (V, n) disturbance vertices, or (V, k) with ``matrix``, or None
     matrix: Callable | None = None  # E(x), (n, k): the vertex fields are f_cl + E(x) d_j (None: f_cl + d_j)
+
+    def over_vertices(self, fn: Callable):
+        """``fn(field)`` for the closed loop, or stacked over the disturbance vertices (rollouts.over_vertices)."""
+        return over_vertices(fn, self.f_cl, self.vertices, self.matrix)
+
+    def vertex_field(self, d) -> Callable:
+        """The closed loop at one disturbance vertex d: x -> f_cl(x) + d (or + E(x) d)."""
+        return vertex_field(self.f_cl, d, self.matrix)
 
     def scenarios(self) -> list[ControlAffine]:
         """The system at each disturbance vertex (f + d_j or f + E d_j), or the system itself: what the checks cover."""

@@ -160,6 +160,11 @@ def _push(matrix: Callable | None, x, d):
     return d if matrix is None else jnp.sum(matrix(x) * d, axis=-1)
 
 
+def vertex_field(f_cl: Callable, d, matrix: Callable | None = None) -> Callable:
+    """x -> f_cl(x) + d (or f_cl(x) + E(x) d): the closed loop at one disturbance vertex."""
+    return lambda x: f_cl(x) + _push(matrix, x, d)
+
+
 def over_vertices(fn: Callable, f_cl: Callable, vertices: np.ndarray | None, matrix: Callable | None = None):
     """fn(f_cl), or fn(x -> f_cl(x) + d_j) (or + E(x) d_j) for every vertex d_j stacked on a leading axis (vmap).
 
@@ -174,7 +179,7 @@ def over_vertices(fn: Callable, f_cl: Callable, vertices: np.ndarray | None, mat
     """
     if vertices is None:
         return fn(f_cl)
-    return jax.vmap(lambda d: fn(lambda x: f_cl(x) + _push(matrix, x, d)))(jnp.asarray(vertices))
+    return jax.vmap(lambda d: fn(vertex_field(f_cl, d, matrix)))(jnp.asarray(vertices))
 
 
 def shifted(system, d: np.ndarray, matrix: Callable | None = None):

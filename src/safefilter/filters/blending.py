@@ -19,7 +19,7 @@ import numpy as np
 from ..analysis import sbi_value_fn
 from ..flow import check_interpolate
 from ..problem import BackupProblem, UsesBackupProblem
-from ..rollouts import NominalRollout, over_vertices
+from ..rollouts import NominalRollout
 from ..sets import Set
 from ..systems import ControlAffine
 from .base import CompiledFilter, FilterInfo, FilterStatus, into_box
@@ -197,11 +197,8 @@ class BlendingFilter(UsesBackupProblem, CompiledFilter):
         Returns:
             (tuple[Array, Array]): ``(h_S_T, h_b_end)``, two scalar JAX arrays.
         """
-        pb = self.problem.bind(p)
-        one = lambda f_cl: sbi_value_fn(f_cl, pb.safety, pb.backup_set, self.dt, self.steps,  # noqa: E731
-                                        self.integrator, self.interpolate)(x0)
-        hs, hb = over_vertices(one, pb.f_cl, pb.vertices, pb.matrix)
-        return jnp.min(hs), jnp.min(hb)
+        _, hs, hb = self._h_scaled(x0, p)
+        return hs, hb
 
     def _switching_fn(self, switching):
         """(lambda(h, dhdt), whether it needs dh/dt)."""
@@ -225,19 +222,48 @@ class BlendingFilter(UsesBackupProblem, CompiledFilter):
             return (lambda h, d: jnp.exp(-3.0 * h / delta)), False  # (67): 1 - lambda_perf
         raise ValueError(f"switching must be one of {SWITCHINGS} or a callable (h, dhdt) -> lambda, got {switching!r}")
 
-    def _h_scaled(self, x0, p=None):
-        hs, hb = self.values(x0, p)
-        return jnp.minimum(hs / self.scale, hb / self.scale_b), hs, hb
+    def _scaled_fn(self, pb, field):
+        """x0 -> (H, h_{S_T}, h_b(phi_T)) of one rollout of ``field``, H = min(h_S_T / scale, h_b / scale_b)."""
+        one = sbi_value_fn(field, pb.safety, pb.backup_set, self.dt, self.steps, self.integrator, self.interpolate)
+
+        def scaled(x0):
+            hs, hb = one(x0)
+            return jnp.minimum(hs / self.scale, hb / self.scale_b), hs, hb
+
+        return scaled
+
+    def _h_scaled(self, x0, p=None, pb=None):
+        """(H, h_{S_T}, h_b(phi_T)), each the least over the disturbance vertices."""
+        pb = self.problem.bind(p) if pb is None else pb
+        return tuple(jnp.min(v) for v in pb.over_vertices(lambda field: self._scaled_fn(pb, field)(x0)))
+
+    def _h_and_rate(self, x, direction, pb):
+        """(H, dH/dt along ``direction``, h_{S_T}, h_b(phi_T)), each the least over the disturbance vertices.
+
+        With vertices the rate is the derivative of the active vertex's rollout, the branch jax.jvp of
+        the min would differentiate (ties aside): every vertex is rolled out once and only the active
+        one again with its tangent (V rollouts + 1 jvp instead of V jvps; the exoskeleton's foot guide,
+        4 vertices, measured 1.7x faster).
+        """
+        if not self._uses_rate:
+            H, hs, hb = self._h_scaled(x, pb=pb)
+            return H, jnp.zeros(()), hs, hb
+        if pb.vertices is None:
+            (H, hs, hb), (dH, _, _) = jax.jvp(self._scaled_fn(pb, pb.f_cl), (x,), (direction,))
+            return H, dH, hs, hb
+        Hj, hs, hb = pb.over_vertices(lambda field: self._scaled_fn(pb, field)(x))
+        active = pb.vertex_field(jnp.asarray(pb.vertices)[jnp.argmin(Hj)])
+        _, (dH, _, _) = jax.jvp(self._scaled_fn(pb, active), (x,), (direction,))
+        # a non-finite vertex rollout makes H NaN (the min propagates it) and the caller falls back
+        return jnp.min(Hj), dH, jnp.min(hs), jnp.min(hb)
 
     def _step(self, x, u_des, p=None):
         pb = self.problem.bind(p)
         s = pb.system
         ud = s.clip(u_des)
         ub = s.clip(pb.backup(x))
-        if self._uses_rate:  # one tangent direction f(x) + g(x) u_des through the rollout
-            (H, hs, hb), (dH, _, _) = jax.jvp(lambda y: self._h_scaled(y, p), (x,), (s.dynamics(x, ud),))
-        else:
-            (H, hs, hb), dH = self._h_scaled(x, p), jnp.zeros(())
+        # the rate, when used, along one tangent direction f(x) + g(x) u_des through the rollout
+        H, dH, hs, hb = self._h_and_rate(x, s.dynamics(x, ud), pb)
         h = jnp.maximum(H, 0.0)
         lam = jnp.clip(self._lambda(h, dH), 0.0, 1.0)
         finite = jnp.isfinite(H) & jnp.isfinite(dH) & jnp.isfinite(lam) & jnp.all(jnp.isfinite(ub))

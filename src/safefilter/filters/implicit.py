@@ -12,7 +12,7 @@ from ..analysis import MANY_COMPONENTS
 from ..flow import check_interpolate, rollout_observe
 from ..problem import BackupProblem, UsesBackupProblem
 from ..qp import get_backend, interval_relaxed_solve
-from ..rollouts import NominalRollout, over_vertices
+from ..rollouts import NominalRollout
 from ..sets import Box, Set
 from ..systems import ControlAffine, matvec
 from .base import Assembly, FilterStatus, QPFilter, class_k, into_box
@@ -329,7 +329,7 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
             hb = pb.backup_set.h(xT)
             return obs, xT, VT, hb, rows(hb, pb.backup_set.jacobian(xT), f_cl(xT), VT, self.alpha_b(hb))
 
-        obs, xT, VT, hb, term = over_vertices(roll, pb.f_cl, pb.vertices, pb.matrix)  # vertices on a leading axis
+        obs, xT, VT, hb, term = pb.over_vertices(roll)  # vertices on a leading axis
         lb, ub = jnp.asarray(s.u_min), jnp.asarray(s.u_max)
         if self._fold:
             folded = [_interval_total(obs), _interval_total(_interval_rows(term))]

@@ -34,7 +34,6 @@ import numpy as np
 
 from ..flow import rollout_observe
 from ..qp import QPResult, QPStatus
-from ..rollouts import over_vertices
 from ..sets import Intersection, Set
 from ..systems import matvec
 from .base import FEASIBILITY_TOL, Assembly, _as_result, _finish, box_target, cap_target, prepare
@@ -108,7 +107,7 @@ def reduced_step(filt, pb, x0, u_des):
         term = constraint_rows(hb, pb.backup_set.jacobian(xT), f_cl(xT), VT, filt.alpha_b(hb), ub0)
         return stored, xT, VT, hb, term
 
-    stored, xT, VT, hb, term = over_vertices(roll, pb.f_cl, pb.vertices, pb.matrix)
+    stored, xT, VT, hb, term = pb.over_vertices(roll)
     X, Vs, DX = (a.reshape((-1,) + a.shape[-d:]) for a, d in zip(stored, (1, 2, 1)))
     B = X.shape[0]  # constraint times (x vertices)
 
