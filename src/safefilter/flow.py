@@ -167,8 +167,12 @@ def check_interpolate(interpolate, steps: int, stride: int = 1) -> int:
 
 
 def rollout_observe(f_cl: Callable, x0: Array, directions: Array, dt: float, steps: int, observe: Callable,
-                    stride: int = 1, method: str = "rk4", reduce: Callable | None = None, interpolate: int = 1):
+                    stride: int = 1, method: str = "rk4", reduce: Callable | None = None, interpolate: int = 1,
+                    first: Callable | None = None):
     """Roll out the flow and sensitivities, applying ``observe(x, V, dx)`` at t_k = k stride dt.
+
+    ``first`` (default ``observe``) is applied at t_0 instead: the measured state itself, which a
+    filter may treat differently from the sampled rollout (ImplicitFilter's ``initial_rows``).
 
     ``dx`` is the trajectory's time derivative there (f_cl(x) at the
     integration points, free: it is the next RK step's first stage). Returns
@@ -190,7 +194,8 @@ def rollout_observe(f_cl: Callable, x0: Array, directions: Array, dt: float, ste
     c = check_interpolate(interpolate, steps, stride)
     z0 = (x0, directions)
     F0 = F(z0)
-    first = jax.tree.map(lambda o: jnp.broadcast_to(o, (c,) + o.shape), observe(x0, directions, F0[0]))
+    first = jax.tree.map(lambda o: jnp.broadcast_to(o, (c,) + o.shape),
+                         (observe if first is None else first)(x0, directions, F0[0]))
 
     def advance(z, Fz):
         if stride > 1:  # unobserved steps between constraint times

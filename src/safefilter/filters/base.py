@@ -34,6 +34,7 @@ class FilterStatus(enum.IntEnum):
     FALLBACK_NOT_REACHED = 5  # finite-time filter: backup set not reached within T: backup law
     FALLBACK_TRANSVERSALITY = 6  # finite-time filter: transversality margin lost (cos~ < eps_b): backup law
     FAULT_INPUT = 7  # FaultTolerant wrapper: invalid x or u_des, backup law (at the last valid state)
+    FALLBACK_VERIFIED = 8  # QP infeasible: an input between the rows' compromise and u_b, verified by its own rollout
 
 
 class FilterInfo(NamedTuple):

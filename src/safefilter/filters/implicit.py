@@ -5,11 +5,12 @@ from __future__ import annotations
 import numbers
 from typing import Callable
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ..analysis import MANY_COMPONENTS
-from ..flow import check_interpolate, rollout_observe
+from ..flow import check_interpolate, rollout, rollout_observe
 from ..problem import BackupProblem, UsesBackupProblem
 from ..qp import get_backend, interval_relaxed_solve
 from ..rollouts import NominalRollout, over_vertices
@@ -35,6 +36,21 @@ def _interval_rows(obs):
     # a non-finite row is not "no constraint": it marks the whole QP (NaN survives the max-fold)
     bad = jnp.where(jnp.isfinite(h) & jnp.isfinite(a) & jnp.isfinite(l), bad, jnp.nan)
     return h, lo, hi, bad
+
+
+def _drop_input_free(obs, folded: bool):
+    """Rows of the measured state t_0 that no input can change (a ~ 0) removed, non-finite ones kept (they mark the QP).
+
+    Such a row (e.g. a position bound of a second-order system) is a condition on x alone: it cannot
+    steer u, it can only declare the QP infeasible. With ``initial_rows='shifted'`` the state
+    condition it protects, h_i(x_0) >= 0, follows from the t_1 rows (2 eps_i), so it is dropped.
+    """
+    if folded:  # (h, lo, hi, bad): only input-free rows have bad > 0
+        h, lo, hi, bad = obs
+        return h, lo, hi, jnp.where(jnp.isnan(bad), bad, 0.0)
+    h, a, l = obs
+    free = jnp.all(jnp.abs(a) <= 1e-12, axis=-1) & jnp.isfinite(l)
+    return h, a, jnp.where(free, jnp.minimum(l, -1.0), l)
 
 
 def _paired_interval_rows(h_lo, h_hi, a, l_lo, l_hi):
@@ -117,13 +133,33 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
     sup of |grad h_i . f_cl| over the safety set (Theorem 1 via Lemma 1's rate
     bound, eta = stride * dt; see analysis.Margins); 'theorem1-lipschitz' uses
     the paper's L_{h_i} L_phi instead; a number or array sets it directly.
+    ``initial_rows='paper'`` keeps (21b) as printed, every row with eps_i,
+    the t_0 row included. At t_0 a component of relative degree >= 2 (a
+    position bound) has no input in its row: it is a condition on x alone,
+    and where the t_1 row is active (the filter holding the state at the
+    boundary, with the backup flow bending inward by a eta^2 / 2 over the
+    first interval) x sits just outside it, the QP is infeasible and the
+    filter falls back to u_b, back and forth (chattering; issue #17). The
+    default ``'shifted'`` covers the first interval [0, t_1] by the t_1 rows
+    alone, tightened by Lemma 1's whole bound 2 eps_i (h_i >= 2 eps_i - R_i
+    tau' >= 0 for tau' = t_1 - tau in [0, eta]); the t_0 rows are then
+    untightened (h_i(x_0) >= 0 follows) and those without input are dropped.
+    Every other interval keeps Theorem 1's eps_i, so the tightened set is
+    still inside the SBI: the guarantee is Theorem 1's, at the cost of eps_i
+    more margin at one time. (The ``rows_per_step`` path keeps the paper's rows.)
     ``integration_margin`` adds the rollout's sampled integration error of
     each h_i (analysis.integration_error) to eps; by default it does so with
     the Theorem 1 margins whenever the rollout is coarser than RK4 at every
     constraint time (interpolate > 1, or Euler/Heun), where it is not
     negligible.
 
-    Infeasible QP: the backup law u_b(x0) (``info.status`` FALLBACK_INFEASIBLE),
+    Infeasible QP, ``fallback='verified'`` (default; one input, folded rows):
+    the first of u_b + lam (u_mid - u_b), lam = 1, 1/2, 1/4, with u_mid the
+    rows' compromise (the middle of the empty interval), whose own rollout
+    (held one step of dt, then u_b) verifies the guarantee (status
+    FALLBACK_VERIFIED, see ``_verified_fallback``; it assumes the input is
+    held for at most one rollout step dt, the control period of the apps);
+    none verified, or ``fallback='backup'``: the backup law u_b(x0) (``info.status`` FALLBACK_INFEASIBLE),
     or with ``relax=M`` the slack-relaxed QP min |u - u_des|^2 + M s^2 with s
     added to every (21) row (rows scaled to unit norm, so s is in input
     units), used when s <= ``max_slack`` (status RELAXED). Relaxation gives up
@@ -192,6 +228,10 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
         rows_per_step (str | int | None): Constraint rows kept per constraint time: ``'auto'`` (1 for sets of over 64
             components with an in-JAX hard QP, else all), None (all) or a positive integer; needs an in-JAX
             QP and no relax/working_set.
+        initial_rows: ``'shifted'`` (default: t_0 untightened without input-free rows, t_1 with 2 eps)
+            or ``'paper'`` ((21b) as printed, eps at every time).
+        fallback: ``'verified'`` (default: a verified input between the rows' compromise and u_b, see above)
+            or ``'backup'`` (u_b). Only the one-input folded QP has the verified fallback.
 
     Raises:
         ValueError: Invalid ``stride``, ``interpolate``, ``relax``, ``max_slack``, ``alpha``, ``integrator``,
@@ -206,7 +246,12 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
                  relax: float | None = None, max_slack: float = np.inf, integration_margin: bool | None = None,
                  domain=None, check_backup_set: bool = True, params=None, param_range=None,
                  rollout: NominalRollout | None = None, working_set="auto", working_set_rounds: int = 3,
-                 rows_per_step="auto"):
+                 rows_per_step="auto", initial_rows: str = "shifted", fallback: str = "backup"):
+        if initial_rows not in ("shifted", "paper"):
+            raise ValueError(f"initial_rows must be 'shifted' or 'paper', got {initial_rows!r}")
+        if fallback not in ("verified", "backup"):
+            raise ValueError(f"fallback must be 'verified' or 'backup', got {fallback!r}")
+        self.initial_rows = initial_rows
         if isinstance(stride, bool) or not isinstance(stride, numbers.Integral):
             raise ValueError(f"stride must be a positive integer, got {stride!r}")
         self.alpha = class_k(alpha)
@@ -234,11 +279,64 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
         self.epsilon = self.margins.eps
         # One input, exact solve, no relaxation: fold the rows into the interval as they are produced.
         self._fold = system.m == 1 and relax is None and qp in ("auto", "interval")
+        # the verified fallback (one input, folded rows): margins of one step of dt under any input in U
+        self.fallback = fallback if self._fold else "backup"
+        self.step_margin = self._step_margin() if self.fallback == "verified" else None
         self._pairs = _box_pairs(self.safety, self.epsilon)
         self._selector = _selector(self.problem.samples()[0].safety)
         self._set_working_set(working_set, working_set_rounds, qp, system.m)
         self._set_rows_per_step(rows_per_step, qp, system.m)
         self._init_qp(qp, system.m)
+
+    def _step_margin(self) -> np.ndarray:
+        """Lemma 1's bound R_u dt / 2 for one step of dt under a constant input: R_u the sampled sup over
+        S x U of |grad h_i (f + g u)|, at the vertices of U (the rate is convex in u)."""
+        from ..problem import tightening
+
+        s = self.system
+        verts = np.array(np.meshgrid(*zip(s.u_min, s.u_max), indexing="ij")).reshape(s.m, -1).T
+        out = None
+        for b in self.problem.samples():
+            for sys_j in b.scenarios():
+                for v in verts:
+                    const = lambda x, v=jnp.asarray(v): v  # noqa: E731
+                    e = tightening(sys_j, b.safety, const, "theorem1", self.dt, self.problem.domain).eps
+                    out = e if out is None else np.maximum(out, e)
+        return out
+
+    def _verified_fallback(self, pb, x0, u_mid, u_b, fractions=(1.0, 0.5, 0.25)):
+        """The first of u_b + lam (u_mid - u_b), lam in ``fractions``, that keeps the guarantee; else u_b.
+
+        A candidate u is kept when, held for one step of dt from x0 to x1 (RK4), h_i(x0) and h_i(x1)
+        are at least the step margin R_u dt / 2 (Lemma 1 over that step) and x1 lies in the tightened
+        SBI of the shifted rows: h_i(phi_{t_1}(x1)) >= 2 eps_i, h_i(phi_{t_k}(x1)) >= eps_i (k >= 2),
+        h_b(phi_T(x1)) >= 0. Then the state after the step is one from which u_b is safe for T and ends
+        in S_b, as from x0: the fallback's guarantee, without u's jump to u_b. Returns (u, found).
+        """
+        from ..flow import rk_step
+
+        s, sm = pb.system, jnp.asarray(self.step_margin)
+        h_ok0 = jnp.all(pb.safety.h(x0) >= sm)
+        k1 = self.stride
+
+        def check(u):
+            x1 = rk_step(lambda x: s.f(x) + matvec(s.g(x), u), x0, self.dt, "rk4")
+
+            def roll(f_cl):
+                xs = rollout(f_cl, x1, jnp.zeros((s.n, 0)), self.dt, self.steps, self.integrator).xs
+                hs = jax.vmap(pb.safety.h)(xs[k1::self.stride])
+                margin = jnp.concatenate([2.0 * self.epsilon[None], jnp.broadcast_to(
+                    self.epsilon, (hs.shape[0] - 1,) + self.epsilon.shape)], 0)
+                return jnp.all(hs >= margin) & (pb.backup_set.h(xs[-1]).min() >= 0.0)
+
+            ok = over_vertices(roll, pb.f_cl, pb.vertices, pb.matrix)
+            return jnp.all(ok) & jnp.all(pb.safety.h(x1) >= sm) & jnp.all(jnp.isfinite(x1))
+
+        cands = jnp.stack([u_b + lam * (u_mid - u_b) for lam in fractions])
+        cands = jnp.clip(cands, jnp.asarray(s.u_min), jnp.asarray(s.u_max))
+        ok = jax.vmap(check)(cands) & h_ok0
+        first = jnp.argmax(ok)
+        return jnp.where(ok[first], cands[first], u_b), ok[first]
 
     def _set_rows_per_step(self, k, qp, m: int) -> None:
         """"auto": 1 row per constraint time (and part) for sets of more than 64 components (m > 1, hard QP), else all."""
@@ -299,33 +397,50 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
         def rows(h, J, dx, V, alpha):
             return constraint_rows(h, J, dx, V, alpha, ub0)
 
-        if self._fold and self._pairs is not None:
-            idx, lower, upper, eps_lo, eps_hi = self._pairs
+        def make_observe(eps):  # the rows of (21b) at one constraint time, with margins eps
+            if self._fold and self._pairs is not None:
+                idx, lower, upper = self._pairs[:3]
+                k = idx.size
+                eps_lo, eps_hi = eps[:k], eps[k:]
 
-            def observe(x, V, dx):  # rows of (21b) at t_k, both bounds of each box coordinate at once
-                xi, a = x[idx], V[idx, 0]
-                q = dx[idx] - a * ub0[0]  # grad h (f_cl - V u_b0) for the lower-bound row; negated for the upper
-                h_lo, h_hi = xi - lower, upper - xi
-                return _paired_interval_rows(h_lo, h_hi, a, -(q + self.alpha(h_lo - eps_lo)),
-                                             -(-q + self.alpha(h_hi - eps_hi)))
-        elif not self._fold and self._selector is not None:
-            cols, coef, offset = self._selector
+                def observe(x, V, dx):  # both bounds of each box coordinate at once
+                    xi, a = x[idx], V[idx, 0]
+                    q = dx[idx] - a * ub0[0]  # grad h (f_cl - V u_b0) for the lower-bound row; negated for the upper
+                    h_lo, h_hi = xi - lower, upper - xi
+                    return _paired_interval_rows(h_lo, h_hi, a, -(q + self.alpha(h_lo - eps_lo)),
+                                                 -(-q + self.alpha(h_hi - eps_hi)))
+            elif not self._fold and self._selector is not None:
+                cols, coef, offset = self._selector
 
-            def observe(x, V, dx):  # h = coef x[cols] + offset: grad h Q = coef V[cols], a gather, no product
-                h = coef * x[cols] + offset
-                a = coef[:, None] * V[cols]
-                return h, a, -(coef * dx[cols] - matvec(a, ub0) + self.alpha(h - self.epsilon))
-        else:
-            def observe(x, V, dx):  # one constraint time t_k (dx = f_cl(x_k)): rows of (21b)
-                h = h_fn(x)
-                r = rows(h, J_fn(x), dx, V, self.alpha(h - self.epsilon))
-                return _interval_rows(r) if self._fold else r
+                def observe(x, V, dx):  # h = coef x[cols] + offset: grad h Q = coef V[cols], a gather, no product
+                    h = coef * x[cols] + offset
+                    a = coef[:, None] * V[cols]
+                    return h, a, -(coef * dx[cols] - matvec(a, ub0) + self.alpha(h - eps))
+            else:
+                def observe(x, V, dx):  # one constraint time t_k (dx = f_cl(x_k)): rows of (21b)
+                    h = h_fn(x)
+                    r = rows(h, J_fn(x), dx, V, self.alpha(h - eps))
+                    return _interval_rows(r) if self._fold else r
+            return observe
 
+        observe = make_observe(self.epsilon)
+        shifted = self.initial_rows == "shifted"
+        if shifted:  # t_0 untightened and without its input-free rows; t_1 with 2 eps (see class docstring)
+            observe_0, observe_1 = make_observe(jnp.zeros_like(self.epsilon)), make_observe(2.0 * self.epsilon)
+
+            def first(x, V, dx):
+                return _drop_input_free(observe_0(x, V, dx), self._fold)
         reduce = _interval_fold if self._fold else None
 
         def roll(f_cl):  # rows of (21b) along the rollout of f_cl, and of (21a) at its end
             obs, (xT, VT) = rollout_observe(
-                f_cl, x0, g0, self.dt, self.steps, observe, self.stride, self.integrator, reduce, self.interpolate)
+                f_cl, x0, g0, self.dt, self.steps, observe, self.stride, self.integrator, reduce, self.interpolate,
+                first if shifted else None)
+            if shifted:  # the t_1 rows again, with the first interval's whole Lemma 1 bound 2 eps
+                x1, V1 = (v[-1] for v in rollout(f_cl, x0, g0, self.dt, self.stride, self.integrator))
+                o1 = observe_1(x1, V1, f_cl(x1))
+                obs = (_interval_fold(obs, o1) if self._fold
+                       else jax.tree.map(lambda a, b: jnp.concatenate([a, b[None]], 0), obs, o1))
             hb = pb.backup_set.h(xT)
             return obs, xT, VT, hb, rows(hb, pb.backup_set.jacobian(xT), f_cl(xT), VT, self.alpha_b(hb))
 
@@ -364,9 +479,20 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
         feasible = finite & (bad < 0) & (lo <= hi)
         u_qp = jnp.clip(u_des, lo, hi)
         u = jnp.where(feasible, u_qp, asm.u_fallback)
-        u = into_box(jnp, u, asm.lb, asm.ub)
         status = jnp.where(feasible, FilterStatus.OK,
                            jnp.where(finite, FilterStatus.FALLBACK_INFEASIBLE, FilterStatus.FALLBACK_NONFINITE))
+        if self.fallback == "verified":  # infeasible (finite data): try inputs between the rows' compromise and u_b
+            # the compromise: u_des clipped where the interval is non-empty (an input-free row failed), else its middle
+            u_mid = jnp.where(lo <= hi, u_qp, 0.5 * (lo + hi))
+            u_mid = jnp.where(jnp.isfinite(u_mid), u_mid, asm.u_fallback)
+            pb = self.problem.bind(p)
+            u_v, found = jax.lax.cond(
+                finite & ~feasible, lambda: self._verified_fallback(pb, x0, u_mid, asm.u_fallback),
+                lambda: (asm.u_fallback, jnp.bool_(False)))
+            use = finite & ~feasible & found
+            u = jnp.where(use, u_v, u)
+            status = jnp.where(use, FilterStatus.FALLBACK_VERIFIED, status)
+        u = into_box(jnp, u, asm.lb, asm.ub)
         n_active = jnp.where(feasible, (u_qp[0] == lo).astype(jnp.int32) + (u_qp[0] == hi), 0)
         return u, self._info(jnp, asm, status, 0.0, n_active, 0)
 
