@@ -49,6 +49,7 @@ def _implicit(**kw):
 FILTERS = {
     "fold": _implicit(),
     "fold-paired-box": _implicit(),  # Box safety set (not for h faults: a Box cannot be NaN)
+    "fold-verified": _implicit(fallback="verified", initial_rows="paper"),  # issue #17's verified fallback
     "interpolate": _implicit(interpolate=5),
     "daqp": _implicit(qp="daqp"),
     "qpax": _implicit(qp="qpax"),  # on a working set of rows (its default)
@@ -62,7 +63,7 @@ FILTERS = {
     "explicit": lambda p, sys, safe, bk: sf.ExplicitCBFFilter(sys, safe, backup=bk),
     "explicit-relaxed": lambda p, sys, safe, bk: sf.RelaxedCBFFilter(sys, safe, backup=bk),
 }
-ROLLOUT_CHECKED = {"fold", "fold-paired-box", "interpolate", "daqp", "qpax", "active-set", "relaxed-in-jax",
+ROLLOUT_CHECKED = {"fold", "fold-paired-box", "fold-verified", "interpolate", "daqp", "qpax", "active-set", "relaxed-in-jax",
                    "relaxed-host", "blend-ramp", "blend-damped"}
 CASES = [(name, kind) for name in FILTERS for kind in ("h", "f", "backup")
          if not (name == "fold-paired-box" and kind == "h")]

@@ -86,14 +86,14 @@ def _sbi(args, out: Path, lines: list[str]) -> None:
 
     if args.vary in ("gains", "both"):
         cases = [(f"K={list(K)}", make(K), args.horizon) for K in args.gains]
-        areas = figure_sbi(cases, out / "fig3_sbi_gains.png", f"SBI for several gains, T = {args.horizon:g}",
+        areas = figure_sbi(cases, out / "fig3_sbi_gains.png", f"Fig. 3: SBI for several gains, T = {args.horizon:g} s",
                            args.dt, args.grid)
         lines.append(f"Fig. 3 (T = {args.horizon:g}, dt = {args.dt:g}, grid {args.grid}^2): {out / 'fig3_sbi_gains.png'}")
         lines += [f"  SBI area {k}: {100 * v:.2f}% of the safety box" for k, v in areas.items()]
     if args.vary in ("horizons", "both"):
         p = make(args.K)
         cases = [(f"T={T:g}", p, T) for T in args.horizons]
-        areas = figure_sbi(cases, out / "fig4_sbi_horizons.png", f"SBI for several horizons, K = {list(args.K)}",
+        areas = figure_sbi(cases, out / "fig4_sbi_horizons.png", f"Fig. 4: SBI for several horizons, K = {list(args.K)}",
                            args.dt, args.grid)
         lines.append(f"Fig. 4 (K = {list(args.K)}, dt = {args.dt:g}, grid {args.grid}^2): {out / 'fig4_sbi_horizons.png'}")
         lines += [f"  SBI area {k}: {100 * v:.2f}% of the safety box" for k, v in areas.items()]

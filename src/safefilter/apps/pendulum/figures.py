@@ -31,13 +31,18 @@ def figure_sbi(cases, out_path, title, dt=0.01, num=200, progress=True):
         plot.draw_level_zero(ax, X, Y, V, c, f"SBI {label} ({100 * area:.1f}% of box)")
     p0 = cases[0][1]
     plot.draw_box(ax, p0.safety.lower, p0.safety.upper)
-    for label, p, _ in cases:
-        plot.draw_ellipse(ax, p.backup_set.P, p.backup_set.level, label=None, lw=1.0)
-    ax.plot([], [], color="k", lw=1.0, label="backup sets")
+    drawn = []
+    for (label, p, _), c in zip(cases, colors):  # one backup set per distinct set, in its SBI's colour
+        if any(np.array_equal(p.backup_set.P, q.P) and p.backup_set.level == q.level for q in drawn):
+            continue
+        drawn.append(p.backup_set)
+        one = len({id(q) for _, q, _ in cases}) == 1
+        plot.draw_ellipse(ax, p.backup_set.P, p.backup_set.level, color="k" if one else c, ls="--", lw=1.2,
+                          label="backup set" if one else f"backup set {label}")
     ax.set_xlabel(r"$\theta$ [rad]")
     ax.set_ylabel(r"$\dot\theta$ [rad/s]")
     ax.set_title(title)
-    ax.legend(loc="upper right", fontsize=8)
+    plot.legend_below(ax)
     ax.set_aspect("equal")
     plot.save(fig, out_path)
     return areas
@@ -80,21 +85,26 @@ def trajectory_figure(system: ControlAffine, filt, x0s, duration: float, dt: flo
             end = hits[0] + 1 if hits else end
             if hits:
                 ax.plot(*r.x[hits[0], :2], "k.", ms=8)
-        lc = plot.colored_trajectory(ax, r.x[:end], r.u[:end - 1], system.u_max[0])
+        lc = plot.colored_trajectory(ax, r.x[:end], r.u[:end - 1], system.u_max[0],
+                                     marks_every=max(1, int(round(1.0 / dt))))
         results.append(r)
     fig.colorbar(lc, ax=ax, label=r"$|u_{act}| / u_{max}$")
+    ax.plot([], [], "o", mfc="none", mec="k", label="start")
+    ax.plot([], [], ".", color="k", label="every 1 s")
     ax.set_xlabel(r"$\theta$ [rad]")
     ax.set_ylabel(r"$\dot\theta$ [rad/s]")
     ax.set_title(title)
-    ax.legend(loc="upper right", fontsize=8)
+    plot.legend_below(ax, ncol=3)
     plot.save(fig, out_path)
     return results
 
 
-def default_angles(p: Pendulum, horizon: float, dt: float = 0.01, count: int = 9) -> np.ndarray:
-    """Initial angles (at rest) spread over 95 % of the SBI's zero-velocity extent."""
+def default_angles(p: Pendulum, horizon: float, dt: float = 0.01, count: int = 8) -> np.ndarray:
+    """Initial angles (at rest) spread over 95 % of the SBI's zero-velocity extent, 0 left out (an
+    equilibrium: u_des = 0 from there never moves)."""
     a = zero_velocity_extent(p, horizon, dt)
-    return np.linspace(-0.95 * a, 0.95 * a, count)
+    th = np.linspace(-0.95 * a, 0.95 * a, count + (count % 2 == 0))
+    return th[np.abs(th) > 1e-12][:count] if count % 2 == 0 else th[:count]
 
 
 def draw_sbi_sets(ax, p: Pendulum, sbi, horizon: float):
@@ -116,7 +126,7 @@ def figure_trajectories(p: Pendulum, out_path, horizon=5.0, dt=0.01, duration=10
     sbi = sbi_grid(p, horizon, dt, 200)
     x0s = [np.array([a, 0.0]) for a in angles]
     return trajectory_figure(p.system, filt, x0s, duration, dt, out_path,
-                             title or f"u_des = 0, T = {horizon:g}, K = {list(p.K)}",
+                             title or f"Fig. 5: implicit filter, u_des = 0, T = {horizon:g} s, K = {list(p.K)}",
                              lambda ax: draw_sbi_sets(ax, p, sbi, horizon), progress)
 
 

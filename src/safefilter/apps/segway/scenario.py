@@ -77,8 +77,9 @@ def summarize_run(seg: Segway, res, tr: Tracker, settle: float = 4.0) -> dict:
     end = len(t) if k_fall is None else k_fall + 1
     xs = x[:end]
     lo, hi = seg.safety.lower, seg.safety.upper
-    viol = max(float(np.max(lo[0] - xs[:, 0])), float(np.max(xs[:, 0] - hi[0])),
-               float(np.max(lo[2] - xs[:, 2])), float(np.max(xs[:, 2] - hi[2])))
+    viol_p = max(float(np.max(lo[0] - xs[:, 0])), float(np.max(xs[:, 0] - hi[0])))  # m
+    viol_psi = max(float(np.max(lo[2] - xs[:, 2])), float(np.max(xs[:, 2] - hi[2])))  # rad
+    viol = max(viol_p, viol_psi)
     # tracking error where the command is inside the safety set, `settle` s after each command change
     ts = np.array([s[0] for s in tr.schedule])
     pr = tr.p_ref(t[:end])
@@ -88,6 +89,8 @@ def summarize_run(seg: Segway, res, tr: Tracker, settle: float = 4.0) -> dict:
     d = {
         "p_min": float(xs[:, 0].min()), "p_max": float(xs[:, 0].max()),
         "psi_min": float(xs[:, 2].min()), "psi_max": float(xs[:, 2].max()),
+        # largest distance outside the box per coordinate (negative: closest approach from inside)
+        "max_violation_p_m": viol_p, "max_violation_psi_rad": viol_psi,
         "max_violation": viol, "left_safety_set": bool(viol > 1e-6),
         "fell": k_fall is not None, "fall_time": None if k_fall is None else float(t[k_fall]),
         "tracking_err_inside_rms": float(np.sqrt(np.mean(err ** 2))) if err.size else float("nan"),
@@ -175,7 +178,7 @@ def summary_text(d: dict) -> str:
         "Segway (paper Sec. VII-A, Fig. 13)",
         f"  psi_eq = {s['psi_eq']:.6f} rad; backup u_b = sat(K_b (x - x_eq)), K_b = "
         f"{np.round(s['backup_K'], 4).tolist()}; nominal gain {np.round(s['nominal_K'], 4).tolist()}",
-        f"  backup set level {s['backup_set_level']:.4g} (verified={s['backup_set_verified']}); "
+        f"  backup set level {s['backup_set_level']:.5g} (verified={s['backup_set_verified']}); "
         f"Theorem 1 eps = {np.round(s['epsilon'], 4).tolist()}; T = {s['horizon']:g} s, dt = {s['dt']:g} s",
         f"  command schedule (t, p_ref): {s['schedule']} over {s['duration']:g} s",
     ]
@@ -184,7 +187,8 @@ def summary_text(d: dict) -> str:
         lines.append(
             f"  {key.replace('_', ' ')}: p in [{r['p_min']:.3f}, {r['p_max']:.3f}], psi in "
             f"[{r['psi_min']:.3f}, {r['psi_max']:.3f}], left safety set: {r['left_safety_set']} "
-            f"(max violation {r['max_violation']:.3g}), fell: {r['fell']}"
+            f"(max violation: p {r['max_violation_p_m']:+.3f} m, psi {r['max_violation_psi_rad']:+.3f} rad; "
+            f"negative = closest approach from inside), fell: {r['fell']}"
             + ("" if r["fall_time"] is None else f" at t = {r['fall_time']:.2f} s")
             + f", tracking error (command inside, settled) rms {r['tracking_err_inside_rms']:.3g} m "
             f"max {r['tracking_err_inside_max']:.3g} m"
