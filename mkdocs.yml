@@ -17,6 +17,7 @@ nav:
   - Campaigns on Ray: ray.md
   - Gymnasium safety wrapper: gym.md
   - Segway (Sec. VII-A): segway.md
+  - "Reproduction: figures vs claims": reproduction.md
   - Exoskeleton guides (Sec. VII-C): exoskeleton.md
   - Optimal backup (Sec. V): optimal.md
   - Figure gallery: gallery.md

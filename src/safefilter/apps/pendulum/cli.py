@@ -81,15 +81,18 @@ def common_options(p: argparse.ArgumentParser, out_default: str) -> None:
 
 
 def _sbi(args, out: Path, lines: list[str]) -> None:
-    from .figures import figure_sbi
+    from .figures import figure_sbi, figure_sbi_gains
     from .model import make
 
     if args.vary in ("gains", "both"):
-        cases = [(f"K={list(K)}", make(K), args.horizon) for K in args.gains]
-        areas = figure_sbi(cases, out / "fig3_sbi_gains.png", f"Fig. 3: SBI for several gains, T = {args.horizon:g} s",
-                           args.dt, args.grid)
+        own, common, levels = figure_sbi_gains(args.gains, out / "fig3_sbi_gains.png", args.horizon, args.dt,
+                                               args.grid)
         lines.append(f"Fig. 3 (T = {args.horizon:g}, dt = {args.dt:g}, grid {args.grid}^2): {out / 'fig3_sbi_gains.png'}")
-        lines += [f"  SBI area {k}: {100 * v:.2f}% of the safety box" for k, v in areas.items()]
+        lines.append("  (a) each gain with its own Lyapunov backup set (areas shrink with the gain):")
+        lines += [f"    SBI area {k}: {100 * v:.2f}% of the safety box" for k, v in own.items()]
+        lines.append(f"  (b) one common backup set, invariant for every gain (level {min(levels):.4g} of the first "
+                     f"gain's V; verified levels {[round(v, 4) for v in levels]}):")
+        lines += [f"    SBI area {k}: {100 * v:.2f}% of the safety box" for k, v in common.items()]
     if args.vary in ("horizons", "both"):
         p = make(args.K)
         cases = [(f"T={T:g}", p, T) for T in args.horizons]

@@ -8,6 +8,9 @@ from ...systems import ControlAffine
 from .model import Pendulum
 
 
+COLORS = ["tab:blue", "tab:green", "tab:orange", "tab:purple", "tab:brown", "tab:cyan"]
+
+
 def sbi_grid(p: Pendulum, horizon: float, dt: float = 0.01, num: int = 200, progress: bool = False):
     """SBI values on a num x num grid over the safety box; returns (X, Y, values, area fraction)."""
     from ...analysis import grid_2d, safe_backward_image
@@ -22,29 +25,78 @@ def figure_sbi(cases, out_path, title, dt=0.01, num=200, progress=True):
     """Plot SBIs of several (label, Pendulum, horizon) cases; returns {label: area fraction}."""
     from ... import plot
 
-    colors = ["tab:blue", "tab:green", "tab:orange", "tab:purple", "tab:brown", "tab:cyan"]
     fig, ax = plot.figure()
+    areas = _sbi_panel(ax, cases, dt, num, progress)
+    ax.set_title(title)
+    plot.save(fig, out_path)
+    return areas
+
+
+def common_backup_set(pendulums):
+    """One backup set invariant under every pendulum's backup law: a level set of V = x^T P x, P of the
+    first (the smallest gain's Lyapunov matrix), at the smallest level verified for all of them.
+
+    lyapunov_backup_set with that P verifies, for each law, the largest level at which V decreases on
+    the boundary (and rollouts stay inside); the smallest of those levels is invariant for all laws.
+    Raises ValueError when P is not a Lyapunov matrix for one of them. Returns (Ellipsoid, levels).
+    """
+    from dataclasses import replace
+
+    from ...backup import lyapunov_backup_set
+    from ...sets import Ellipsoid
+
+    P = pendulums[0].backup_set.P
+    levels = [float(lyapunov_backup_set(q.system, q.backup, q.safety, np.zeros(2), P=P)[0].level)
+              for q in pendulums]
+    common = Ellipsoid(P, min(levels), np.zeros(2))
+    return [replace(q, backup_set=common) for q in pendulums], levels
+
+
+def figure_sbi_gains(gains, out_path, horizon: float, dt=0.01, num=200, progress=True):
+    """Fig. 3 in two panels: (a) each gain with its own Lyapunov backup set (the library's construction),
+    (b) all gains with one common backup set invariant for all of them (``common_backup_set``).
+
+    Returns ({label: area}, {label: area}, common levels).
+    """
+    from ... import plot
+    from .model import make
+
+    ps = [make(K) for K in gains]
+    common, levels = common_backup_set(ps)
+    labels = [f"K={list(K)}" for K in gains]
+    fig, axs = plot.figure(ncols=2, figsize=(12.0, 6.2))
+    own = _sbi_panel(axs[0], list(zip(labels, ps, [horizon] * len(ps))), dt, num, progress)
+    axs[0].set_title(f"Fig. 3a: own backup set per gain, T = {horizon:g} s")
+    com = _sbi_panel(axs[1], list(zip(labels, common, [horizon] * len(ps))), dt, num, progress)
+    axs[1].set_title(f"Fig. 3b: one common backup set, T = {horizon:g} s")
+    plot.save(fig, out_path)
+    return own, com, levels
+
+
+def _sbi_panel(ax, cases, dt, num, progress):
+    """SBIs of (label, Pendulum, horizon) cases with their backup sets on one axes; returns the areas."""
+    from ... import plot
+
     areas = {}
-    for (label, p, T), c in zip(cases, colors):
+    for (label, p, T), c in zip(cases, COLORS):
         X, Y, V, area = sbi_grid(p, T, dt, num, progress)
         areas[label] = area
         plot.draw_level_zero(ax, X, Y, V, c, f"SBI {label} ({100 * area:.1f}% of box)")
     p0 = cases[0][1]
     plot.draw_box(ax, p0.safety.lower, p0.safety.upper)
     drawn = []
-    for (label, p, _), c in zip(cases, colors):  # one backup set per distinct set, in its SBI's colour
+    one = all(np.array_equal(p.backup_set.P, p0.backup_set.P) and p.backup_set.level == p0.backup_set.level
+              for _, p, _ in cases)
+    for (label, p, _), c in zip(cases, COLORS):  # one outline per distinct backup set, in its SBI's colour
         if any(np.array_equal(p.backup_set.P, q.P) and p.backup_set.level == q.level for q in drawn):
             continue
         drawn.append(p.backup_set)
-        one = len({id(q) for _, q, _ in cases}) == 1
         plot.draw_ellipse(ax, p.backup_set.P, p.backup_set.level, color="k" if one else c, ls="--", lw=1.2,
                           label="backup set" if one else f"backup set {label}")
     ax.set_xlabel(r"$\theta$ [rad]")
     ax.set_ylabel(r"$\dot\theta$ [rad/s]")
-    ax.set_title(title)
-    plot.legend_below(ax)
     ax.set_aspect("equal")
-    plot.save(fig, out_path)
+    plot.legend_below(ax)
     return areas
 
 

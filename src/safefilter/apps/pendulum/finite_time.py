@@ -61,17 +61,23 @@ def figure6(p: FiniteTimePendulum, out_path, horizon: float = 11.0, dt: float = 
     sbrs = safe_backward_reachable_set(p.system, p.safety, p.backup, p.backup_set, horizon, dt, G, progress=progress)
     sbi = safe_backward_image(p.system, p.safety, p.backup, p.backup_set, horizon, dt, G, progress=progress)
     in_r, in_i = np.asarray(sbrs.inside), np.asarray(sbi.inside)
+    # the sets' outlines from continuous values (zero level), not from 0/1 masks (stair steps):
+    # (32) is min(T - T_b, h_trajectory, cos~ - eps_b) >= 0 (T - T_b: the time to spare; unreached: -1)
+    tb = np.asarray(sbrs.time_to_safety)
+    cos_ok = np.where(tb == 0, 1.0, np.asarray(sbrs.cos_transversality) - sbrs.eps_b)
+    v_r = np.minimum(np.minimum(np.where(np.isfinite(tb), horizon - tb, -1.0), np.asarray(sbrs.h_trajectory)), cos_ok)
+    v_r = np.where(np.isnan(v_r), -1.0, v_r)
     fig, ax = plot.figure()
-    plot.draw_level_zero(ax, X, Y, in_r.astype(float) - 0.5, "tab:green", f"safe backward reachable set ({100 * in_r.mean():.1f}%)", fill=True)
+    plot.draw_level_zero(ax, X, Y, v_r, "tab:green", f"safe backward reachable set ({100 * in_r.mean():.1f}%)", fill=True)
     if in_i.any():
-        plot.draw_level_zero(ax, X, Y, in_i.astype(float) - 0.5, "tab:blue", f"SBI ({100 * in_i.mean():.2f}%)", fill=True)
+        plot.draw_level_zero(ax, X, Y, np.asarray(sbi.value), "tab:blue", f"SBI ({100 * in_i.mean():.2f}%)", fill=True)
     else:
         ax.plot([], [], color="tab:blue", label="SBI (empty on this grid)")
     _draw_finite_time_sets(ax, p)
-    ax.set_title(f"T = {horizon:g}, u_b = 10 (pi/10 - theta_dot)")
+    ax.set_title(f"Fig. 6: T = {horizon:g} s, u_b = 10 (pi/10 - theta_dot)")
     ax.set_xlabel(r"$\theta$ [rad]")
     ax.set_ylabel(r"$\dot\theta$ [rad/s]")
-    ax.legend(loc="lower right", fontsize=8)
+    plot.legend_below(ax)
     plot.save(fig, out_path)
     return {"sbrs_fraction": float(in_r.mean()), "sbi_fraction": float(in_i.mean()), "grid": f"{num}x{num}",
             "domain": [p.domain[0].tolist(), p.domain[1].tolist()]}

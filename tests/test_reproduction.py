@@ -1,0 +1,49 @@
+"""Issue #17's figure fixes: vector output, padded safety box, no equilibrium run in Fig. 5, units in the
+Segway summary."""
+
+import numpy as np
+import pytest
+
+from safefilter import plot
+
+
+def test_vector_formats_written_next_to_the_png(tmp_path, monkeypatch):
+    fig, ax = plot.figure()
+    plot.draw_box(ax, [-1.0, -2.0], [1.0, 2.0])
+    lo, hi = ax.get_xlim()
+    assert lo < -1.0 and hi > 1.0 and ax.get_ylim()[0] < -2.0  # the box is not on the frame
+    plot.set_formats("pdf", "svg")
+    try:
+        plot.save(fig, tmp_path / "a.png")
+    finally:
+        plot.set_formats()
+    assert all((tmp_path / f"a.{e}").stat().st_size > 0 for e in ("png", "pdf", "svg"))
+    monkeypatch.setenv("SAFEFILTER_FIGURE_FORMATS", "tiff")
+    with pytest.raises(ValueError, match="SAFEFILTER_FIGURE_FORMATS"):
+        plot.extra_formats()
+    with pytest.raises(ValueError, match="figure formats"):
+        plot.set_formats("png8")
+
+
+def test_fig5_angles_leave_out_the_equilibrium(pend):
+    from safefilter.apps.pendulum.figures import default_angles
+
+    th = default_angles(pend, 5.0, 0.01)
+    assert len(th) == 8 and np.all(np.abs(th) > 0.1) and np.allclose(th, -th[::-1])
+
+
+def test_segway_summary_gives_violation_per_coordinate_with_units():
+    from safefilter.apps.segway import scenario
+    from safefilter.apps.segway.model import make
+
+    seg = make()
+    res, tr = scenario.run(seg, None, duration=21.0)
+    d = scenario.summarize_run(seg, res, tr)
+    assert d["max_violation_p_m"] > 0.5 and d["max_violation_psi_rad"] > 0.5  # the fall: both breached
+    assert d["max_violation"] == max(d["max_violation_p_m"], d["max_violation_psi_rad"])
+    text = scenario.summary_text({"setup": {"psi_eq": 0.1, "backup_K": [1, 2, 3, 4], "nominal_K": [1, 2, 3, 4],
+                                            "backup_set_level": seg.backup_set.level, "backup_set_verified": True,
+                                            "epsilon": [0.1], "horizon": 1.0, "dt": 0.01, "schedule": [],
+                                            "duration": 21.0, "filtered_run_us_per_step": 1.0},
+                                  "without_filter": d, "with_filter": d})
+    assert " m, psi " in text and " rad;" in text and f"{seg.backup_set.level:.5g}" in text
