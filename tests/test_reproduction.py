@@ -47,3 +47,19 @@ def test_segway_summary_gives_violation_per_coordinate_with_units():
                                             "duration": 21.0, "filtered_run_us_per_step": 1.0},
                                   "without_filter": d, "with_filter": d})
     assert " m, psi " in text and " rad;" in text and f"{seg.backup_set.level:.5g}" in text
+
+
+def test_fig3_higher_gain_larger_sbi_only_with_a_common_backup_set(pend):
+    """The paper's Fig. 3 claim: with each gain's own (shrinking) Lyapunov set K = [3, 3]'s SBI is not much
+    larger than K = [1.5, 1]'s and [8, 6]'s is smaller than [3, 3]'s (issue #17); with one backup set
+    invariant for both gains, the higher gain's SBI is clearly larger (200^2 grid: 61.2 % vs 71.1 %)."""
+    from safefilter.apps.pendulum.figures import common_backup_set, sbi_grid
+    from safefilter.apps.pendulum.model import make
+
+    low = make((1.5, 1.0))
+    (c_low, c_high), levels = common_backup_set([low, pend])
+    assert c_low.backup_set.level == pytest.approx(low.backup_set.level) and levels[1] > levels[0]
+    area = lambda p: sbi_grid(p, 5.0, 0.01, 48)[3]  # noqa: E731
+    a_low, a_own, a_common = area(low), area(pend), area(c_high)
+    assert a_common > a_low + 0.06
+    assert a_common > a_own + 0.03
