@@ -65,7 +65,8 @@ class FilterInfo(NamedTuple):
 
     @property
     def fell_back(self):
-        """True when the output is the backup law (any fallback or fault status)."""
+        """True when the output is not the QP's answer: the backup law (any fallback or fault status), or
+        with FALLBACK_VERIFIED an input between the rows' compromise and u_b verified by its own rollout."""
         return self.status >= FilterStatus.FALLBACK_INFEASIBLE
 
 
