@@ -53,12 +53,16 @@ def _panel(ax, p: Pendulum, res, horizon: float, title: str, sbi=None):
 
     draw_sbi_sets(ax, p, sbi if sbi is not None else sbi_grid(p, horizon, 0.01, 200), horizon)
     lc = None
+    every = max(1, int(round(1.0 / float(res.t[1] - res.t[0])))) if np.ndim(res.t) == 1 else max(
+        1, int(round(1.0 / float(res.t[0, 1] - res.t[0, 0]))))
     for xs, us in zip(res.x, res.u):
-        lc = plot.colored_trajectory(ax, xs, us, p.system.u_max[0])
+        lc = plot.colored_trajectory(ax, xs, us, p.system.u_max[0], marks_every=every)
+    ax.plot([], [], "o", mfc="none", mec="k", label="start")
+    ax.plot([], [], ".", color="k", label="every 1 s")
     ax.set_xlabel(r"$\theta$ [rad]")
     ax.set_ylabel(r"$\dot\theta$ [rad/s]")
-    ax.set_title(title, fontsize=10)
-    ax.legend(loc="upper right", fontsize=7)
+    ax.set_title(title)
+    plot.legend_below(ax)
     return lc
 
 
@@ -87,21 +91,21 @@ def figure9(out_dir, K=(3.0, 3.0), horizon: float = 5.0, dt: float = 0.01, durat
     th = _angles(p, horizon, dt, angles)
     res = run_from_rest(p, blending_filter(p, horizon, dt, "ramp6"), th, duration, dt)
     fig, ax = plot.figure()
-    lc = _panel(ax, p, res, horizon, f"scalable filter, ramp (46): u_des = 0, T = {horizon:g}, K = {list(p.K)}")
+    lc = _panel(ax, p, res, horizon, f"Fig. 9: scalable filter, ramp (46): u_des = 0, T = {horizon:g} s, K = {list(p.K)}")
     fig.colorbar(lc, ax=ax, label=r"$|u_{act}| / u_{max}$")
     path = plot.save(fig, Path(out_dir) / "fig9_blending_ramp.png")
     return path, _summary(p, res) | {"angles": th.round(3).tolist()}
 
 
 def figure10(out_dir, K=(3.0, 3.0), horizon: float = 5.0, dt: float = 0.01, duration: float = 10.0, angles=None,
-             switchings=("ramp6", "damped")):
+             switchings=("ramp6", "damped", "exp")):
     """Fig. 10: the same runs under several switching functions, side by side. Returns (path, {name: summary})."""
     from ... import plot
 
     p = make(K)
     th = _angles(p, horizon, dt, angles)
     sbi = sbi_grid(p, horizon, 0.01, 200)
-    fig, axes = plot.figure(ncols=len(switchings), figsize=(4.6 * len(switchings) + 1.0, 4.6))
+    fig, axes = plot.figure(ncols=len(switchings), figsize=(4.6 * len(switchings) + 1.0, 5.6), layout="constrained")
     axes = np.atleast_1d(axes)
     out, lc = {}, None
     for ax, sw in zip(axes, switchings):
@@ -111,6 +115,6 @@ def figure10(out_dir, K=(3.0, 3.0), horizon: float = 5.0, dt: float = 0.01, dura
         lc = _panel(ax, p, res, horizon, f"{SWITCH_LABELS.get(sw, str(sw))}{extra}", sbi)
         out[sw] = _summary(p, res)
     fig.colorbar(lc, ax=list(axes), label=r"$|u_{act}| / u_{max}$", shrink=0.8)
-    fig.suptitle(f"scalable filter, u_des = 0, T = {horizon:g}, K = {list(p.K)}", y=0.93)
+    fig.suptitle(f"Fig. 10: scalable filter, switching functions, u_des = 0, T = {horizon:g} s, K = {list(p.K)}")
     path = plot.save(fig, Path(out_dir) / "fig10_blending_switching.png")
     return path, out

@@ -103,6 +103,9 @@ def mlp_backup_set(p, law):
     return bs_own, (f"own Lyapunov set of the MLP closed loop ({rep}); NOT the OCP's terminal set")
 
 
+BEST_LINEAR_K = (2.0, 2.0)  # the largest linear SBI of Fig. 3 (own backup sets, T = 5): the paper's baseline
+
+
 def sbi_values(p, backup, backup_set, G, horizon: float = HORIZON, dt: float = DT):
     from ...analysis import safe_backward_image
 
@@ -125,17 +128,32 @@ def figure8(out_path, p, X_ocp, Y_ocp, feasible, law, law_set, *, horizon: float
     Xf, Yf, Gf = grid_2d(p.safety.lower, p.safety.upper, fine)
     V_lin = sbi_values(p, p.backup, p.backup_set, Gf, horizon, dt)
     V_nn = sbi_values(p, law, law_set, Gf, horizon, dt)
+    # the paper's baseline is "the largest SBI we found using linear feedback": K = [2, 2] in Fig. 3
+    from .model import make
+
+    best = make(BEST_LINEAR_K)
+    V_best_c = sbi_values(p, best.backup, best.backup_set, G_ocp, horizon, dt)
+    V_best = sbi_values(p, best.backup, best.backup_set, Gf, horizon, dt)
     Fg = np.asarray(feasible).reshape(X_ocp.shape)
-    areas = {"linear": float(np.mean(V_lin_c >= 0)), "optimal": float(np.mean(Fg)), "mlp": float(np.mean(V_nn_c >= 0))}
-    fine_areas = {"linear": float(np.mean(V_lin >= 0)), "mlp": float(np.mean(V_nn >= 0))}
+    areas = {"linear": float(np.mean(V_lin_c >= 0)), "optimal": float(np.mean(Fg)), "mlp": float(np.mean(V_nn_c >= 0)),
+             "best_linear": float(np.mean(V_best_c >= 0))}
+    fine_areas = {"linear": float(np.mean(V_lin >= 0)), "mlp": float(np.mean(V_nn >= 0)),
+                  "best_linear": float(np.mean(V_best >= 0))}
+    gap = areas["optimal"] - areas["best_linear"]
+    # share of the gap between the best linear SBI and the optimal set that the MLP closes (same grid)
+    areas["gap_closed_vs_best_linear"] = float((areas["mlp"] - areas["best_linear"]) / gap) if gap > 0 else float("nan")
     n_ocp = X_ocp.shape[0]
+    on = f"{n_ocp}x{n_ocp}"
     fig, ax = plot.figure()
     ax.contourf(X_ocp, Y_ocp, Fg.astype(float), levels=[0.5, 1.5], colors=["tab:orange"], alpha=0.25)
     ax.contour(X_ocp, Y_ocp, Fg.astype(float), levels=[0.5], colors=["tab:orange"], linewidths=1.8)
     ax.plot([], [], color="tab:orange", lw=6, alpha=0.4,
-            label=f"optimal set $S_T^{{u^*}}$ (OCP feasible, {n_ocp}x{n_ocp}; {100 * areas['optimal']:.1f}%)")
-    plot.draw_level_zero(ax, Xf, Yf, V_lin, "tab:blue", f"SBI linear K={list(p.K)} ({100 * fine_areas['linear']:.1f}%)")
-    plot.draw_level_zero(ax, Xf, Yf, V_nn, "tab:green", f"SBI MLP backup ({100 * fine_areas['mlp']:.1f}%)")
+            label=f"optimal set $S_T^{{u^*}}$ (OCP feasible; {on}: {100 * areas['optimal']:.1f}%)")
+    for key, V, c, name in (("linear", V_lin, "tab:blue", f"linear K={list(p.K)}"),
+                            ("best_linear", V_best, "tab:purple", f"linear K={list(BEST_LINEAR_K)}"),
+                            ("mlp", V_nn, "tab:green", "MLP backup")):
+        plot.draw_level_zero(ax, Xf, Yf, V, c, f"SBI {name} ({on}: {100 * areas[key]:.1f}%; "
+                                               f"{fine}^2: {100 * fine_areas[key]:.1f}%)")
     plot.draw_box(ax, p.safety.lower, p.safety.upper)
     plot.draw_ellipse(ax, p.backup_set.P, p.backup_set.level, label="backup set (K=[3,3])")
     if law_set is not p.backup_set:
@@ -143,7 +161,7 @@ def figure8(out_path, p, X_ocp, Y_ocp, feasible, law, law_set, *, horizon: float
     ax.set_xlabel(r"$\theta$ [rad]")
     ax.set_ylabel(r"$\dot\theta$ [rad/s]")
     ax.set_title(f"Fig. 8: linear, optimal and MLP backup laws, T = {horizon:g}")
-    ax.legend(loc="upper right", fontsize=7)
+    plot.legend_below(ax, ncol=1)
     ax.set_aspect("equal")
     plot.save(fig, out_path)
     return {"ocp_grid": areas, "fine_grid": fine_areas, "fine": fine}
@@ -214,6 +232,9 @@ def summary_text(s: dict) -> str:
         f"{100 * s['mlp_minus_linear_ocp_grid']:+.2f} points)",
         f"  on the {s['fine_grid']} grid: linear {100 * f['linear']:.2f}%, MLP {100 * f['mlp']:.2f}% "
         f"(MLP - linear = {100 * s['mlp_minus_linear_fine_grid']:+.2f} points)",
+        f"  the paper's baseline, the largest linear SBI (K = {list(BEST_LINEAR_K)}): {100 * a['best_linear']:.2f}% "
+        f"on the OCP grid ({100 * f['best_linear']:.2f}% on {s['fine_grid']}); the MLP closes "
+        f"{100 * a['gap_closed_vs_best_linear']:.0f}% of its gap to the optimal set (same grid)",
         f"figure: {s['figure']}; total {s['total_time_s']:.1f} s",
     ])
 
