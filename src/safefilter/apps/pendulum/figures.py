@@ -34,22 +34,30 @@ def figure_sbi(cases, out_path, title, dt=0.01, num=200, progress=True):
 
 def common_backup_set(pendulums):
     """One backup set invariant under every pendulum's backup law: a level set of V = x^T P x, P of the
-    first (the smallest gain's Lyapunov matrix), at the smallest level verified for all of them.
+    first pendulum whose Lyapunov matrix works for all (the smallest gain's, in Fig. 3), at the smallest
+    level verified for all of them.
 
     lyapunov_backup_set with that P verifies, for each law, the largest level at which V decreases on
     the boundary (and rollouts stay inside); the smallest of those levels is invariant for all laws.
-    Raises ValueError when P is not a Lyapunov matrix for one of them. Returns (Ellipsoid, levels).
+    Raises ValueError when no such P is found. Returns (the pendulums with that set, levels).
     """
     from dataclasses import replace
 
     from ...backup import lyapunov_backup_set
     from ...sets import Ellipsoid
 
-    P = pendulums[0].backup_set.P
-    levels = [float(lyapunov_backup_set(q.system, q.backup, q.safety, np.zeros(2), P=P)[0].level)
-              for q in pendulums]
-    common = Ellipsoid(P, min(levels), np.zeros(2))
-    return [replace(q, backup_set=common) for q in pendulums], levels
+    errors = []
+    for src in pendulums:  # the first gain's P, else the next one's, ...
+        P = src.backup_set.P
+        try:
+            levels = [float(lyapunov_backup_set(q.system, q.backup, q.safety, np.zeros(2), P=P)[0].level)
+                      for q in pendulums]
+        except ValueError as e:
+            errors.append(f"P of K={list(src.K)}: {e}")
+            continue
+        common = Ellipsoid(P, min(levels), np.zeros(2))
+        return [replace(q, backup_set=common) for q in pendulums], levels
+    raise ValueError("no gain's Lyapunov matrix gives a backup set invariant for all the gains: " + "; ".join(errors))
 
 
 def figure_sbi_gains(gains, out_path, horizon: float, dt=0.01, num=200, progress=True):
