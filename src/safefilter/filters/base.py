@@ -34,6 +34,7 @@ class FilterStatus(enum.IntEnum):
     FALLBACK_NOT_REACHED = 5  # finite-time filter: backup set not reached within T: backup law
     FALLBACK_TRANSVERSALITY = 6  # finite-time filter: transversality margin lost (cos~ < eps_b): backup law
     FAULT_INPUT = 7  # FaultTolerant wrapper: invalid x or u_des, backup law (at the last valid state)
+    FALLBACK_VERIFIED = 8  # QP infeasible: an input between the rows' compromise and u_b, verified by its own rollout
 
 
 class FilterInfo(NamedTuple):
@@ -64,7 +65,8 @@ class FilterInfo(NamedTuple):
 
     @property
     def fell_back(self):
-        """True when the output is the backup law (any fallback or fault status)."""
+        """True when the output is not the QP's answer: the backup law (any fallback or fault status), or
+        with FALLBACK_VERIFIED an input between the rows' compromise and u_b verified by its own rollout."""
         return self.status >= FilterStatus.FALLBACK_INFEASIBLE
 
 

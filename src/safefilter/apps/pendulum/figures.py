@@ -8,6 +8,9 @@ from ...systems import ControlAffine
 from .model import Pendulum
 
 
+COLORS = ["tab:blue", "tab:green", "tab:orange", "tab:purple", "tab:brown", "tab:cyan"]
+
+
 def sbi_grid(p: Pendulum, horizon: float, dt: float = 0.01, num: int = 200, progress: bool = False):
     """SBI values on a num x num grid over the safety box; returns (X, Y, values, area fraction)."""
     from ...analysis import grid_2d, safe_backward_image
@@ -22,24 +25,86 @@ def figure_sbi(cases, out_path, title, dt=0.01, num=200, progress=True):
     """Plot SBIs of several (label, Pendulum, horizon) cases; returns {label: area fraction}."""
     from ... import plot
 
-    colors = ["tab:blue", "tab:green", "tab:orange", "tab:purple", "tab:brown", "tab:cyan"]
     fig, ax = plot.figure()
+    areas = _sbi_panel(ax, cases, dt, num, progress)
+    ax.set_title(title)
+    plot.save(fig, out_path)
+    return areas
+
+
+def common_backup_set(pendulums):
+    """One backup set invariant under every pendulum's backup law: a level set of V = x^T P x, P of the
+    first pendulum whose Lyapunov matrix works for all (the smallest gain's, in Fig. 3), at the smallest
+    level verified for all of them.
+
+    lyapunov_backup_set with that P verifies, for each law, the largest level at which V decreases on
+    the boundary (and rollouts stay inside); the smallest of those levels is invariant for all laws.
+    Raises ValueError when no such P is found. Returns (the pendulums with that set, levels).
+    """
+    from dataclasses import replace
+
+    from ...backup import lyapunov_backup_set
+    from ...sets import Ellipsoid
+
+    errors = []
+    for src in pendulums:  # the first gain's P, else the next one's, ...
+        P = src.backup_set.P
+        try:
+            levels = [float(lyapunov_backup_set(q.system, q.backup, q.safety, np.zeros(2), P=P)[0].level)
+                      for q in pendulums]
+        except ValueError as e:
+            errors.append(f"P of K={list(src.K)}: {e}")
+            continue
+        common = Ellipsoid(P, min(levels), np.zeros(2))
+        return [replace(q, backup_set=common) for q in pendulums], levels
+    raise ValueError("no gain's Lyapunov matrix gives a backup set invariant for all the gains: " + "; ".join(errors))
+
+
+def figure_sbi_gains(gains, out_path, horizon: float, dt=0.01, num=200, progress=True):
+    """Fig. 3 in two panels: (a) each gain with its own Lyapunov backup set (the library's construction),
+    (b) all gains with one common backup set invariant for all of them (``common_backup_set``).
+
+    Returns ({label: area}, {label: area}, common levels).
+    """
+    from ... import plot
+    from .model import make
+
+    ps = [make(K) for K in gains]
+    common, levels = common_backup_set(ps)
+    labels = [f"K={list(K)}" for K in gains]
+    fig, axs = plot.figure(ncols=2, figsize=(12.0, 6.2))
+    own = _sbi_panel(axs[0], list(zip(labels, ps, [horizon] * len(ps))), dt, num, progress)
+    axs[0].set_title(f"Fig. 3a: own backup set per gain, T = {horizon:g} s")
+    com = _sbi_panel(axs[1], list(zip(labels, common, [horizon] * len(ps))), dt, num, progress)
+    axs[1].set_title(f"Fig. 3b: one common backup set, T = {horizon:g} s")
+    plot.save(fig, out_path)
+    return own, com, levels
+
+
+def _sbi_panel(ax, cases, dt, num, progress):
+    """SBIs of (label, Pendulum, horizon) cases with their backup sets on one axes; returns the areas."""
+    from ... import plot
+
     areas = {}
-    for (label, p, T), c in zip(cases, colors):
+    for (label, p, T), c in zip(cases, COLORS):
         X, Y, V, area = sbi_grid(p, T, dt, num, progress)
         areas[label] = area
         plot.draw_level_zero(ax, X, Y, V, c, f"SBI {label} ({100 * area:.1f}% of box)")
     p0 = cases[0][1]
     plot.draw_box(ax, p0.safety.lower, p0.safety.upper)
-    for label, p, _ in cases:
-        plot.draw_ellipse(ax, p.backup_set.P, p.backup_set.level, label=None, lw=1.0)
-    ax.plot([], [], color="k", lw=1.0, label="backup sets")
+    drawn = []
+    one = all(np.array_equal(p.backup_set.P, p0.backup_set.P) and p.backup_set.level == p0.backup_set.level
+              for _, p, _ in cases)
+    for (label, p, _), c in zip(cases, COLORS):  # one outline per distinct backup set, in its SBI's colour
+        if any(np.array_equal(p.backup_set.P, q.P) and p.backup_set.level == q.level for q in drawn):
+            continue
+        drawn.append(p.backup_set)
+        plot.draw_ellipse(ax, p.backup_set.P, p.backup_set.level, color="k" if one else c, ls="--", lw=1.2,
+                          label="backup set" if one else f"backup set {label}")
     ax.set_xlabel(r"$\theta$ [rad]")
     ax.set_ylabel(r"$\dot\theta$ [rad/s]")
-    ax.set_title(title)
-    ax.legend(loc="upper right", fontsize=8)
     ax.set_aspect("equal")
-    plot.save(fig, out_path)
+    plot.legend_below(ax)
     return areas
 
 
@@ -80,21 +145,26 @@ def trajectory_figure(system: ControlAffine, filt, x0s, duration: float, dt: flo
             end = hits[0] + 1 if hits else end
             if hits:
                 ax.plot(*r.x[hits[0], :2], "k.", ms=8)
-        lc = plot.colored_trajectory(ax, r.x[:end], r.u[:end - 1], system.u_max[0])
+        lc = plot.colored_trajectory(ax, r.x[:end], r.u[:end - 1], system.u_max[0],
+                                     marks_every=max(1, int(round(1.0 / dt))))
         results.append(r)
     fig.colorbar(lc, ax=ax, label=r"$|u_{act}| / u_{max}$")
+    ax.plot([], [], "o", mfc="none", mec="k", label="start")
+    ax.plot([], [], ".", color="k", label="every 1 s")
     ax.set_xlabel(r"$\theta$ [rad]")
     ax.set_ylabel(r"$\dot\theta$ [rad/s]")
     ax.set_title(title)
-    ax.legend(loc="upper right", fontsize=8)
+    plot.legend_below(ax, ncol=3)
     plot.save(fig, out_path)
     return results
 
 
-def default_angles(p: Pendulum, horizon: float, dt: float = 0.01, count: int = 9) -> np.ndarray:
-    """Initial angles (at rest) spread over 95 % of the SBI's zero-velocity extent."""
+def default_angles(p: Pendulum, horizon: float, dt: float = 0.01, count: int = 8) -> np.ndarray:
+    """Initial angles (at rest) spread over 95 % of the SBI's zero-velocity extent, 0 left out (an
+    equilibrium: u_des = 0 from there never moves)."""
     a = zero_velocity_extent(p, horizon, dt)
-    return np.linspace(-0.95 * a, 0.95 * a, count)
+    th = np.linspace(-0.95 * a, 0.95 * a, count + (count % 2 == 0))
+    return th[np.abs(th) > 1e-12][:count] if count % 2 == 0 else th[:count]
 
 
 def draw_sbi_sets(ax, p: Pendulum, sbi, horizon: float):
@@ -116,7 +186,7 @@ def figure_trajectories(p: Pendulum, out_path, horizon=5.0, dt=0.01, duration=10
     sbi = sbi_grid(p, horizon, dt, 200)
     x0s = [np.array([a, 0.0]) for a in angles]
     return trajectory_figure(p.system, filt, x0s, duration, dt, out_path,
-                             title or f"u_des = 0, T = {horizon:g}, K = {list(p.K)}",
+                             title or f"Fig. 5: implicit filter, u_des = 0, T = {horizon:g} s, K = {list(p.K)}",
                              lambda ax: draw_sbi_sets(ax, p, sbi, horizon), progress)
 
 
