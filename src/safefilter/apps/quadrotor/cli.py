@@ -1,0 +1,53 @@
+"""The quadrotor's command: safefilter quadrotor [--small] [--fov] --out DIR (Sec. VII-D runs + summary)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from ...cli_args import out_dir, positive_float, report
+
+
+def cmd_quadrotor(args) -> int:
+    """Cave exploration runs: with and without the performance filter (lidar), and restricted FOV."""
+    from .scenario import RunConfig, run, summary_text
+
+    out = out_dir(args.out)
+    base = RunConfig(small=args.small, seed=args.seed, max_time=args.max_time,
+                     filter_rate=args.filter_rate if args.filter_rate else (300.0 if args.small else 100.0),
+                     map_every=1 if args.small else 5)
+    configs = [base]
+    if not args.only_main:
+        configs.append(RunConfig(**{**base.__dict__, "performance": False}))
+    if args.fov:
+        configs.append(RunConfig(**{**base.__dict__, "fov": True}))
+    results = []
+    for i, cfg in enumerate(configs):
+        r = run(cfg, progress=not args.quiet, snapshot_times=(5.0, 20.0) if i == 0 else ())
+        results.append(r)
+        (out / f"run{i + 1}.json").write_text(json.dumps(r.metrics, indent=1))
+        if args.figures:
+            from .figures import run_figures
+
+            run_figures(r, out, prefix=f"run{i + 1}_")
+    return report(out, summary_text(results))
+
+
+def _configure(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", default="out/quadrotor", help="output folder (default out/quadrotor)")
+    p.add_argument("--small", action="store_true", help="the small CI cave (~1 minute of flight)")
+    p.add_argument("--fov", action="store_true", help="also fly with the restricted-FOV depth camera")
+    p.add_argument("--only-main", action="store_true", help="skip the run without the performance filter")
+    p.add_argument("--max-time", type=positive_float, default=None, help="flight time limit, s")
+    p.add_argument("--filter-rate", type=positive_float, default=None,
+                   help="safety-filter rate, Hz (default 300 small, 100 full)")
+    p.add_argument("--figures", action="store_true", help="write PNG figures of each run")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_quadrotor)
+
+
+def add_commands(commands) -> None:
+    """The quadrotor's subcommands (App.add_commands)."""
+    help = "quadrotor cave exploration (Sec. VII-D): lidar point-cloud safety sets, metrics + figures"
+    commands.add_standalone("quadrotor", help, _configure)

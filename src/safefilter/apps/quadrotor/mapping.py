@@ -1,0 +1,111 @@
+"""Mapping with OctoMap (the paper's library, PyPI ``octomap-python``), read back as NumPy voxel grids.
+
+``OctoMapper`` inserts each scan with OctoMap's ray casting (free along every
+beam, occupied at a hit; beams at max range only clear space) and rasterises
+the leaves in a box into a (nx, ny, nz) int8 grid (UNKNOWN / FREE / OCCUPIED)
+for the planner (a 2-D slice at flight height) and for the restricted-FOV
+safety envelope (Figs. 33-35): occupied voxel centres plus the centres of
+frontier voxels (free with an unknown 6-neighbour), voxel-downsampled by
+construction, with a free bubble assumed around the start.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+UNKNOWN, FREE, OCCUPIED = 0, 1, 2
+
+
+def _octomap():
+    try:
+        import octomap
+    except ImportError as e:  # pragma: no cover - exercised only without the extra
+        raise ImportError("the quadrotor app maps with OctoMap: pip install 'safefilter[quadrotor]' "
+                          "(PyPI octomap-python)") from e
+    return octomap
+
+
+class OctoMapper:
+    """An OcTree of resolution ``res`` (m) with NumPy read-back."""
+
+    def __init__(self, res: float = 0.25):
+        self.res = float(res)
+        self.tree = _octomap().OcTree(self.res)
+
+    def insert(self, points: np.ndarray, origin: np.ndarray, max_range: float) -> None:
+        """Insert a scan with OctoMap's ray casting: free along every beam, occupied at its end unless the
+        beam reached ``max_range`` (OctoMap's maxrange truncation: those ends stay unknown)."""
+        self.tree.insertPointCloud(np.ascontiguousarray(points, float), np.asarray(origin, float),
+                                   maxrange=float(max_range) - 1e-3)
+
+    def free_bubble(self, centre: np.ndarray, radius: float) -> None:
+        """Assume the ball around ``centre`` free (Fig. 33: the start of restricted-FOV mapping)."""
+        r = int(np.ceil(radius / self.res))
+        g = np.arange(-r, r + 1)
+        I, J, K = np.meshgrid(g, g, g, indexing="ij")
+        offs = np.c_[I.ravel(), J.ravel(), K.ravel()]
+        base = np.floor(np.asarray(centre) / self.res).astype(int)
+        cells = (base + offs + 0.5) * self.res
+        for c in cells[np.linalg.norm(cells - centre, axis=1) <= radius]:
+            self.tree.updateNode(c, False, lazy_eval=True)
+        self.tree.updateInnerOccupancy()
+
+    def grid(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(grid (nx, ny, nz) int8 of UNKNOWN/FREE/OCCUPIED, origin (3,)) for the box [lo, hi] snapped to voxels."""
+        res = self.res
+        k0 = np.floor(np.asarray(lo) / res).astype(int)
+        k1 = np.ceil(np.asarray(hi) / res).astype(int)
+        shape = tuple(k1 - k0)
+        out = np.zeros(shape, np.int8)
+        origin = k0 * res
+        tree = self.tree
+        for it in tree.begin_leafs_bbx(origin + 1e-6, k1 * res - 1e-6):
+            c = it.getCoordinate()
+            s = it.getSize()
+            val = OCCUPIED if tree.isNodeOccupied(it) else FREE
+            a = np.floor((c - 0.5 * s - origin) / res + 1e-6).astype(int)
+            b = a + max(int(round(s / res)), 1)
+            a = np.maximum(a, 0)
+            b = np.minimum(b, shape)
+            if np.all(b > a):
+                out[a[0]:b[0], a[1]:b[1], a[2]:b[2]] = val
+        return out, origin
+
+
+def frontier_mask(grid: np.ndarray) -> np.ndarray:
+    """FREE voxels with an UNKNOWN 6-neighbour (the box's own border is not a frontier)."""
+    unk = grid == UNKNOWN
+    nb = np.zeros_like(unk)
+    for ax in range(grid.ndim):
+        for sh in (1, -1):
+            r = np.roll(unk, sh, axis=ax)
+            idx = [slice(None)] * grid.ndim
+            idx[ax] = 0 if sh == 1 else -1
+            r[tuple(idx)] = False
+            nb |= r
+    return (grid == FREE) & nb
+
+
+def envelope_points(mapper: OctoMapper, centre: np.ndarray, half: np.ndarray, count: int,
+                    z_range: tuple[float, float] | None = None) -> np.ndarray:
+    """The restricted-FOV safety envelope (Figs. 33-35): centres of occupied and frontier voxels in the box
+    centre +- half, the ``count`` nearest to ``centre`` (padded by repetition). ``z_range`` clips the box."""
+    lo, hi = centre - half, centre + half
+    if z_range is not None:
+        lo[2], hi[2] = max(lo[2], z_range[0]), min(hi[2], z_range[1])
+    g, origin = mapper.grid(lo, hi)
+    mask = (g == OCCUPIED) | frontier_mask(g)
+    # the box's faces bound what was looked at: unknown beyond them, so free voxels on the faces count too
+    face = np.zeros_like(mask)
+    face[[0, -1], :, :] = True
+    face[:, [0, -1], :] = True
+    mask |= face & (g == FREE)
+    pts = (np.argwhere(mask) + 0.5) * mapper.res + origin
+    if len(pts) == 0:
+        pts = centre[None] + np.array([[half[0], 0, 0]])
+    d = np.linalg.norm(pts - centre, axis=1)
+    order = np.argsort(d)[:count]
+    pts = pts[order]
+    if len(pts) < count:
+        pts = np.r_[pts, np.repeat(pts[:1], count - len(pts), axis=0)]
+    return pts

@@ -1,0 +1,223 @@
+"""Exploration planner (Sec. VII-D, Fig. 27): frontier clusters, graph search on the map, spline look-ahead.
+
+* The map is read from OctoMap as a 2-D grid at flight height (cave height is
+  constant, ~3 m): OCCUPIED where any voxel of the band around the flight
+  height is occupied, FREE where the flight-height voxel is free. A persistent
+  grid over the cave's box is refreshed in a window around the vehicle.
+* Frontier cells: FREE cells inside the box with an UNKNOWN 4-neighbour,
+  clustered (8-connected, scipy.ndimage.label); clusters under
+  ``min_cluster`` cells are noise.
+* Global plan: shortest paths on the FREE cells with clearance (8-connected,
+  cost = length x (1 + wall penalty)) from the vehicle to every cluster at
+  once (scipy.sparse.csgraph.dijkstra: A* towards many goals at once is
+  Dijkstra); the goal minimises path length - ``w_size`` sqrt(cluster area),
+  which favours large close clusters (the paper's heuristic).
+* Local plan: a smoothing spline through the path; the look-ahead point
+  ``lookahead`` m ahead of the vehicle's closest point on it gives
+  V_des = (target - p) / t_lookahead, capped at V_MAX (5 m/s, the paper's cap),
+  plus an altitude hold.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+from scipy.interpolate import splev, splprep
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import dijkstra
+
+from .mapping import FREE, OCCUPIED, UNKNOWN, OctoMapper
+from .safety import V_MAX
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """Grid resolution (m), window half-size (m), clearance (m), goal weights, look-ahead."""
+
+    res: float = 0.25
+    window: float = 45.0
+    clearance: float = 0.45
+    min_cluster: int = 6
+    w_size: float = 3.0
+    lookahead: float = 4.0
+    t_lookahead: float = 0.8
+    z_fly: float = 1.5
+    k_z: float = 1.5
+    reached: float = 1.5
+
+
+class Planner:
+    """Frontier exploration on a 2-D projection of the OctoMap of the box [0, size]."""
+
+    def __init__(self, mapper: OctoMapper, size: np.ndarray, cfg: PlannerConfig = PlannerConfig()):
+        self.mapper, self.cfg = mapper, cfg
+        self.size = np.asarray(size, float)
+        self.pad = 8.0  # the map extends a little past the box (entrance, exit)
+        n = np.ceil((self.size + 2 * self.pad) / cfg.res).astype(int)
+        self.grid = np.zeros(tuple(n), np.int8)
+        self.origin = -self.pad * np.ones(2)
+        self.path = None  # (M, 2) smoothed path
+        self.goal = None
+        self.done = False
+
+    # ------------------------------------------------------------------ map
+
+    def refresh(self, p: np.ndarray) -> None:
+        """Re-read the window around p from OctoMap into the 2-D grid."""
+        c = self.cfg
+        lo = np.r_[np.maximum(p[:2] - c.window, self.origin), c.z_fly - 0.5]
+        hi = np.r_[np.minimum(p[:2] + c.window, self.origin + np.array(self.grid.shape) * c.res), c.z_fly + 0.5]
+        g3, o3 = self.mapper.grid(lo, hi)
+        occ = (g3 == OCCUPIED).any(axis=2)
+        free = (g3 == FREE).any(axis=2) & ~occ
+        g2 = np.where(occ, OCCUPIED, np.where(free, FREE, UNKNOWN)).astype(np.int8)
+        i0 = np.round((o3[:2] - self.origin) / c.res).astype(int)
+        i1 = np.minimum(i0 + g2.shape, self.grid.shape)
+        i0c = np.maximum(i0, 0)
+        self.grid[i0c[0]:i1[0], i0c[1]:i1[1]] = g2[i0c[0] - i0[0]:i1[0] - i0[0], i0c[1] - i0[1]:i1[1] - i0[1]]
+
+    def cell(self, xy: np.ndarray) -> np.ndarray:
+        return np.floor((np.asarray(xy) - self.origin) / self.cfg.res).astype(int)
+
+    def centre(self, ij: np.ndarray) -> np.ndarray:
+        return (np.asarray(ij) + 0.5) * self.cfg.res + self.origin
+
+    def frontiers(self) -> np.ndarray:
+        """Boolean grid of frontier cells inside the box."""
+        g = self.grid
+        unk = g == UNKNOWN
+        nb = np.zeros_like(unk)
+        nb[1:] |= unk[:-1]
+        nb[:-1] |= unk[1:]
+        nb[:, 1:] |= unk[:, :-1]
+        nb[:, :-1] |= unk[:, 1:]
+        f = (g == FREE) & nb
+        lo, hi = self.cell(np.zeros(2)), self.cell(self.size)
+        inside = np.zeros_like(f)
+        inside[max(lo[0], 0):hi[0], max(lo[1], 0):hi[1]] = True
+        return f & inside
+
+    # ------------------------------------------------------------------ global plan
+
+    def plan(self, p: np.ndarray) -> bool:
+        """Choose a frontier cluster and the path to it; False when none is reachable (exploration done)."""
+        c = self.cfg
+        g = self.grid
+        w0 = np.maximum(self.cell(p[:2] - c.window), 0)
+        w1 = np.minimum(self.cell(p[:2] + c.window) + 1, g.shape)
+        for attempt in range(2):
+            sub = g[w0[0]:w1[0], w0[1]:w1[1]]
+            res = self._plan_window(p, sub, w0)
+            if res is not None:
+                self.path, self.goal = res
+                return True
+            w0, w1 = np.zeros(2, int), np.array(g.shape)  # nothing near: search the whole map
+        self.path, self.goal, self.done = None, None, True
+        return False
+
+    def _plan_window(self, p, sub, w0):
+        c = self.cfg
+        clear = ndimage.distance_transform_edt(sub != OCCUPIED) * c.res
+        walk = (sub == FREE) & (clear >= c.clearance)
+        start = self.cell(p[:2]) - w0
+        if not (0 <= start[0] < sub.shape[0] and 0 <= start[1] < sub.shape[1]):
+            return None
+        # the vehicle's own cell may be too close to a wall: let it leave through free cells
+        walk[max(start[0] - 2, 0):start[0] + 3, max(start[1] - 2, 0):start[1] + 3] |= \
+            sub[max(start[0] - 2, 0):start[0] + 3, max(start[1] - 2, 0):start[1] + 3] == FREE
+        fr = self.frontiers()[w0[0]:w0[0] + sub.shape[0], w0[1]:w0[1] + sub.shape[1]]
+        # frontier cells are next to unknown space; reach them through their walkable free neighbours
+        fr_reach = ndimage.binary_dilation(fr, iterations=2) & walk
+        labels, k = ndimage.label(fr, structure=np.ones((3, 3)))
+        if k == 0 or not walk[start[0], start[1]]:
+            return None
+        idx = -np.ones(sub.shape, int)
+        nodes = np.argwhere(walk)
+        idx[walk] = np.arange(len(nodes))
+        rows, cols, wts = [], [], []
+        penalty = 1.0 + 2.0 * np.exp(-(clear - c.clearance) / 0.5)
+        for di, dj in ((1, 0), (0, 1), (1, 1), (1, -1)):
+            a = nodes
+            b = a + (di, dj)
+            ok = (b[:, 0] >= 0) & (b[:, 0] < sub.shape[0]) & (b[:, 1] >= 0) & (b[:, 1] < sub.shape[1])
+            a, b = a[ok], b[ok]
+            ok = walk[b[:, 0], b[:, 1]]
+            a, b = a[ok], b[ok]
+            L = c.res * np.hypot(di, dj) * 0.5 * (penalty[a[:, 0], a[:, 1]] + penalty[b[:, 0], b[:, 1]])
+            rows += [idx[a[:, 0], a[:, 1]]]
+            cols += [idx[b[:, 0], b[:, 1]]]
+            wts += [L]
+        A = coo_matrix((np.concatenate(wts), (np.concatenate(rows), np.concatenate(cols))),
+                       shape=(len(nodes), len(nodes))).tocsr()
+        s = idx[start[0], start[1]]
+        dist, pred = dijkstra(A, directed=False, indices=s, return_predecessors=True)
+        best, best_cost = None, np.inf
+        lab_reach = ndimage.grey_dilation(labels, size=(5, 5)) * fr_reach
+        for lab in range(1, k + 1):
+            size = int((labels == lab).sum())
+            if size < c.min_cluster:
+                continue
+            cells = np.argwhere(lab_reach == lab)
+            if len(cells) == 0:
+                continue
+            d = dist[idx[cells[:, 0], cells[:, 1]]]
+            j = int(np.argmin(d))
+            if not np.isfinite(d[j]):
+                continue
+            cost = d[j] - c.w_size * np.sqrt(size * c.res ** 2)
+            if np.linalg.norm(self.centre(cells[j] + w0) - p[:2]) < 0.5 * c.reached:
+                continue  # already there: the cluster is about to vanish
+            if cost < best_cost:
+                best, best_cost = cells[j], cost
+        if best is None:
+            return None
+        node = idx[best[0], best[1]]
+        chain = []
+        while node >= 0 and node != s:
+            chain.append(nodes[node])
+            node = pred[node]
+        chain.append(nodes[s])
+        pts = self.centre(np.array(chain[::-1]) + w0)
+        pts[0] = p[:2]
+        return _smooth(pts), pts[-1]
+
+    # ------------------------------------------------------------------ local plan
+
+    def velocity(self, p: np.ndarray) -> np.ndarray:
+        """V_des from the look-ahead point on the spline (zero horizontal speed without a path)."""
+        c = self.cfg
+        vz = np.clip(c.k_z * (c.z_fly - p[2]), -1.0, 1.0)
+        if self.path is None:
+            return np.array([0.0, 0.0, vz])
+        d = np.linalg.norm(self.path - p[:2], axis=1)
+        i = int(np.argmin(d))
+        seg = np.linalg.norm(np.diff(self.path[i:], axis=0), axis=1)
+        j = i + int(np.searchsorted(np.cumsum(seg), c.lookahead))
+        target = self.path[min(j, len(self.path) - 1)]
+        v = (target - p[:2]) / c.t_lookahead
+        n = np.linalg.norm(v)
+        if n > V_MAX:
+            v *= V_MAX / n
+        return np.r_[v, vz]
+
+    def reached(self, p: np.ndarray) -> bool:
+        return self.goal is None or np.linalg.norm(p[:2] - self.goal) < self.cfg.reached
+
+
+def _smooth(pts: np.ndarray) -> np.ndarray:
+    """A smoothing spline through the path, resampled every 0.25 m."""
+    if len(pts) < 4:
+        return pts
+    keep = np.r_[True, np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-9]
+    pts = pts[keep][::2] if len(pts) > 8 else pts[keep]
+    if len(pts) < 4:
+        return pts
+    try:
+        tck, _ = splprep([pts[:, 0], pts[:, 1]], s=len(pts) * 0.02, k=3)
+    except Exception:  # degenerate (collinear duplicates): the polyline itself
+        return pts
+    L = np.sum(np.linalg.norm(np.diff(pts, axis=0), axis=1))
+    u = np.linspace(0, 1, max(int(L / 0.25), 4))
+    return np.stack(splev(u, tck), axis=1)
