@@ -175,7 +175,7 @@ def generate(seed: int = 0, small: bool = False) -> Cave:
         if keep.sum() >= 3:
             A.append(pts[:-1][keep[1:]])
             B.append(pts[1:][keep[1:]])
-            R.append(0.5 * (rr[:-1] + rr[1:])[keep[1:]])
+            R.append(rr[1:][keep[1:]])  # each capsule takes its far end's radius: the tip is 0.5 m wide
     # rock protrusions on the main route's walls where it is wide
     for i in range(8, n - 8, 7):
         if radius[i] < 1.6 or rng.uniform() < 0.4:

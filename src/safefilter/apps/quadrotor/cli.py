@@ -10,6 +10,8 @@ from ...cli_args import out_dir, positive_float, report
 
 def cmd_quadrotor(args) -> int:
     """Cave exploration runs: with and without the performance filter (lidar), and restricted FOV."""
+    from dataclasses import replace
+
     from .scenario import RunConfig, run, summary_text
 
     out = out_dir(args.out)
@@ -18,9 +20,9 @@ def cmd_quadrotor(args) -> int:
                      map_every=1 if args.small else 5)
     configs = [base]
     if not args.only_main:
-        configs.append(RunConfig(**{**base.__dict__, "performance": False}))
+        configs.append(replace(base, performance=False))
     if args.fov:
-        configs.append(RunConfig(**{**base.__dict__, "fov": True}))
+        configs.append(replace(base, fov=True))
     results = []
     for i, cfg in enumerate(configs):
         r = run(cfg, progress=not args.quiet, snapshot_times=(5.0, 20.0) if i == 0 else ())

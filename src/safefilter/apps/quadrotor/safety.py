@@ -107,10 +107,9 @@ def _example_points(n: int) -> np.ndarray:
     return 6.0 * d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
-@partial(jax.jit, static_argnames=("cfg",))
-def performance_filter(x, v_des, near, cfg: FilterConfig):
-    """(V_perf, d_star, closest rollout state) of Fig. 30: V_des shaped by the closest point to the backup
-    trajectory (Euler rollout of the same model and backup law; among the ``near`` points)."""
+def backup_rollout(x, near, cfg: FilterConfig):
+    """Positions (steps + 1, 3) of the backup trajectory from x on the velocity model (Euler, step cfg.dt)
+    with the backup law looking at ``near``: what Figs. 28 and 30 draw."""
     steps = int(round(cfg.horizon / cfg.dt))
 
     def body(y, _):
@@ -119,7 +118,14 @@ def performance_filter(x, v_des, near, cfg: FilterConfig):
         return y, y[:3]
 
     _, traj = jax.lax.scan(body, x, None, length=steps)
-    traj = jnp.concatenate([x[None, :3], traj])
+    return jnp.concatenate([x[None, :3], traj])
+
+
+@partial(jax.jit, static_argnames=("cfg",))
+def performance_filter(x, v_des, near, cfg: FilterConfig):
+    """(V_perf, d_star, closest rollout position) of Fig. 30: V_des shaped by the closest point to the backup
+    trajectory (backup_rollout; among the ``near`` points)."""
+    traj = backup_rollout(x, near, cfg)
     D = jnp.sum((traj[:, None, :] - near[None]) ** 2, axis=-1)  # (steps + 1, K)
     k = jnp.argmin(D)
     i, j = k // near.shape[0], k % near.shape[0]

@@ -1,0 +1,111 @@
+"""Quadrotor cave exploration (issue #14): filter-call latency over a real lidar scan, and the parts of a step.
+
+    taskset -c 0 .venv/bin/python benchmarks/quadrotor.py [--calls 300] [--sim 10]
+
+The blending filter (66)-(67) over the point-cloud set (65) on the velocity
+model, T = 1 s, dt = 0.01 (101 constraint times), with the cloud of one
+360-degree scan (5762 points) in the small cave, and, as the baseline in the
+same run, the same filter over a 500-point subsample of that scan. Each call
+is timed from NumPy in to NumPy out (``filt(x, u, params=...)``) at states
+along the corridor with random commands; the points and the 64 nearest
+points change every call (per-call parameters, no recompile). Also timed: the
+performance filter (Fig. 30), one lidar scan (sphere tracing), the k-d tree
+build, one OctoMap insertion, one cascade + rigid-body step; and the
+simulated-to-wall-clock ratio of ``--sim`` seconds of the small scenario.
+Prints markdown.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import safefilter as sf  # noqa: F401  (applies the XLA CPU option before JAX initialises)
+
+import numpy as np  # noqa: E402
+
+from safefilter.apps.quadrotor import safety as S  # noqa: E402
+from safefilter.apps.quadrotor.cave import generate  # noqa: E402
+from safefilter.apps.quadrotor.lidar import Scanner, lidar  # noqa: E402
+from safefilter.apps.quadrotor.mapping import OctoMapper  # noqa: E402
+from safefilter.apps.quadrotor.scenario import RunConfig, run  # noqa: E402
+from safefilter.apps.quadrotor.vehicle import QuadParams, controller, hover, plant_step  # noqa: E402
+
+
+def median_us(fn, calls: int) -> float:
+    ts = np.empty(calls)
+    for i in range(calls):
+        t0 = time.perf_counter()
+        fn(i)
+        ts[i] = time.perf_counter() - t0
+    return float(np.median(ts)) * 1e6
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--calls", type=int, default=300)
+    ap.add_argument("--sim", type=float, default=10.0)
+    a = ap.parse_args()
+    cave = generate(0, small=True)
+    scanner = Scanner(cave, lidar())
+    cfg = S.FilterConfig()
+    rng = np.random.default_rng(0)
+    p0 = cave.start + np.array([3.0, 0.0, 0.0])
+    pts, hit = scanner(p0)
+    X = np.c_[p0 + rng.uniform(-0.5, 0.5, (a.calls + 20, 3)), rng.uniform(-3, 3, (a.calls + 20, 3))]
+    U = rng.uniform(-4, 4, (a.calls + 20, 3))
+    rows = []
+    for n in (500, len(pts)):
+        cloud = pts[rng.choice(len(pts), n, replace=False)] if n < len(pts) else pts
+        t0 = time.perf_counter()
+        filt = S.make_filter(cfg, n)
+        build = time.perf_counter() - t0
+        nn = S.NearestPoints(cloud, cfg.near)
+        near = [nn(x[:3]) for x in X]
+        shift = [cloud + 0.01 * rng.normal(size=cloud.shape) for _ in range(8)]  # new clouds: no recompile
+        t0 = time.perf_counter()
+        filt(X[0], U[0], params={"points": cloud, "near": near[0]})
+        first = time.perf_counter() - t0
+        for i in range(20):
+            filt(X[i], U[i], params={"points": shift[i % 8], "near": near[i]})
+        w = []
+
+        def call(i):
+            u, info = filt(X[i + 20], U[i + 20], params={"points": shift[i % 8], "near": near[i + 20]})
+            w.append(float(info.extra.weight))
+
+        us = median_us(call, a.calls)
+        rows.append((f"blending filter, {n} points", us, f"build {build:.1f} s, first call {first:.1f} s, "
+                     f"mean backup weight {np.mean(w):.3f}"))
+    near0 = S.NearestPoints(pts, cfg.near)(p0)
+    S.performance_filter(X[0], U[0], near0, cfg)
+    rows.append(("performance filter (Fig. 30)", median_us(
+        lambda i: np.asarray(S.performance_filter(X[i], U[i], near0, cfg)[0]), a.calls), "64 nearest points"))
+    scanner(p0 + 0.1)
+    rows.append(("lidar scan (5762 rays)", median_us(lambda i: scanner(p0 + 0.01 * (i % 10)), 50), "10 Hz"))
+    rows.append(("k-d tree of a scan", median_us(lambda i: S.NearestPoints(pts, cfg.near), 50), "10 Hz"))
+    mapper = OctoMapper(0.25)
+    rows.append(("OctoMap insertion of a scan", median_us(lambda i: mapper.insert(pts, p0, 15.0), 30), ""))
+    q, s = QuadParams(), hover(p0)
+
+    def ctrl(i):
+        nonlocal s
+        f, tau = controller(s, np.array([1.0, 0.0, 0.0]), 0.0, 1 / 300, q)
+        s = plant_step(s, f, tau, 1 / 300, q)
+
+    rows.append(("cascade PID + rigid body step", median_us(ctrl, a.calls), "300 Hz"))
+    r = run(RunConfig(small=True, max_time=a.sim), progress=False)
+    import jax
+
+    print(f"Quadrotor (issue #14), one core, JAX {jax.__version__}; {a.calls} calls each; command: "
+          "`taskset -c 0 .venv/bin/python benchmarks/quadrotor.py`\n")
+    print("| what | median us | rate Hz | note |\n|---|---|---|---|")
+    for name, us, note in rows:
+        print(f"| {name} | {us:.0f} | {1e6 / us:.0f} | {note} |")
+    m = r.metrics
+    print(f"\nSmall cave, {a.sim:g} s of flight (filter at 300 Hz, lidar 10 Hz, OctoMap every scan): wall "
+          f"{m['wall s']:.1f} s, simulated/wall {m['sim/wall']:.2f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,163 @@
+"""The quadrotor cave app (issue #14, paper Sec. VII-D): cave SDF, ray-cast sensing, cascade vs velocity
+model, backup law, performance filter, blending over a changing cloud, OctoMap, planner, a short flight."""
+
+import numpy as np
+import pytest
+
+import safefilter as sf  # noqa: F401
+from safefilter.apps.quadrotor import safety as S
+from safefilter.apps.quadrotor.cave import generate, sdf_local
+from safefilter.apps.quadrotor.lidar import Scanner, depth_camera, lidar
+from safefilter.apps.quadrotor.mapping import FREE, OCCUPIED, UNKNOWN, OctoMapper, envelope_points, frontier_mask
+from safefilter.apps.quadrotor.scenario import RunConfig, run
+from safefilter.apps.quadrotor.vehicle import QuadParams, controller, hover, plant_step
+
+CFG = S.FilterConfig()
+
+
+@pytest.fixture(scope="module")
+def cave():
+    return generate(0, small=True)
+
+
+@pytest.fixture(scope="module")
+def scan(cave):
+    sc = Scanner(cave, lidar())
+    p = cave.start + np.array([3.0, 0.2, 0.0])
+    pts, hit = sc(p)
+    return p, pts, hit
+
+
+@pytest.fixture(scope="module")
+def filt(scan):
+    return S.make_filter(CFG, len(scan[1]))
+
+
+def test_cave_seeded_with_entrance_and_narrowings(cave):
+    again = generate(0, small=True)
+    assert np.array_equal(cave.a, again.a) and np.array_equal(cave.r, again.r)
+    assert not np.array_equal(generate(1, small=True).a, cave.a)
+    assert cave.sdf(cave.start[None])[0] > 0.5  # a free start at the entrance
+    assert 2 * cave.r.min() <= 0.55  # pockets taper to ~0.5 m wide
+    assert cave.height == 3.0
+
+
+def test_sdf_is_a_lower_bound_on_the_distance_to_solid(cave):
+    """sdf(p) > 0 in free space and no solid point lies within sdf(p) of p (sampled)."""
+    rng = np.random.default_rng(0)
+    P = np.c_[rng.uniform(0, cave.size[0], 4000), rng.uniform(0, cave.size[1], 4000), rng.uniform(0, 3, 4000)]
+    d = cave.sdf(P)
+    free = P[d > 0.05][:200]
+    for p, dp in zip(free, cave.sdf(free)):
+        u = rng.normal(size=(64, 3))
+        u /= np.linalg.norm(u, axis=1, keepdims=True)
+        inside_ball = p + 0.999 * dp * u * rng.uniform(0, 1, (64, 1)) ** (1 / 3)
+        assert np.all(cave.sdf(inside_ball) > -1e-9)
+    # the local evaluation with all capsules agrees with the k-d tree selection
+    assert np.allclose(sdf_local(P[:300], cave.a, cave.b, cave.r, cave.rocks, cave.height), d[:300])
+
+
+@pytest.mark.parametrize("sensor", [lidar(), depth_camera()], ids=["lidar", "depth"])
+def test_rays_end_on_the_surface_or_at_max_range_through_free_space(cave, sensor):
+    sc = Scanner(cave, sensor)
+    p = cave.start + np.array([3.0, 0.2, 0.0])
+    pts, hit = sc(p, 0.4)
+    assert pts.shape == (sensor.count, 3) and hit.any()
+    r = np.linalg.norm(pts - p, axis=1)
+    assert np.all(r <= sensor.max_range + 1e-9)
+    assert np.allclose(r[~hit], sensor.max_range)
+    assert np.all(np.abs(cave.sdf(pts[hit])) < 2e-3)  # on the surface
+    seg = p + np.linspace(0, 1, 40)[:, None, None] * (pts - p)[None]
+    assert cave.sdf(seg.reshape(-1, 3)).min() > -1e-6  # every segment to a point is free
+
+
+def test_cascade_tracks_velocity_like_the_first_order_model():
+    """The closed cascade (rigid body) follows a 2 m/s step close to v' = (V - v) / tau_v (the filter's model)."""
+    q = QuadParams()
+    s = hover(np.zeros(3))
+    dt, V = 1 / 300, np.array([2.0, -1.0, 0.5])
+    vs = []
+    for _ in range(450):
+        f, tau = controller(s, V, 0.0, dt, q)
+        s = plant_step(s, f, tau, dt, q)
+        vs.append(s.v.copy())
+    vs = np.array(vs)
+    t = dt * np.arange(1, 451)
+    model = V * (1 - np.exp(-t / CFG.tau_v))[:, None]
+    assert np.abs(vs[-1] - V).max() < 0.1  # the integral overshoots by ~3%
+    assert np.abs(vs - model).max() < 0.6  # mismatch: attitude lag (measured in docs/quadrotor.md)
+    assert np.linalg.norm(s.p - np.trapezoid(model, t, axis=0)) < 0.5
+
+
+def test_backup_law_fig29():
+    """Zero beyond the soft margin; between the margins pointed away from the points, below v_away."""
+    wall = np.c_[np.full(50, 2.0), np.linspace(-2, 2, 50), np.full(50, 1.5)]
+    far = np.asarray(S.backup_velocity(np.array([0.0, 0, 1.5, 0, 0, 0]), wall, CFG))
+    assert np.allclose(far, 0.0)
+    near = np.asarray(S.backup_velocity(np.array([1.5, 0, 1.5, 0, 0, 0]), wall, CFG))
+    assert near[0] < -0.1 and abs(near[1]) < 1e-6 and np.linalg.norm(near) < CFG.v_away
+
+
+def test_filter_new_cloud_every_call_and_stops_at_a_wall(filt, scan):
+    """A changing cloud costs no recompile; heading at a close wall the output is (nearly) the backup law."""
+    p, pts, _ = scan
+    nn = S.NearestPoints(pts, CFG.near)
+    x = np.r_[p, 1.0, 0.0, 0.0]
+    u, info = filt(x, np.array([3.0, 0, 0]), params={"points": pts, "near": nn(p)})
+    assert np.all(np.isfinite(u)) and not info.fell_back
+    size = filt.step._cache_size() if hasattr(filt.step, "_cache_size") else None
+    moved = pts + 0.05
+    u2, _ = filt(x, np.array([3.0, 0, 0]), params={"points": moved, "near": nn(p)})
+    if size is not None:
+        assert filt.step._cache_size() == size
+    # a wall of points 0.5 m ahead: approaching at 3 m/s is outside the SBI -> u = u_b exactly
+    wall = np.c_[np.full(len(pts), p[0] + 0.5), p[1] + np.linspace(-3, 3, len(pts)), np.full(len(pts), p[2])]
+    near = S.NearestPoints(wall, CFG.near)(p)
+    u3, info3 = filt(np.r_[p, 3.0, 0, 0], np.array([4.0, 0, 0]), params={"points": wall, "near": near})
+    assert float(info3.extra.weight) == 1.0
+    assert np.allclose(u3, np.asarray(S.backup_velocity(np.r_[p, 3.0, 0, 0], near, CFG)))
+    # far from the wall the command passes almost unchanged (weight exp(-3 h / delta) small)
+    u4, info4 = filt(np.r_[p - [6, 0, 0], 0, 0, 0], np.array([1.0, 0, 0]), params={"points": wall, "near": near})
+    assert float(info4.extra.weight) < 0.01 and np.allclose(u4, [1.0, 0, 0], atol=0.02)
+
+
+def test_performance_filter_fig30():
+    """Approach speed towards the closest point to the backup trajectory is cut; tangential motion kept."""
+    wall = np.c_[np.full(80, 2.0), np.linspace(-4, 4, 80), np.full(80, 1.5)]
+    x = np.array([0.5, 0.0, 1.5, 2.0, 0.0, 0.0])
+    vp, d_star, _ = S.performance_filter(x, np.array([4.0, 3.0, 0.0]), wall, CFG)
+    vp = np.asarray(vp)
+    assert float(d_star) < 1.5 - 2.0 * CFG.tau_v * 0.9  # the closest point is seen along the backup trajectory
+    assert vp[0] < 2.5 and abs(vp[1] - 3.0) < 0.2  # (the closest of the discrete points is slightly aside)
+    vfar, _, _ = S.performance_filter(np.array([-10.0, 0, 1.5, 0, 0, 0]), np.array([4.0, 3.0, 0.0]), wall, CFG)
+    assert np.allclose(vfar, [4.0, 3.0, 0.0])
+
+
+def test_octomap_free_occupied_unknown_and_envelope(cave, scan):
+    p, pts, hit = scan
+    m = OctoMapper(0.25)
+    m.insert(pts, p, 15.0)
+    g, origin = m.grid(p - 4, p + 4)
+    k = np.floor((p - origin) / 0.25).astype(int)
+    assert g[tuple(k)] == FREE
+    hits = pts[hit & (np.linalg.norm(pts - p, axis=1) < 3.5)]
+    kk = np.floor((hits - origin) / 0.25).astype(int)
+    assert np.mean(g[kk[:, 0], kk[:, 1], kk[:, 2]] == OCCUPIED) > 0.9
+    assert (g == UNKNOWN).any()
+    f = frontier_mask(g)
+    assert f.any() and np.all(g[f] == FREE)
+    env = envelope_points(m, p.copy(), np.array([4.0, 4.0, 2.0]), 500)
+    assert env.shape == (500, 3) and np.min(np.linalg.norm(env - p, axis=1)) > 0.2
+
+
+def test_small_flight_explores_without_collision():
+    """20 s of the small cave: no collision with the true surface, clearance to the cloud >= Delta_h, the
+    planner keeps exploring (>= 35% of the free volume mapped)."""
+    r = run(RunConfig(small=True, max_time=20.0, filter_rate=100.0), progress=False)
+    m = r.metrics
+    assert m["min distance to cave surface m"] > 0.0
+    assert m["min distance to points m"] >= CFG.delta_h * 0.95
+    assert m["explored fraction"] >= 0.35
+    assert m["mean actual speed m/s"] > 1.0
+    assert m["fallbacks"] == 0
+    assert np.all(np.isfinite(r.v_safe)) and np.all(np.abs(r.v_safe[:, :2]) <= S.V_MAX + 1e-9)
