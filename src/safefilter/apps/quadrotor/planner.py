@@ -34,7 +34,7 @@ from .safety import V_MAX
 
 @dataclass(frozen=True)
 class PlannerConfig:
-    """Grid resolution (m), window half-size (m), clearance (m), goal weights, look-ahead."""
+    """Grid resolution (m), window half-size (m), clearance (m), goal weights and hysteresis (m), look-ahead."""
 
     res: float = 0.25
     window: float = 45.0
@@ -46,6 +46,7 @@ class PlannerConfig:
     z_fly: float = 1.5
     k_z: float = 1.5
     reached: float = 1.5
+    hysteresis: float = 8.0
 
 
 class Planner:
@@ -167,6 +168,8 @@ class Planner:
             if not np.isfinite(d[j]):
                 continue
             cost = d[j] - c.w_size * np.sqrt(size * c.res ** 2)
+            if self.goal is not None and np.min(np.linalg.norm(self.centre(cells + w0) - self.goal, axis=1)) < 2.0:
+                cost -= c.hysteresis  # keep the current goal unless another is clearly better
             if np.linalg.norm(self.centre(cells[j] + w0) - p[:2]) < 0.5 * c.reached:
                 continue  # already there: the cluster is about to vanish
             if cost < best_cost:
