@@ -64,9 +64,10 @@ def depth_camera(width: int = 96, height: int = 64, hfov_deg: float = 87.0, vfov
 
 
 @partial(jax.jit, static_argnames=("iterations",))
-def _march2d(origin, dirs, a, b, r, rocks, max_range, iterations: int = 384):
-    """2-D ray lengths (M,) in the cave's plan view: march on the plan-view distance (the capsule and rock
-    terms of the sdf) until within HIT_TOL of a wall or at max_range."""
+def _march2d(origin, dirs, a, b, r, rocks, max_range, iterations: int = 2048):
+    """(2-D ray lengths (M,), converged (M,)) in the cave's plan view: march on the plan-view distance (the
+    capsule and rock terms of the sdf) until within HIT_TOL of a wall or at max_range (grazing rays may stop
+    short after ``iterations``: not converged)."""
     P0 = jnp.r_[origin, 0.0]
 
     def body(carry):
@@ -78,7 +79,8 @@ def _march2d(origin, dirs, a, b, r, rocks, max_range, iterations: int = 384):
 
     _, t, _ = jax.lax.while_loop(lambda c: (c[0] < iterations) & c[2], body,
                                  (0, jnp.zeros(dirs.shape[0]), jnp.array(True)))
-    return t
+    q = P0 + jnp.c_[t[:, None] * dirs, jnp.full((dirs.shape[0], 1), 1.0)]
+    return t, (sdf_local(q, a, b, r, rocks, jnp.inf, xp=jnp) <= HIT_TOL) | (t >= max_range)
 
 
 def _pad(n: int) -> int:
@@ -105,7 +107,8 @@ class Scanner:
         self._az, self._inv = np.unique(az, return_inverse=True)
 
     def __call__(self, position: np.ndarray, yaw: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-        """(points (N, 3) in the world frame, hit (N,) bool: True on the surface, False at max range)."""
+        """(points (N, 3) in the world frame, hit (N,) bool: True on the surface, False at max range or where
+        the march stopped short of the surface (``last_converged`` False: a free point, not an obstacle)."""
         position = np.asarray(position, float)
         cave, R = self.cave, self.sensor.max_range
         idx = np.asarray(self._tree.query_ball_point(position[:2], self._reach), int)
@@ -118,15 +121,18 @@ class Scanner:
         rk = np.r_[rk, np.repeat(rk[:1], _pad(len(rk)) - len(rk), axis=0)]
         az = self._az + yaw
         dirs2 = np.c_[np.cos(az), np.sin(az)]
-        t2 = np.asarray(_march2d(jnp.asarray(position[:2]), jnp.asarray(dirs2), jnp.asarray(cave.a[sel]),
+        t2, ok2 = (np.asarray(v) for v in _march2d(jnp.asarray(position[:2]), jnp.asarray(dirs2), jnp.asarray(cave.a[sel]),
                                  jnp.asarray(cave.b[sel]), jnp.asarray(cave.r[sel]), jnp.asarray(rk), R))
         c, dz = self._c, self._dz
+        ok = ok2[self._inv] | (c <= 1e-9)
         with np.errstate(divide="ignore", invalid="ignore"):
             t_wall = np.where(c > 1e-9, t2[self._inv] / c, np.inf)
             t_wall = np.where((c > 1e-9) & (t2[self._inv] >= R), np.inf, t_wall)  # the plan-view ray saw nothing
             t_slab = np.where(dz > 1e-12, (cave.height - position[2]) / dz,
                               np.where(dz < -1e-12, position[2] / -dz, np.inf))
         t = np.minimum(np.minimum(t_wall, t_slab), R)
+        ok = ok | (t_slab <= t_wall)  # ended on the floor or ceiling (exact)
         ca, sa = np.cos(yaw), np.sin(yaw)
         d = self.sensor.directions @ np.array([[ca, -sa, 0], [sa, ca, 0], [0, 0, 1.0]]).T
-        return position + t[:, None] * d, t < R - 1e-9
+        self.last_converged = ok
+        return position + t[:, None] * d, (t < R - 1e-9) & ok

@@ -38,7 +38,7 @@ class PlannerConfig:
 
     res: float = 0.25
     window: float = 45.0
-    clearance: float = 0.45
+    clearance: float = 0.3
     min_cluster: int = 6
     w_size: float = 3.0
     lookahead: float = 4.0
@@ -62,6 +62,8 @@ class Planner:
         self.path = None  # (M, 2) smoothed path
         self.goal = None
         self.done = False
+        self.visited: list = []  # goals reached so far
+        self.fails = 0
 
     # ------------------------------------------------------------------ map
 
@@ -113,9 +115,12 @@ class Planner:
             res = self._plan_window(p, sub, w0)
             if res is not None:
                 self.path, self.goal = res
+                self.fails = 0
                 return True
             w0, w1 = np.zeros(2, int), np.array(g.shape)  # nothing near: search the whole map
-        self.path, self.goal, self.done = None, None, True
+        self.fails += 1
+        self.path, self.goal = None, None
+        self.done = self.fails >= 3  # three plans in a row found nothing: explored
         return False
 
     def _plan_window(self, p, sub, w0):
@@ -161,6 +166,10 @@ class Planner:
             if size < c.min_cluster:
                 continue
             cells = np.argwhere(lab_reach == lab)
+            if self.visited and len(cells):  # goals reached before that stayed frontier: not again
+                near_visited = np.min(np.linalg.norm(self.centre(cells + w0)[:, None] - np.array(self.visited)[None],
+                                                     axis=2), axis=1) < 1.0
+                cells = cells[~near_visited]
             if len(cells) == 0:
                 continue
             d = dist[idx[cells[:, 0], cells[:, 1]]]
@@ -170,7 +179,8 @@ class Planner:
             cost = d[j] - c.w_size * np.sqrt(size * c.res ** 2)
             if self.goal is not None and np.min(np.linalg.norm(self.centre(cells + w0) - self.goal, axis=1)) < 2.0:
                 cost -= c.hysteresis  # keep the current goal unless another is clearly better
-            if np.linalg.norm(self.centre(cells[j] + w0) - p[:2]) < 0.5 * c.reached:
+            goal = self.centre(cells[j] + w0)
+            if np.linalg.norm(goal - p[:2]) < 0.5 * c.reached:
                 continue  # already there: the cluster is about to vanish
             if cost < best_cost:
                 best, best_cost = cells[j], cost
@@ -206,7 +216,13 @@ class Planner:
         return np.r_[v, vz]
 
     def reached(self, p: np.ndarray) -> bool:
-        return self.goal is None or np.linalg.norm(p[:2] - self.goal) < self.cfg.reached
+        """Whether p is at the goal (then remembered: a frontier still there later is not chosen again)."""
+        if self.goal is None:
+            return True
+        at = bool(np.linalg.norm(p[:2] - self.goal) < self.cfg.reached)
+        if at and (not self.visited or np.linalg.norm(self.visited[-1] - self.goal) > 1e-9):
+            self.visited.append(self.goal.copy())
+        return at
 
 
 def _smooth(pts: np.ndarray) -> np.ndarray:

@@ -40,6 +40,8 @@ class RunConfig:
     envelope_points: int = 4000
     bubble: float = 1.2
     log_every: int = 3
+    coverage_every: float | None = None  # s between explored-fraction evaluations; default 5 (small) / 60 (full)
+    checkpoint: str | None = None  # a JSON file rewritten at every coverage evaluation (progress of long runs)
     filter: FilterConfig = field(default_factory=FilterConfig)
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     quad: QuadParams = field(default_factory=QuadParams)
@@ -66,25 +68,31 @@ class RunResult:
     d_points: np.ndarray
     sdf: np.ndarray
     metrics: dict
+    coverage: list = field(default_factory=list)
     map_grid: np.ndarray | None = None
     map_origin: np.ndarray | None = None
     snapshots: list = field(default_factory=list)
 
 
-def explored_fraction(mapper: OctoMapper, cave: Cave, res: float = 0.5) -> float:
-    """Fraction of the cave's free volume (inside the box; a res-grid at 4 heights) that the map holds as
-    FREE or OCCUPIED (known)."""
-    g, origin = mapper.grid(np.array([0.0, 0.0, 0.0]), np.r_[cave.size, cave.height])
+def free_points(cave: Cave, res: float = 0.5) -> np.ndarray:
+    """Centres of a res-grid over the box at 4 heights that lie in the cave's free space (the volume measure)."""
     xs = np.arange(res / 2, cave.size[0], res)
     ys = np.arange(res / 2, cave.size[1], res)
     zs = (np.arange(4) + 0.5) * cave.height / 4
     X, Y, Z = np.meshgrid(xs, ys, zs, indexing="ij")
     P = np.stack([X, Y, Z], -1).reshape(-1, 3)
-    free = cave.sdf(P) > 0
-    k = np.floor((P[free] - origin) / mapper.res).astype(int)
-    k = np.clip(k, 0, np.array(g.shape) - 1)
-    known = np.isin(g[k[:, 0], k[:, 1], k[:, 2]], (FREE, OCCUPIED))
-    return float(known.mean()) if free.any() else 0.0
+    return P[cave.sdf(P) > 0]
+
+
+def explored_fraction(mapper: OctoMapper, cave: Cave, free: np.ndarray | None = None) -> float:
+    """Fraction of the cave's free volume (``free``: free_points(cave)) that the map holds as FREE or
+    OCCUPIED (known)."""
+    free = free_points(cave) if free is None else free
+    if len(free) == 0:
+        return 0.0
+    g, origin = mapper.grid(np.array([0.0, 0.0, 0.0]), np.r_[cave.size, cave.height])
+    k = np.clip(np.floor((free - origin) / mapper.res).astype(int), 0, np.array(g.shape) - 1)
+    return float(np.isin(g[k[:, 0], k[:, 1], k[:, 2]], (FREE, OCCUPIED)).mean())
 
 
 def run(cfg: RunConfig = RunConfig(), progress: bool = True, snapshot_times=()) -> RunResult:
@@ -130,6 +138,9 @@ def run(cfg: RunConfig = RunConfig(), progress: bool = True, snapshot_times=()) 
                    f"{' fov' if cfg.fov else ''}")
     li = 0
     k = 0
+    cov_every = int(round((cfg.coverage_every or (5.0 if cfg.small else 60.0)) / dt))
+    coverage = []
+    free = free_points(cave)
     last_plan = -10 ** 9
     for k in range(steps):
         t = k * dt
@@ -138,7 +149,8 @@ def run(cfg: RunConfig = RunConfig(), progress: bool = True, snapshot_times=()) 
             pts, hit = scanner(s.p, s.yaw if cfg.fov else 0.0)
             counts["scans"] += 1
             if counts["scans"] % cfg.map_every == 0 or cfg.fov:
-                mapper.insert(pts, s.p, sensor.max_range)
+                seen = hit | (np.linalg.norm(pts - s.p, axis=1) >= sensor.max_range - 1e-6)
+                mapper.insert(pts[seen], s.p, sensor.max_range)  # rays that stopped short are left out
             if cfg.fov:
                 half = np.array([sensor.max_range, sensor.max_range, 3.0])
                 cloud = envelope_points(mapper, s.p.copy(), half, n_cloud, z_range=(-0.5, cave.height + 0.5))
@@ -195,6 +207,15 @@ def run(cfg: RunConfig = RunConfig(), progress: bool = True, snapshot_times=()) 
             li += 1
         if bar is not None and k % int(cfg.control_rate) == 0:
             bar.update(1)
+        if k % cov_every == cov_every - 1:
+            coverage.append((t, explored_fraction(mapper, cave, free)))
+            if cfg.checkpoint:
+                import json
+
+                from pathlib import Path
+
+                Path(cfg.checkpoint).write_text(json.dumps(
+                    {"t": t, "wall s": time.perf_counter() - wall0, "coverage": coverage, **counts}, indent=1))
         if planner.done and np.linalg.norm(s.v) < 0.2:
             break
     if bar is not None:
@@ -204,12 +225,15 @@ def run(cfg: RunConfig = RunConfig(), progress: bool = True, snapshot_times=()) 
     logs = {key: val[:li] for key, val in {**L, **L1}.items()}
     sdf = cave.sdf(logs["p"])
     g, origin = mapper.grid(np.r_[-2.0, -2.0, 0.0], np.r_[cave.size + 2.0, cave.height])
-    metrics = _metrics(cfg, logs, sdf, counts, flight, wall, done_time, explored_fraction(mapper, cave))
+    coverage.append((flight, explored_fraction(mapper, cave, free)))
+    metrics = _metrics(cfg, logs, sdf, counts, flight, wall, done_time, coverage)
     return RunResult(cfg, cave, logs["t"], logs["p"], logs["v"], logs["v_des"], logs["v_perf"], logs["v_safe"],
-                     logs["weight"], logs["h"], logs["d_points"], sdf, metrics, g, origin, snaps)
+                     logs["weight"], logs["h"], logs["d_points"], sdf, metrics, coverage, g, origin, snaps)
 
 
-def _metrics(cfg, logs, sdf, counts, flight, wall, done_time, explored) -> dict:
+def _metrics(cfg, logs, sdf, counts, flight, wall, done_time, coverage) -> dict:
+    explored = coverage[-1][1]
+    t90 = next((tc for tc, f in coverage if f >= 0.9), None)
     t = logs["t"]
     dts = np.diff(t)
     vs = logs["v_safe"]
@@ -223,6 +247,7 @@ def _metrics(cfg, logs, sdf, counts, flight, wall, done_time, explored) -> dict:
         "flight time s": float(flight),
         "exploration done at s": None if done_time is None else float(done_time),
         "explored fraction": float(explored),
+        "time to 90% explored s": None if t90 is None else float(t90),
         "mean commanded speed m/s": float(np.mean(np.linalg.norm(logs["v_des"], axis=1))),
         "mean actual speed m/s": float(np.mean(np.linalg.norm(logs["v"], axis=1))),
         "min distance to cave surface m": float(np.min(sdf)),
@@ -262,4 +287,4 @@ def config_dict(cfg: RunConfig) -> dict:
     return asdict(cfg)
 
 
-__all__ = ["RunConfig", "RunResult", "run", "summary_text", "explored_fraction", "config_dict", "replace"]
+__all__ = ["RunConfig", "RunResult", "run", "summary_text", "explored_fraction", "free_points", "config_dict", "replace"]
