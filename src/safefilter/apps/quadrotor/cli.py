@@ -23,15 +23,21 @@ def cmd_quadrotor(args) -> int:
         configs.append(replace(base, performance=False))
     if args.fov:
         configs.append(replace(base, fov=True))
+    labels = ["lidar"] + ([] if args.only_main else ["lidar_noperf"]) + (["fov"] if args.fov else [])
+    fig_dir = out_dir(args.figures_dir) if args.figures_dir else out
     results = []
-    for i, cfg in enumerate(configs):
-        r = run(cfg, progress=not args.quiet, snapshot_times=(5.0, 20.0) if i == 0 else ())
+    for label, cfg in zip(labels, configs):
+        r = run(cfg, progress=not args.quiet, snapshot_times=(4.0, 12.0, 25.0) if cfg.fov else ())
         results.append(r)
-        (out / f"run{i + 1}.json").write_text(json.dumps(r.metrics, indent=1))
+        (out / f"{label}.json").write_text(json.dumps({"coverage": r.coverage, **r.metrics}, indent=1))
         if args.figures:
             from .figures import run_figures
 
-            run_figures(r, out, prefix=f"run{i + 1}_")
+            run_figures(r, fig_dir, prefix=f"quadrotor_{'small_' if args.small else ''}{label}_")
+    if args.figures:
+        from .figures import backup_near_wall
+
+        backup_near_wall(fig_dir / "quadrotor_backup_near_wall.png")
     return report(out, summary_text(results))
 
 
@@ -44,6 +50,7 @@ def _configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--filter-rate", type=positive_float, default=None,
                    help="safety-filter rate, Hz (default 300 small, 100 full)")
     p.add_argument("--figures", action="store_true", help="write PNG figures of each run")
+    p.add_argument("--figures-dir", default=None, help="folder of the figures (default: --out)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_quadrotor)

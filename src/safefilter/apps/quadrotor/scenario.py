@@ -154,6 +154,9 @@ def run(cfg: RunConfig = RunConfig(), progress: bool = True, snapshot_times=()) 
             if cfg.fov:
                 half = np.array([sensor.max_range, sensor.max_range, 3.0])
                 cloud = envelope_points(mapper, s.p.copy(), half, n_cloud, z_range=(-0.5, cave.height + 0.5))
+                # the envelope keeps the n_cloud points nearest the vehicle: it must reach past the rollout
+                counts["envelope_radius_min"] = min(counts.get("envelope_radius_min", np.inf),
+                                                    float(np.max(np.linalg.norm(cloud - s.p, axis=1))))
             else:
                 cloud = pts
             near_fn = NearestPoints(cloud, fc.near)
@@ -260,6 +263,7 @@ def _metrics(cfg, logs, sdf, counts, flight, wall, done_time, coverage) -> dict:
         "infeasible calls": counts["infeasible_calls"],
         "infeasible after a scan": counts["infeasible_after_scan"],
         "fallbacks": counts["fallback"],
+        "envelope radius min m": counts.get("envelope_radius_min"),
         "scans": counts["scans"],
         "plans": counts["plans"],
         "wall s": float(wall),
