@@ -18,6 +18,7 @@ nav:
   - Gymnasium safety wrapper: gym.md
   - Segway (Sec. VII-A): segway.md
   - Exoskeleton guides (Sec. VII-C): exoskeleton.md
+  - Quadrotor cave exploration (Sec. VII-D): quadrotor.md
   - Optimal backup (Sec. V): optimal.md
   - Figure gallery: gallery.md
   - API reference:

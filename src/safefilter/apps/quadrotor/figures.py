@@ -32,7 +32,8 @@ def top_view(r: RunResult, path: Path) -> Path:
         rgba[sl == FREE] = (1.0, 0.85, 0.1, 0.45)
         band = g[:, :, max(k - 2, 0):k + 3]  # walls at flight height (floor and ceiling hits left out)
         rgba[(band == OCCUPIED).any(axis=2)] = (0.8, 0.1, 0.1, 0.9)
-        ext = [r.map_origin[0], r.map_origin[0] + g.shape[0] * 0.25, r.map_origin[1], r.map_origin[1] + g.shape[1] * 0.25]
+        x0, y0 = r.map_origin[0], r.map_origin[1]
+        ext = [x0, x0 + g.shape[0] * 0.25, y0, y0 + g.shape[1] * 0.25]
         ax.imshow(np.transpose(rgba, (1, 0, 2)), origin="lower", extent=ext, interpolation="nearest")
     sp = np.linalg.norm(r.v, axis=1)
     sc = ax.scatter(r.p[:, 0], r.p[:, 1], c=sp, s=1, cmap="viridis", vmin=0, vmax=5)

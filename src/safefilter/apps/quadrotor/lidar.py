@@ -121,8 +121,8 @@ class Scanner:
         rk = np.r_[rk, np.repeat(rk[:1], _pad(len(rk)) - len(rk), axis=0)]
         az = self._az + yaw
         dirs2 = np.c_[np.cos(az), np.sin(az)]
-        t2, ok2 = (np.asarray(v) for v in _march2d(jnp.asarray(position[:2]), jnp.asarray(dirs2), jnp.asarray(cave.a[sel]),
-                                 jnp.asarray(cave.b[sel]), jnp.asarray(cave.r[sel]), jnp.asarray(rk), R))
+        args = (position[:2], dirs2, cave.a[sel], cave.b[sel], cave.r[sel], rk)
+        t2, ok2 = (np.asarray(v) for v in _march2d(*(jnp.asarray(v) for v in args), R))
         c, dz = self._c, self._dz
         ok = ok2[self._inv] | (c <= 1e-9)
         with np.errstate(divide="ignore", invalid="ignore"):

@@ -11,7 +11,7 @@ the goal is reached. Perfect state estimation (as in the paper).
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
@@ -291,4 +291,4 @@ def config_dict(cfg: RunConfig) -> dict:
     return asdict(cfg)
 
 
-__all__ = ["RunConfig", "RunResult", "run", "summary_text", "explored_fraction", "free_points", "config_dict", "replace"]
+__all__ = ["RunConfig", "RunResult", "run", "summary_text", "explored_fraction", "free_points", "config_dict"]
