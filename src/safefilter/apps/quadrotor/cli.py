@@ -17,7 +17,7 @@ def cmd_quadrotor(args) -> int:
     out = out_dir(args.out)
     base = RunConfig(small=args.small, seed=args.seed, max_time=args.max_time,
                      filter_rate=args.filter_rate if args.filter_rate else (300.0 if args.small else 100.0),
-                     map_every=1 if args.small else 5, checkpoint=str(out / "progress.json"))
+                     map_every=1 if args.small else 5, checkpoint=str(out / "progress.json"), coverage_every=5.0 if args.small else 30.0)
     configs = [base]
     if not args.only_main:
         configs.append(replace(base, performance=False))

@@ -142,6 +142,7 @@ def run(cfg: RunConfig = RunConfig(), progress: bool = True, snapshot_times=()) 
     coverage = []
     free = free_points(cave)
     last_plan = -10 ** 9
+    progress_ref = None
     for k in range(steps):
         t = k * dt
         x = np.r_[s.p, s.v]
@@ -164,6 +165,16 @@ def run(cfg: RunConfig = RunConfig(), progress: bool = True, snapshot_times=()) 
             if snap_times and t >= snap_times[0]:
                 snap_times.pop(0)
                 snaps.append(dict(t=t, p=s.p.copy(), yaw=s.yaw, cloud=cloud.copy(), scan=pts.copy(), hit=hit.copy()))
+        if planner.goal is not None and k % plan_every == 0:  # no progress towards the goal for 8 s: give it up
+            dist_goal = float(np.linalg.norm(s.p[:2] - planner.goal))
+            if progress_ref is None or dist_goal < progress_ref[1] - 0.5 or \
+                    np.linalg.norm(planner.goal - progress_ref[2]) > 1e-9:
+                progress_ref = (t, dist_goal, planner.goal.copy())
+            elif t - progress_ref[0] > 8.0:
+                planner.visited.append(planner.goal.copy())
+                counts["goals given up"] = counts.get("goals given up", 0) + 1
+                progress_ref = None
+                last_plan = -10 ** 9
         due = k - last_plan >= plan_every or (planner.reached(s.p) and k - last_plan >= plan_every // 4)
         if due and not planner.done:
             last_plan = k
@@ -218,7 +229,7 @@ def run(cfg: RunConfig = RunConfig(), progress: bool = True, snapshot_times=()) 
                 from pathlib import Path
 
                 Path(cfg.checkpoint).write_text(json.dumps(
-                    {"t": t, "wall s": time.perf_counter() - wall0, "coverage": coverage, **counts}, indent=1))
+                    {"t": t, "wall s": time.perf_counter() - wall0, "p": s.p.tolist(), "coverage": coverage, **counts}, indent=1))
         if planner.done and np.linalg.norm(s.v) < 0.2:
             break
     if bar is not None:
@@ -266,6 +277,7 @@ def _metrics(cfg, logs, sdf, counts, flight, wall, done_time, coverage) -> dict:
         "envelope radius min m": counts.get("envelope_radius_min"),
         "scans": counts["scans"],
         "plans": counts["plans"],
+        "goals given up": counts.get("goals given up", 0),
         "wall s": float(wall),
         "sim/wall": float(flight / wall),
         "log dt s": float(np.median(dts)) if len(dts) else 0.0,
