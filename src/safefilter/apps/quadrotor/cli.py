@@ -18,12 +18,11 @@ def cmd_quadrotor(args) -> int:
     base = RunConfig(small=args.small, seed=args.seed, max_time=args.max_time,
                      filter_rate=args.filter_rate if args.filter_rate else (300.0 if args.small else 100.0),
                      map_every=1 if args.small else 5, checkpoint=str(out / "progress.json"), coverage_every=5.0 if args.small else 30.0)
-    configs = [base]
-    if not args.only_main:
-        configs.append(replace(base, performance=False))
-    if args.fov:
-        configs.append(replace(base, fov=True))
-    labels = ["lidar"] + ([] if args.only_main else ["lidar_noperf"]) + (["fov"] if args.fov else [])
+    runs = [("lidar", base), ("lidar_noperf", replace(base, performance=False)), ("fov", replace(base, fov=True))]
+    keep = {"fov"} if args.only_fov else ({"lidar"} if args.only_main else {"lidar", "lidar_noperf"}) | (
+        {"fov"} if args.fov else set())
+    labels = [label for label, _ in runs if label in keep]
+    configs = [cfg for label, cfg in runs if label in keep]
     fig_dir = out_dir(args.figures_dir) if args.figures_dir else out
     results = []
     for label, cfg in zip(labels, configs):
@@ -46,6 +45,7 @@ def _configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--small", action="store_true", help="the small CI cave (~1 minute of flight)")
     p.add_argument("--fov", action="store_true", help="also fly with the restricted-FOV depth camera")
     p.add_argument("--only-main", action="store_true", help="skip the run without the performance filter")
+    p.add_argument("--only-fov", action="store_true", help="only the restricted-FOV run")
     p.add_argument("--max-time", type=positive_float, default=None, help="flight time limit, s")
     p.add_argument("--filter-rate", type=positive_float, default=None,
                    help="safety-filter rate, Hz (default 300 small, 100 full)")
