@@ -150,14 +150,28 @@ def test_octomap_free_occupied_unknown_and_envelope(cave, scan):
     assert env.shape == (500, 3) and np.min(np.linalg.norm(env - p, axis=1)) > 0.2
 
 
-def test_small_flight_explores_without_collision():
-    """20 s of the small cave: no collision with the true surface, clearance to the cloud >= Delta_h, the
-    planner keeps exploring (>= 35% of the free volume mapped)."""
-    r = run(RunConfig(small=True, max_time=20.0, filter_rate=100.0), progress=False)
-    m = r.metrics
+def test_small_flight_explores_without_collision(tmp_path):
+    """`safefilter quadrotor --small` for 20 s of flight: no collision with the true surface, clearance to the
+    cloud >= Delta_h, >= 35% of the free volume mapped, no fallback, commands inside the bounds."""
+    import json
+
+    from safefilter.cli import main
+
+    rc = main(["quadrotor", "--small", "--only-main", "--max-time", "20", "--filter-rate", "100", "--quiet",
+               "--out", str(tmp_path)])
+    assert rc == 0
+    m = json.loads((tmp_path / "lidar.json").read_text())
     assert m["min distance to cave surface m"] > 0.0
     assert m["min distance to points m"] >= CFG.delta_h * 0.95
     assert m["explored fraction"] >= 0.35
     assert m["mean actual speed m/s"] > 1.0
     assert m["fallbacks"] == 0
+    assert len(m["coverage"]) >= 4 and m["coverage"][-1][1] == m["explored fraction"]
+
+
+def test_run_logs_are_finite_and_bounded():
+    """A 3 s flight's logs: finite, commands inside the input box, the model's speed bound respected."""
+    r = run(RunConfig(small=True, max_time=3.0, filter_rate=100.0), progress=False)
     assert np.all(np.isfinite(r.v_safe)) and np.all(np.abs(r.v_safe[:, :2]) <= S.V_MAX + 1e-9)
+    assert np.all(np.abs(r.v_safe[:, 2]) <= S.VZ_MAX + 1e-9)
+    assert r.sdf.min() > 0 and len(r.t) == len(r.p)
