@@ -38,7 +38,7 @@ class PlannerConfig:
 
     res: float = 0.25
     window: float = 45.0
-    clearance: float = 0.3
+    clearance: float = 0.45
     min_cluster: int = 6
     w_size: float = 3.0
     lookahead: float = 4.0
@@ -64,6 +64,7 @@ class Planner:
         self.done = False
         self.visited: list = []  # goals reached so far
         self.fails = 0
+        self.given_up: list = []  # goals abandoned without progress (their surroundings are not chosen again)
 
     # ------------------------------------------------------------------ map
 
@@ -166,9 +167,14 @@ class Planner:
             if size < c.min_cluster:
                 continue
             cells = np.argwhere(lab_reach == lab)
-            if self.visited and len(cells):  # goals reached before that stayed frontier: not again
-                near_visited = np.min(np.linalg.norm(self.centre(cells + w0)[:, None] - np.array(self.visited)[None],
-                                                     axis=2), axis=1) < 1.0
+            if (self.visited or self.given_up) and len(cells):  # goals reached before that stayed frontier: not again
+                near_visited = np.zeros(len(cells), bool)
+                if self.visited:
+                    near_visited |= np.min(np.linalg.norm(self.centre(cells + w0)[:, None] -
+                                                          np.array(self.visited)[None], axis=2), axis=1) < 1.0
+                if self.given_up:
+                    near_visited |= np.min(np.linalg.norm(self.centre(cells + w0)[:, None] -
+                                                          np.array(self.given_up)[None], axis=2), axis=1) < 3.0
                 cells = cells[~near_visited]
             if len(cells) == 0:
                 continue

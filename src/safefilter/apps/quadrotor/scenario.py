@@ -171,7 +171,7 @@ def run(cfg: RunConfig = RunConfig(), progress: bool = True, snapshot_times=()) 
                     np.linalg.norm(planner.goal - progress_ref[2]) > 1e-9:
                 progress_ref = (t, dist_goal, planner.goal.copy())
             elif t - progress_ref[0] > 8.0:
-                planner.visited.append(planner.goal.copy())
+                planner.given_up.append(planner.goal.copy())
                 counts["goals given up"] = counts.get("goals given up", 0) + 1
                 progress_ref = None
                 last_plan = -10 ** 9
