@@ -53,6 +53,11 @@ def test_sdf_is_a_lower_bound_on_the_distance_to_solid(cave):
         u /= np.linalg.norm(u, axis=1, keepdims=True)
         inside_ball = p + 0.999 * dp * u * rng.uniform(0, 1, (64, 1)) ** (1 / 3)
         assert np.all(cave.sdf(inside_ball) > -1e-9)
+    # the ray-sampled clearance is at least the bound and close to it on a plain wall (floor: exact)
+    q = np.array([cave.start[0] + 3.0, cave.start[1], 0.3])
+    assert abs(cave.clearance(q) - 0.3) < 2e-3
+    for p in free[:3]:
+        assert cave.clearance(p) >= cave.sdf(p[None])[0] - 1e-9
     # the local evaluation with all capsules agrees with the k-d tree selection
     assert np.allclose(sdf_local(P[:300], cave.a, cave.b, cave.r, cave.rocks, cave.height), d[:300])
 
@@ -161,7 +166,7 @@ def test_small_flight_explores_without_collision(tmp_path):
                "--out", str(tmp_path)])
     assert rc == 0
     m = json.loads((tmp_path / "lidar.json").read_text())
-    assert m["min distance to cave surface m"] > 0.0
+    assert m["min distance to cave surface m"] > 0.0 and m["min true clearance m"] >= m["min distance to cave surface m"]
     assert m["min distance to points m"] >= CFG.delta_h * 0.95
     assert m["explored fraction"] >= 0.35
     assert m["mean actual speed m/s"] > 1.0

@@ -72,6 +72,31 @@ class Cave:
             out[s:s + 4096] = sdf_local(q, self.a[idx], self.b[idx], self.r[idx], self.rocks, self.height)
         return out.reshape(P.shape[:-1])
 
+    def clearance(self, p: np.ndarray, directions: int = 2000, reach: float = 1.0, tol: float = 1e-3) -> float:
+        """The distance from free point p to the solid, up to ``reach``: along ``directions`` rays (a Fibonacci
+        sphere), the first solid point by bisection on the sign of sdf (the sign is exact even where the
+        value is only a lower bound). Accurate to ``tol`` plus the angular gap; an upper bound on the true
+        distance where the rays miss the nearest solid point, so it is taken together with sdf(p) <= it."""
+        i = np.arange(directions) + 0.5
+        phi = np.arccos(1 - 2 * i / directions)
+        th = np.pi * (1 + 5 ** 0.5) * i
+        u = np.c_[np.cos(th) * np.sin(phi), np.sin(th) * np.sin(phi), np.cos(phi)]
+        lo = np.full(directions, max(float(self.sdf(np.asarray(p)[None])[0]), 0.0))
+        hi = np.full(directions, reach)
+        solid_far = self.sdf(p + hi[:, None] * u) <= 0
+        hi = np.where(solid_far, hi, np.inf)
+        steps = np.linspace(0, 1, 41)[1:]
+        for r in steps * reach:  # coarse scan for the first solid sample on each ray
+            hit = np.isfinite(hi) & (hi > r) & (self.sdf(p + r * u) <= 0)
+            hi = np.where(hit, r, hi)
+        fin = np.isfinite(hi)
+        lo_f, hi_f = np.maximum(hi[fin] - reach / 40, lo[fin]), hi[fin]
+        while np.any(hi_f - lo_f > tol):
+            mid = 0.5 * (lo_f + hi_f)
+            solid = self.sdf(p + mid[:, None] * u[fin]) <= 0
+            hi_f, lo_f = np.where(solid, mid, hi_f), np.where(solid, lo_f, mid)
+        return float(hi_f.min()) if fin.any() else max(reach, float(lo[0]))
+
     def free_mask(self, res: float = 0.5, z: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(mask, xs, ys): which cells of a grid over the box (centres xs, ys) are free at height z
         (default mid-height); the denominator of the explored fraction."""

@@ -141,8 +141,9 @@ def fov_mapping(r: RunResult, path: Path) -> Path:
         ax.scatter(sc[:, 0], sc[:, 1], s=1, c="0.6", label="camera scan")
         ax.scatter(s["cloud"][band, 0], s["cloud"][band, 1], s=2, c="tab:blue",
                    label="envelope (occupied + frontier voxels, |dz| < 0.6 m)")
-        ax.plot(*s["p"][:2], "k^", ms=8)
-        ax.arrow(s["p"][0], s["p"][1], 1.5 * np.cos(s["yaw"]), 1.5 * np.sin(s["yaw"]), width=0.05, color="k")
+        ax.plot(*s["p"][:2], "ko", ms=6, label="vehicle")
+        ax.plot([s["p"][0], s["p"][0] + 2.0 * np.cos(s["yaw"])], [s["p"][1], s["p"][1] + 2.0 * np.sin(s["yaw"])],
+                "k-", lw=2, label="camera axis (yaw)")
         ax.set_title(f"t = {s['t']:.1f} s", fontsize=9)
         ax.set_aspect("equal")
         ax.set_xlim(s["p"][0] - 10, s["p"][0] + 10)

@@ -240,12 +240,14 @@ def run(cfg: RunConfig = RunConfig(), progress: bool = True, snapshot_times=()) 
     sdf = cave.sdf(logs["p"])
     g, origin = mapper.grid(np.r_[-2.0, -2.0, 0.0], np.r_[cave.size + 2.0, cave.height])
     coverage.append((flight, explored_fraction(mapper, cave, free)))
-    metrics = _metrics(cfg, logs, sdf, counts, flight, wall, done_time, coverage)
+    metrics = _metrics(cfg, cave, logs, sdf, counts, flight, wall, done_time, coverage)
     return RunResult(cfg, cave, logs["t"], logs["p"], logs["v"], logs["v_des"], logs["v_perf"], logs["v_safe"],
                      logs["weight"], logs["h"], logs["d_points"], sdf, metrics, coverage, g, origin, snaps)
 
 
-def _metrics(cfg, logs, sdf, counts, flight, wall, done_time, coverage) -> dict:
+def _metrics(cfg, cave, logs, sdf, counts, flight, wall, done_time, coverage) -> dict:
+    """The run's numbers. "min distance to cave surface" is the least sdf along the flight (a lower bound);
+    "min true clearance" the ray-sampled distance to the solid at the 5 positions of least sdf."""
     explored = coverage[-1][1]
     t90 = next((tc for tc, f in coverage if f >= 0.9), None)
     t = logs["t"]
@@ -265,6 +267,7 @@ def _metrics(cfg, logs, sdf, counts, flight, wall, done_time, coverage) -> dict:
         "mean commanded speed m/s": float(np.mean(np.linalg.norm(logs["v_des"], axis=1))),
         "mean actual speed m/s": float(np.mean(np.linalg.norm(logs["v"], axis=1))),
         "min distance to cave surface m": float(np.min(sdf)),
+        "min true clearance m": float(min(cave.clearance(q) for q in logs["p"][np.argsort(sdf)[:5]])),
         "min distance to points m": float(np.min(logs["d_points"])),
         "delta_h m": cfg.filter.delta_h,
         "intervention rate": counts["interventions"] / calls,
