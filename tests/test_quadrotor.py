@@ -166,7 +166,8 @@ def test_small_flight_explores_without_collision(tmp_path):
                "--out", str(tmp_path)])
     assert rc == 0
     m = json.loads((tmp_path / "lidar.json").read_text())
-    assert m["min distance to cave surface m"] > 0.0 and m["min true clearance m"] >= m["min distance to cave surface m"]
+    assert m["min distance to cave surface m"] > 0.0
+    assert m["min true clearance m"] >= m["min distance to cave surface m"]
     assert m["min distance to points m"] >= CFG.delta_h * 0.95
     assert m["explored fraction"] >= 0.35
     assert m["mean actual speed m/s"] > 1.0

@@ -17,7 +17,8 @@ def cmd_quadrotor(args) -> int:
     out = out_dir(args.out)
     base = RunConfig(small=args.small, seed=args.seed, max_time=args.max_time,
                      filter_rate=args.filter_rate if args.filter_rate else (300.0 if args.small else 100.0),
-                     map_every=1 if args.small else 5, checkpoint=str(out / "progress.json"), coverage_every=5.0 if args.small else 30.0)
+                     map_every=1 if args.small else 5, checkpoint=str(out / "progress.json"),
+                     coverage_every=5.0 if args.small else 30.0)
     runs = [("lidar", base), ("lidar_noperf", replace(base, performance=False)), ("fov", replace(base, fov=True))]
     keep = {"fov"} if args.only_fov else ({"lidar"} if args.only_main else {"lidar", "lidar_noperf"}) | (
         {"fov"} if args.fov else set())

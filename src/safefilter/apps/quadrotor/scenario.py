@@ -229,7 +229,8 @@ def run(cfg: RunConfig = RunConfig(), progress: bool = True, snapshot_times=()) 
                 from pathlib import Path
 
                 Path(cfg.checkpoint).write_text(json.dumps(
-                    {"t": t, "wall s": time.perf_counter() - wall0, "p": s.p.tolist(), "coverage": coverage, **counts}, indent=1))
+                    {"t": t, "wall s": time.perf_counter() - wall0, "p": s.p.tolist(), "coverage": coverage,
+                     **counts}, indent=1))
         if planner.done and np.linalg.norm(s.v) < 0.2:
             break
     if bar is not None:
