@@ -38,7 +38,7 @@ class PlannerConfig:
 
     res: float = 0.25
     window: float = 45.0
-    clearance: float = 0.35
+    clearance: float = 0.45
     min_cluster: int = 6
     w_size: float = 3.0
     lookahead: float = 4.0
