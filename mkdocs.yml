@@ -19,6 +19,7 @@ nav:
   - Segway (Sec. VII-A): segway.md
   - "Reproduction: figures vs claims": reproduction.md
   - Exoskeleton guides (Sec. VII-C): exoskeleton.md
+  - Quadrotor cave exploration (Sec. VII-D): quadrotor.md
   - Optimal backup (Sec. V): optimal.md
   - Figure gallery: gallery.md
   - API reference:
