@@ -167,7 +167,8 @@ def check_interpolate(interpolate, steps: int, stride: int = 1) -> int:
 
 
 def rollout_observe(f_cl: Callable, x0: Array, directions: Array, dt: float, steps: int, observe: Callable,
-                    stride: int = 1, method: str = "rk4", reduce: Callable | None = None, interpolate: int = 1):
+                    stride: int = 1, method: str = "rk4", reduce: Callable | None = None, interpolate: int = 1,
+                    indexed: bool = False):
     """Roll out the flow and sensitivities, applying ``observe(x, V, dx)`` at t_k = k stride dt.
 
     ``dx`` is the trajectory's time derivative there (f_cl(x) at the
@@ -185,14 +186,22 @@ def rollout_observe(f_cl: Callable, x0: Array, directions: Array, dt: float, ste
     constraint times. Observing inside the scan keeps the whole rollout plus
     constraint build in one loop: on XLA CPU every op outside a loop costs
     about a microsecond.
+
+    ``indexed=True`` calls ``observe(x, V, dx, k)`` with k the constraint-time
+    index (0..steps/stride, an int32 scalar): for tightenings that vary along
+    the trajectory (robust.py).
     """
     F = variational_field(f_cl)
     c = check_interpolate(interpolate, steps, stride)
     z0 = (x0, directions)
     F0 = F(z0)
-    first = jax.tree.map(lambda o: jnp.broadcast_to(o, (c,) + o.shape), observe(x0, directions, F0[0]))
+    if not indexed:
+        plain = observe
+        observe = lambda x, V, dx, k: plain(x, V, dx)  # noqa: E731
+    first = jax.tree.map(lambda o: jnp.broadcast_to(o, (c,) + o.shape),
+                         observe(x0, directions, F0[0], jnp.int32(0)))
 
-    def advance(z, Fz):
+    def advance(z, Fz, j):
         if stride > 1:  # unobserved steps between constraint times
             def inner(zf, _):
                 z1 = rk_step(F, zf[0], dt, method, k1=zf[1])
@@ -200,22 +209,25 @@ def rollout_observe(f_cl: Callable, x0: Array, directions: Array, dt: float, ste
 
             z, Fz = jax.lax.scan(inner, (z, Fz), None, length=stride - 1)[0]
         z, Fz, zs, dzs = dense_step(F, z, Fz, c * dt, c, method)
-        return z, Fz, jax.vmap(observe)(zs[0], zs[1], dzs[0])  # observations stacked (c, ...)
+        ks = j * c + jnp.arange(1, c + 1, dtype=jnp.int32)  # constraint-time indices of this step's observations
+        return z, Fz, jax.vmap(observe)(zs[0], zs[1], dzs[0], ks)  # observations stacked (c, ...)
 
+    n_adv = steps // (c * stride)
+    js = jnp.arange(n_adv, dtype=jnp.int32)
     if reduce is not None:
-        def body_r(carry, _):
+        def body_r(carry, j):
             z, Fz, acc = carry
-            z, Fz, obs = advance(z, Fz)
+            z, Fz, obs = advance(z, Fz, j)
             return (z, Fz, reduce(acc, obs)), None
 
-        (zT, _, acc), _ = jax.lax.scan(body_r, (z0, F0, reduce(None, first)), None, length=steps // (c * stride))
+        (zT, _, acc), _ = jax.lax.scan(body_r, (z0, F0, reduce(None, first)), js)
         return acc, zT
 
-    def body(carry, _):
-        z, Fz, obs = advance(*carry)
+    def body(carry, j):
+        z, Fz, obs = advance(*carry, j)
         return (z, Fz), obs
 
-    (zT, _), obs = jax.lax.scan(body, (z0, F0), None, length=steps // (c * stride))
+    (zT, _), obs = jax.lax.scan(body, (z0, F0), js)
     return jax.tree.map(lambda a, b: jnp.concatenate([a[:1], b.reshape((-1,) + b.shape[2:])], 0), first, obs), zT
 
 

@@ -192,6 +192,9 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
         rows_per_step (str | int | None): Constraint rows kept per constraint time: ``'auto'`` (1 for sets of over 64
             components with an in-JAX hard QP, else all), None (all) or a positive integer; needs an in-JAX
             QP and no relax/working_set.
+        tightening_profile (array_like | None): Extra tightening of (21b) per constraint time, shape
+            ``(N_b + 1, N_s)``, finite and >= 0, added to eps at t_k (robust.py builds it from a declared
+            disturbance bound). Default None: none. Not combined with ``rows_per_step``.
 
     Raises:
         ValueError: Invalid ``stride``, ``interpolate``, ``relax``, ``max_slack``, ``alpha``, ``integrator``,
@@ -206,7 +209,7 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
                  relax: float | None = None, max_slack: float = np.inf, integration_margin: bool | None = None,
                  domain=None, check_backup_set: bool = True, params=None, param_range=None,
                  rollout: NominalRollout | None = None, working_set="auto", working_set_rounds: int = 3,
-                 rows_per_step="auto"):
+                 rows_per_step="auto", tightening_profile=None):
         if isinstance(stride, bool) or not isinstance(stride, numbers.Integral):
             raise ValueError(f"stride must be a positive integer, got {stride!r}")
         self.alpha = class_k(alpha)
@@ -232,6 +235,7 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
             err = self.problem.integration_error(self.interpolate)
             self.margins = self.margins._replace(eps=self.margins.eps + err, integration=err)
         self.epsilon = self.margins.eps
+        self.tightening_profile = self._check_profile(tightening_profile)
         # One input, exact solve, no relaxation: fold the rows into the interval as they are produced.
         self._fold = system.m == 1 and relax is None and qp in ("auto", "interval")
         self._pairs = _box_pairs(self.safety, self.epsilon)
@@ -240,12 +244,33 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
         self._set_rows_per_step(rows_per_step, qp, system.m)
         self._init_qp(qp, system.m)
 
+    def _check_profile(self, prof):
+        """tightening_profile as a (N_b + 1, N_s) float array (or None); ValueError on a bad shape or value."""
+        if prof is None:
+            return None
+        prof = np.asarray(prof, dtype=np.float64)
+        shape = (self.steps // self.stride + 1, self.problem.samples()[0].safety.num_constraints)
+        if prof.shape != shape:
+            raise ValueError(f"tightening_profile must have shape (N_b + 1, N_s) = {shape}, got {prof.shape}")
+        if not (np.all(np.isfinite(prof)) and np.all(prof >= 0)):
+            raise ValueError("tightening_profile must be finite and >= 0")
+        return prof
+
+    def _eps_at(self, k):
+        """eps of (21b) at constraint time k: the margins plus the tightening profile's row k."""
+        if self.tightening_profile is None:
+            return self.epsilon
+        return jnp.asarray(self.epsilon) + jnp.asarray(self.tightening_profile)[k]
+
     def _set_rows_per_step(self, k, qp, m: int) -> None:
         """"auto": 1 row per constraint time (and part) for sets of more than 64 components (m > 1, hard QP), else all."""
         n_s = self.problem.samples()[0].safety.num_constraints
         in_jax = not self._fold and get_backend(qp, m).in_jax
         if k == "auto":
-            k = 1 if in_jax and n_s > MANY_COMPONENTS and self.relax is None and self.working_set is None else None
+            k = 1 if (in_jax and n_s > MANY_COMPONENTS and self.relax is None and self.working_set is None
+                      and self.tightening_profile is None) else None
+        elif k is not None and self.tightening_profile is not None:
+            raise ValueError("rows_per_step cannot be combined with tightening_profile (yet)")
         elif k is not None:
             if isinstance(k, bool) or not isinstance(k, numbers.Integral) or k < 1:
                 raise ValueError(f"rows_per_step must be 'auto', None or a positive integer, got {k!r}")
@@ -300,9 +325,12 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
             return constraint_rows(h, J, dx, V, alpha, ub0)
 
         if self._fold and self._pairs is not None:
-            idx, lower, upper, eps_lo, eps_hi = self._pairs
+            idx, lower, upper, _, _ = self._pairs
+            n_lo = idx.size
 
-            def observe(x, V, dx):  # rows of (21b) at t_k, both bounds of each box coordinate at once
+            def observe(x, V, dx, k):  # rows of (21b) at t_k, both bounds of each box coordinate at once
+                eps = self._eps_at(k)
+                eps_lo, eps_hi = eps[:n_lo], eps[n_lo:]
                 xi, a = x[idx], V[idx, 0]
                 q = dx[idx] - a * ub0[0]  # grad h (f_cl - V u_b0) for the lower-bound row; negated for the upper
                 h_lo, h_hi = xi - lower, upper - xi
@@ -311,21 +339,22 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
         elif not self._fold and self._selector is not None:
             cols, coef, offset = self._selector
 
-            def observe(x, V, dx):  # h = coef x[cols] + offset: grad h Q = coef V[cols], a gather, no product
+            def observe(x, V, dx, k):  # h = coef x[cols] + offset: grad h Q = coef V[cols], a gather, no product
                 h = coef * x[cols] + offset
                 a = coef[:, None] * V[cols]
-                return h, a, -(coef * dx[cols] - matvec(a, ub0) + self.alpha(h - self.epsilon))
+                return h, a, -(coef * dx[cols] - matvec(a, ub0) + self.alpha(h - self._eps_at(k)))
         else:
-            def observe(x, V, dx):  # one constraint time t_k (dx = f_cl(x_k)): rows of (21b)
+            def observe(x, V, dx, k):  # one constraint time t_k (dx = f_cl(x_k)): rows of (21b)
                 h = h_fn(x)
-                r = rows(h, J_fn(x), dx, V, self.alpha(h - self.epsilon))
+                r = rows(h, J_fn(x), dx, V, self.alpha(h - self._eps_at(k)))
                 return _interval_rows(r) if self._fold else r
 
         reduce = _interval_fold if self._fold else None
 
         def roll(f_cl):  # rows of (21b) along the rollout of f_cl, and of (21a) at its end
             obs, (xT, VT) = rollout_observe(
-                f_cl, x0, g0, self.dt, self.steps, observe, self.stride, self.integrator, reduce, self.interpolate)
+                f_cl, x0, g0, self.dt, self.steps, observe, self.stride, self.integrator, reduce, self.interpolate,
+                indexed=True)
             hb = pb.backup_set.h(xT)
             return obs, xT, VT, hb, rows(hb, pb.backup_set.jacobian(xT), f_cl(xT), VT, self.alpha_b(hb))
 

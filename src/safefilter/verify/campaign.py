@@ -95,6 +95,47 @@ def sbi_sampler(system, safety, backup, backup_set, horizon: float, dt: float, l
     return sample
 
 
+def with_disturbance(setup: CampaignSetup) -> CampaignSetup:
+    """The setup with its plant x' = plant(x, u, theta[:k]) + d, d = theta[k:] scattered onto
+    ``meta['disturbance_channels']`` (the campaign draws d per trial)."""
+    from dataclasses import replace
+
+    channels = setup.meta.get("disturbance_channels")
+    if not channels:
+        raise ValueError(f"app {setup.name!r} declares no disturbance_channels for an additive disturbance")
+    k, ch = max(setup.n_params, 1), jnp.asarray(channels)
+    plant = setup.plant
+
+    def disturbed(x, u, theta):
+        return plant(x, u, theta[:k]).at[ch].add(theta[k:])
+
+    return replace(setup, plant=disturbed, n_params=k + len(channels))
+
+
+def robust_sampler(filt, lower, upper, margin: float = 1e-3, chunk: int = 1024):
+    """Uniform states in [lower, upper] inside a robust filter's SBI (robust.RobustSBI over its vertex rollouts,
+    h tightened by the filter's largest eps) by more than ``margin``."""
+    from ..robust import RobustSBI
+
+    lower, upper = np.asarray(lower, float), np.asarray(upper, float)
+    sbi = RobustSBI(filt.system, filt.safety, filt.backup, filt.backup_set, filt.problem.rollout, filt.horizon,
+                    filt.dt, eps=float(np.max(filt.epsilon)))
+
+    def sample(rng: np.random.Generator, count: int) -> np.ndarray:
+        out, got, tries = [], 0, 0
+        while got < count:
+            X = lower + (upper - lower) * rng.random((chunk, lower.shape[0]))
+            ok = sbi(X) > margin
+            out.append(X[ok])
+            got += int(ok.sum())
+            tries += 1
+            if tries > 200 and got == 0:
+                raise RuntimeError("no sampled state lies in the robust SBI (with the margin): is it empty?")
+        return np.concatenate(out)[:count]
+
+    return sample
+
+
 def as_setup(obj, **kw) -> CampaignSetup:
     """A CampaignSetup from: a CampaignSetup; an app name ('pendulum', 'segway', any registered app);
     an app bundle (pendulum.make(), segway.make()); or a tuple (system, filt, sampler[, plant, n_params])."""
@@ -282,7 +323,8 @@ class CampaignResult:
     def summary(self) -> str:
         s = self.settings
         stress = "nominal (exact model, no noise, no delay)" if self.nominal_setting else (
-            f"stressed: mismatch {s['mismatch']:g}, noise {s['noise']:g}, delay {s['delay']}")
+            f"stressed: mismatch {s['mismatch']:g}, noise {s['noise']:g}, delay {s['delay']}, "
+            f"disturbance {s.get('disturbance', 0.0):g}")
         lines = [
             f"verification campaign: {self.app}, {self.trials} trials ({self.simulations} closed-loop simulations "
             f"incl. CEM search), {s['duration']:g} s at dt = {s['dt']:g}; {stress}",
@@ -338,7 +380,7 @@ def run_campaign(app, *, trials: int = 1024, duration: float = 3.0, dt: float | 
                  bangbang_hold=(0.1, 1.0), out: str | Path | None = None, substeps: int = 4,
                  setup_kw: dict | None = None, backend: str = "local", workers: int | None = None,
                  ray_address: str | None = None, ray_init_kwargs: dict | None = None,
-                 resume: str | Path | None = None,
+                 resume: str | Path | None = None, disturbance: float = 0.0,
                  on_chunk: Callable[[str, int], None] | None = None) -> CampaignResult:
     """Run ``trials`` adversarial closed loops (split evenly over ``adversaries``) and report.
 
@@ -386,6 +428,8 @@ def run_campaign(app, *, trials: int = 1024, duration: float = 3.0, dt: float | 
         ray_init_kwargs: Extra ``ray.init`` keyword arguments; default None.
         resume: Folder of stored chunks to reuse and extend; default None.
         on_chunk: Callback ``on_chunk(stage, i)`` after each stored chunk; default None.
+        disturbance: Bound W >= 0 of a constant additive disturbance per trial, +-W (random sign) on each of the
+            app's ``meta['disturbance_channels']``. Default 0.0.
 
     Returns:
         CampaignResult (``.ok``, ``.summary()``, ``.to_dict()``).
@@ -409,6 +453,7 @@ def run_campaign(app, *, trials: int = 1024, duration: float = 3.0, dt: float | 
     if mismatch >= 1:
         raise ValueError(f"mismatch must be in [0, 1) (plant parameters scaled by 1 +/- mismatch), got {mismatch!r}")
     noise = check_nonnegative_float("noise", noise)
+    disturbance = check_nonnegative_float("disturbance", disturbance)
     chunk = check_positive_int("chunk", chunk)
     if seed is not None:
         seed = check_positive_int("seed", seed, minimum=0)
@@ -433,6 +478,8 @@ def run_campaign(app, *, trials: int = 1024, duration: float = 3.0, dt: float | 
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
     if workers is not None:
         workers = check_positive_int("workers", workers)
+    if disturbance > 0 and backend != "local":
+        raise ValueError("an additive disturbance campaign runs on the local backend only (for now)")
 
     setup = as_setup(app, **(setup_kw or {}))
     sysm = setup.system
@@ -444,13 +491,19 @@ def run_campaign(app, *, trials: int = 1024, duration: float = 3.0, dt: float | 
     chunk = int(max(1, min(chunk, trials * (cem_population if "cem" in adversaries else 1))))
     rng = np.random.default_rng(seed)
     lo, hi = np.asarray(sysm.u_min), np.asarray(sysm.u_max)
+    n_plant = max(setup.n_params, 1)
+    if disturbance > 0:
+        setup = with_disturbance(setup)
     sim = _Sim(setup, dt, steps, bool(delay), substeps)
 
     # trials per adversary
     base, extra = divmod(trials, len(adversaries))
     counts = {a: base + (i < extra) for i, a in enumerate(adversaries)}
     X0 = setup.sample(rng, trials)
-    theta_all = 1.0 + mismatch * rng.choice([-1.0, 1.0], size=(trials, max(setup.n_params, 1)))
+    theta_all = 1.0 + mismatch * rng.choice([-1.0, 1.0], size=(trials, n_plant))
+    if disturbance > 0:  # a constant additive disturbance per trial at a random corner of the declared box
+        d = disturbance * rng.choice([-1.0, 1.0], size=(trials, len(setup.meta["disturbance_channels"])))
+        theta_all = np.concatenate([theta_all, d], axis=1)
     hold = (max(1, int(round(bangbang_hold[0] / dt))), max(1, int(round(bangbang_hold[1] / dt))))
 
     # Build the work list: (trial index, x0, u_des, noise, theta) rows; CEM rows are generated per round.
@@ -489,7 +542,9 @@ def run_campaign(app, *, trials: int = 1024, duration: float = 3.0, dt: float | 
             "steps": steps, "delay": bool(delay), "substeps": substeps, "filter": type(f).__name__,
             "horizon": getattr(f, "horizon", None), "filter_dt": getattr(f, "dt", None),
             "epsilon": np.asarray(getattr(f, "epsilon", np.nan)).tolist(), "system": sysm.name,
-            "u_min": sysm.u_min.tolist(), "u_max": sysm.u_max.tolist(), "n_params": setup.n_params})
+            "u_min": sysm.u_min.tolist(), "u_max": sysm.u_max.tolist(), "n_params": setup.n_params,
+            **({"disturbance": disturbance, "robust": setup.meta.get("robust")} if disturbance or
+               setup.meta.get("robust") else {})})
     chunk_stats = {"computed": 0, "loaded": 0, "backend": backend}
 
     def evaluate(stage: str, trial_idx: np.ndarray, U: np.ndarray, bar=None):
@@ -597,9 +652,10 @@ def run_campaign(app, *, trials: int = 1024, duration: float = 3.0, dt: float | 
     wall = time.perf_counter() - t_start
     w = int(np.argmin(hmin))
     viol = hmin < -tol
-    nominal_setting = mismatch == 0 and noise == 0 and not delay
+    nominal_setting = mismatch == 0 and noise == 0 and not delay and disturbance == 0
     settings = {"duration": duration, "dt": dt, "steps": steps, "adversaries": list(adversaries),
                 "mismatch": mismatch, "noise": noise, "delay": bool(delay), "seed": seed, "chunk": chunk,
+                "disturbance": disturbance,
                 "segments": segments, "cem_population": cem_population, "cem_iterations": cem_iterations,
                 "substeps": substeps, "horizon": getattr(setup.filt, "horizon", None)}
     res = CampaignResult(

@@ -35,6 +35,11 @@ def add_parser(sub) -> argparse.ArgumentParser:
                    help="comma list of max,min,bangbang,cem")
     p.add_argument("--mismatch", type=unit_fraction, default=0.0,
                    help="plant parameters scaled by 1 +/- this, in [0, 1)")
+    p.add_argument("--disturbance", type=nonnegative_float, default=0.0,
+                   help="constant additive disturbance per trial, +/- this on the app's disturbance channels")
+    p.add_argument("--robust", action="store_true",
+                   help="the robust filter built from the declared bound (--mismatch or --disturbance; "
+                        "safefilter.robust), initial states in its robust SBI")
     p.add_argument("--noise", type=nonnegative_float, default=0.0, help="measurement-noise std (state units)")
     p.add_argument("--delay", action="store_true", help="one-step actuation delay")
     p.add_argument("--chunk", type=positive_int, default=256, help="simulations per compiled batch (default 256)")
@@ -74,6 +79,8 @@ def check_verify_args(args) -> None:
     dt = filter_dt if args.dt is None else args.dt
     dt_what = "--dt" if args.dt is not None else f"the {args.app} filter's dt"
     whole_steps(args.duration, dt, "--duration", dt_what)
+    if args.robust and not (args.mismatch > 0 or args.disturbance > 0):
+        raise argparse.ArgumentTypeError("--robust needs a declared bound: --mismatch > 0 or --disturbance > 0")
     n_adv = len(adversary_list(args.adversaries) if isinstance(args.adversaries, str) else args.adversaries)
     if args.trials < n_adv:
         raise argparse.ArgumentTypeError(f"--trials {args.trials} is fewer than the {n_adv} adversaries "
@@ -88,13 +95,16 @@ def cmd_verify(args) -> int:
     setup_kw = {} if args.horizon is None else {"horizon": args.horizon}
     if args.interpolate != 1:
         setup_kw["interpolate"] = args.interpolate
+    if args.robust:
+        setup_kw["robust"] = {"mismatch": args.mismatch, "disturbance": args.disturbance}
     adversaries = adversary_list(args.adversaries) if isinstance(args.adversaries, str) else tuple(args.adversaries)
     res = run_campaign(args.app, trials=args.trials, duration=args.duration, dt=args.dt,
                        adversaries=adversaries,
                        mismatch=args.mismatch, noise=args.noise, delay=args.delay, chunk=args.chunk,
                        seed=args.seed, tol=args.tol, cem_population=args.cem_population,
                        cem_iterations=args.cem_iterations, out=out, setup_kw=setup_kw, backend=args.backend,
-                       workers=args.workers, ray_address=args.ray_address, resume=args.resume)
+                       workers=args.workers, ray_address=args.ray_address, resume=args.resume,
+                       disturbance=args.disturbance)
     text = res.summary()
     (out / f"summary_{args.app}.txt").write_text(text + "\n")
     print(text)
