@@ -299,7 +299,9 @@ def deviation(system: ControlAffine, backup: Callable, bound: DisturbanceBound, 
         xs_all, Q_all = rollout(f_cl, x0, jnp.eye(n), dt, K, "rk4")  # Q(t_k) = Phi(t_k, 0)
         xs, Q = xs_all[::c], Q_all[::c]
         Qi = jnp.linalg.inv(Q)
-        kern = jnp.abs(jnp.einsum("tij,sjk->tsik", Q, Qi)) * tri[:, :, None, None] * (c * dt)  # |Phi(t, s)| ds
+        Phi = jnp.abs(jnp.einsum("tij,sjk->tsik", Q, Qi))  # |Phi(t, s)| at the quadrature points
+        Phi = jnp.maximum(Phi, jnp.concatenate([Phi[:, 1:], Phi[:, -1:]], 1))  # the larger end of [s_j, s_j+1]
+        kern = Phi * tri[:, :, None, None] * (c * dt)
         # w_b over each quadrature interval: the largest at its fine constraint times
         wb_all = jax.vmap(bound.w_backup)(xs_all)  # (K+1, n)
         wb = jnp.max(jnp.concatenate([wb_all[:-1].reshape(Kc, c, n), wb_all[1:].reshape(Kc, c, n)], 1), axis=1)
@@ -467,9 +469,23 @@ def check_robust_invariance(system: ControlAffine, backup: Callable, bound: Dist
     return float(np.max(sampled_map(vdot, X)))
 
 
-def robust_backup_set(system: ControlAffine, backup: Callable, bound: DisturbanceBound, bset: Ellipsoid,
-                      shrink: float = 0.95, tries: int = 60) -> Ellipsoid:
-    """The largest level c * shrink^j (j = 0, 1, ...) at which S_b passes check_robust_invariance.
+def check_vertex_invariance(system: ControlAffine, backup: Callable, rollout, bset: Ellipsoid,
+                            samples: int = 2048, seed: int = 23) -> float:
+    """max over sampled boundary points of S_b and the vertex fields f_j of dV/dt = 2 (x - c)' P f_j(x)."""
+    rng = np.random.default_rng(seed)
+    Z = rng.standard_normal((samples, system.n))
+    Z /= np.linalg.norm(Z, axis=1, keepdims=True)
+    X = bset.center + np.sqrt(bset.level) * Z @ np.linalg.cholesky(np.linalg.inv(bset.P)).T
+    P, c = jnp.asarray(bset.P), jnp.asarray(bset.center)
+    fields = vertex_fields(system, backup, rollout)
+    return float(max(np.max(sampled_map(lambda x, f=f: 2.0 * (x - c) @ P @ f(x), X)) for f in fields))
+
+
+def robust_backup_set(system: ControlAffine, backup: Callable, bound: DisturbanceBound | None, bset: Ellipsoid,
+                      shrink: float = 0.95, tries: int = 60, rollout=None) -> Ellipsoid:
+    """The largest level c * shrink^j (j = 0, 1, ...) at which S_b passes check_robust_invariance (for any
+    |d| <= w_b), or with ``rollout`` (DisturbanceVertices, and ``bound`` None) check_vertex_invariance (every
+    vertex field points inwards on the boundary).
 
     Raises:
         ValueError: No level of the ``tries`` tried is robustly invariant.
@@ -477,7 +493,9 @@ def robust_backup_set(system: ControlAffine, backup: Callable, bound: Disturbanc
     level = bset.level
     for _ in range(tries):
         cand = Ellipsoid(bset.P, level, bset.center)
-        if check_robust_invariance(system, backup, bound, cand) <= 0:
+        worst = (check_vertex_invariance(system, backup, rollout, cand) if rollout is not None
+                 else check_robust_invariance(system, backup, bound, cand))
+        if worst <= 0:
             return cand
         level *= shrink
     raise ValueError(f"no level of the backup set down to {level:.3g} is robustly invariant under the declared "
@@ -664,7 +682,8 @@ def robust_filter(system: ControlAffine, safety: Set, backup: Callable, backup_s
 
     (21) must hold along the backup flow of every vertex field of ``rollout`` (parameter_vertices or
     additive_vertices), each with its own Theorem 1 margin; the backup set's level is reduced to the
-    largest at which it is robustly invariant for every |d| <= bound.w_backup (robust_backup_set).
+    largest at which every vertex field points into it on its boundary (robust_backup_set with the
+    vertices; the construction check then rolls every vertex out from S_b).
     No margin is tuned: everything comes from the declared bound. ``filt.robust`` is a RobustReport.
 
     Args:
@@ -672,7 +691,7 @@ def robust_filter(system: ControlAffine, safety: Set, backup: Callable, backup_s
         safety: Safety set S.
         backup: Backup law u_b.
         backup_set: Ellipsoid backup set.
-        bound: The declared disturbance bound (for the backup set's robust invariance).
+        bound: The declared disturbance bound (reported; the vertices come from the same declaration).
         horizon: Horizon T, in seconds.
         dt: Rollout step, in seconds.
         rollout: rollouts.DisturbanceVertices from the same declared bound.
@@ -686,7 +705,7 @@ def robust_filter(system: ControlAffine, safety: Set, backup: Callable, backup_s
 
     if not isinstance(rollout, DisturbanceVertices):
         raise TypeError("robust_filter needs rollout=DisturbanceVertices (parameter_vertices or additive_vertices)")
-    bset = robust_backup_set(system, backup, bound, backup_set)
+    bset = robust_backup_set(system, backup, None, backup_set, rollout=rollout)
     filt = ImplicitFilter(system, safety, backup, bset, horizon, dt, rollout=rollout, **filter_kw)
     filt.robust = RobustReport(bound.how, repr(rollout), backup_set.level, bset.level)
     return filt

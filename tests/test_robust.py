@@ -1,0 +1,157 @@
+"""Robust filters from a declared disturbance bound (safefilter.robust, issue #18)."""
+
+import argparse
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from safefilter import robust
+from safefilter.apps import pendulum
+from safefilter.filters import ImplicitFilter
+from safefilter.flow import integrate
+
+jax.config.update("jax_enable_x64", True)
+
+
+@pytest.fixture(scope="module")
+def pend():
+    return pendulum.make()
+
+
+def test_parameter_bound_is_the_exact_max_for_an_affine_model(pend):
+    b = robust.parameter_bound(pendulum.plant, pend.system, [0.9, 0.9], [1.1, 1.1], backup=pend.backup,
+                               interior=2)
+    X = np.random.default_rng(0).uniform(-np.pi, np.pi, (64, 2))
+    W = np.asarray(jax.vmap(b.w)(jnp.asarray(X)))
+    # theta'' = a sin(theta) + b u: |(a-1) sin + (b-1) u| <= 0.1 |sin| + 0.1 |u|, u over |u| <= 1.5
+    np.testing.assert_allclose(W[:, 0], 0.0, atol=1e-15)
+    np.testing.assert_allclose(W[:, 1], 0.1 * np.abs(np.sin(X[:, 0])) + 0.15, rtol=1e-12)
+    Wb = np.asarray(jax.vmap(b.w_backup)(jnp.asarray(X)))
+    ub = np.asarray(jax.vmap(pend.backup)(jnp.asarray(X)))[:, 0]
+    np.testing.assert_allclose(Wb[:, 1], 0.1 * np.abs(np.sin(X[:, 0])) + 0.1 * np.abs(ub), rtol=1e-12)
+    assert "exact" in b.how
+
+
+def test_bad_bounds_are_refused(pend):
+    with pytest.raises(ValueError, match="finite"):
+        robust.DisturbanceBound([0.1, -1.0])
+    with pytest.raises(ValueError, match="lower <= upper"):
+        robust.parameter_bound(pendulum.plant, pend.system, [1.1, 1.0], [0.9, 1.0])
+    with pytest.raises(ValueError, match="positive entry"):
+        robust.additive_vertices([0.0, 0.0])
+
+
+def test_vertices_are_the_plant_at_the_corners(pend):
+    ro = robust.parameter_vertices(pendulum.plant, pend.system, pend.backup, [0.9, 0.95], [1.1, 1.05])
+    fields = robust.vertex_fields(pend.system, pend.backup, ro)
+    assert len(fields) == 4
+    x = jnp.array([0.7, -0.3])
+    got = np.array([np.asarray(f(x)) for f in fields])
+    corners = [(0.9, 0.95), (0.9, 1.05), (1.1, 0.95), (1.1, 1.05)]
+    want = np.array([np.asarray(pendulum.plant(x, pend.backup(x), jnp.array(c))) for c in corners])
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-14)
+    add = robust.additive_vertices([0.0, 0.2])
+    np.testing.assert_array_equal(add.vertices, [[0.0, -0.2], [0.0, 0.2]])
+
+
+def test_deviation_bound_covers_disturbed_rollouts(pend):
+    """Switching disturbances |d| <= w on theta'': the true deviation stays under delta (up to the bound's
+    interval-end quadrature)."""
+    w = np.array([0.0, 0.02])
+    b = robust.DisturbanceBound(w)
+    X0 = np.array([[0.3, 0.2], [-0.5, 0.4], [0.8, -1.0]])
+    T, dt, K = 1.0, 0.01, 100
+    dev = robust.deviation(pend.system, pend.backup, b, X0, T, dt, safety=pend.safety, coarse=20)
+    assert dev.delta.shape == (3, K + 1, 2) and np.all(np.isfinite(dev.delta))
+    f_cl = pend.system.closed_loop(pend.backup)
+    signs = np.random.default_rng(1).choice([-1.0, 1.0], (8, 5))
+    signs = np.concatenate([signs, [[1.0] * 5, [-1.0] * 5]])  # and the constant extremes
+
+    @jax.jit
+    def gap(x0, sig):
+        nominal = integrate(f_cl, x0, dt, K, "rk4")
+
+        def body(x, s):
+            x = integrate(lambda y: f_cl(y) + jnp.asarray(w) * s, x, dt, 1, "rk4")[-1]
+            return x, x
+
+        _, xs = jax.lax.scan(body, x0, jnp.repeat(sig, K // 5))
+        return jnp.abs(xs - nominal[1:])
+
+    for i, x0 in enumerate(X0):
+        worst = np.max(np.asarray(jax.vmap(lambda s: gap(jnp.asarray(x0), s))(jnp.asarray(signs))), axis=0)
+        assert np.all(worst <= dev.delta[i, 1:] + 1e-12)
+        assert np.max(worst) > 0.2 * np.max(dev.delta[i])  # and not uselessly loose
+
+
+def test_robust_backup_set_shrinks_until_every_vertex_points_inwards(pend):
+    ro = robust.parameter_vertices(pendulum.plant, pend.system, pend.backup, [0.9, 0.9], [1.1, 1.1])
+    assert robust.check_vertex_invariance(pend.system, pend.backup, ro, pend.backup_set) > 0  # nominal set fails
+    bs = robust.robust_backup_set(pend.system, pend.backup, None, pend.backup_set, rollout=ro)
+    assert bs.level < pend.backup_set.level
+    assert robust.check_vertex_invariance(pend.system, pend.backup, ro, bs) <= 0
+
+
+def test_tightening_profile_seam(pend):
+    kw = dict(horizon=1.0, dt=0.05, check_backup_set=False)
+    nom = ImplicitFilter(pend.system, pend.safety, pend.backup, pend.backup_set, **kw)
+    K = nom.steps + 1
+    same = ImplicitFilter(pend.system, pend.safety, pend.backup, pend.backup_set, tightening_profile=np.zeros((K, 4)),
+                          **kw)
+    x, ud = np.array([1.5, 1.0]), np.array([1.5])
+    assert np.allclose(nom(x, ud)[0], same(x, ud)[0])
+    prof = np.zeros((K, 4))
+    prof[:, 2] = 0.8  # the theta upper face, tightened all along
+    tight = ImplicitFilter(pend.system, pend.safety, pend.backup, pend.backup_set, tightening_profile=prof, **kw)
+    assert tight(x, ud)[0][0] < nom(x, ud)[0][0] - 1e-6  # pushes harder away from theta = pi
+    with pytest.raises(ValueError, match="shape"):
+        ImplicitFilter(pend.system, pend.safety, pend.backup, pend.backup_set, tightening_profile=np.zeros((3, 4)),
+                       **kw)
+    with pytest.raises(ValueError, match=">= 0"):
+        ImplicitFilter(pend.system, pend.safety, pend.backup, pend.backup_set, tightening_profile=-prof, **kw)
+
+
+def test_robust_filter_keeps_every_corner_plant_safe(pend):
+    """From states of the robust SBI, the filtered loop of each corner plant under u_des = +-u_max stays safe."""
+    lo, hi = [0.9, 0.9], [1.1, 1.1]
+    bound = robust.parameter_bound(pendulum.plant, pend.system, lo, hi, backup=pend.backup, interior=2)
+    ro = robust.parameter_vertices(pendulum.plant, pend.system, pend.backup, lo, hi)
+    filt = robust.robust_filter(pend.system, pend.safety, pend.backup, pend.backup_set, bound, 2.0, 0.05,
+                                rollout=ro)
+    assert "robustly invariant" in str(filt.robust) and filt.robust.level < filt.robust.nominal_level
+    sbi = robust.RobustSBI(pend.system, pend.safety, pend.backup, filt.backup_set, ro, 2.0, 0.05,
+                           eps=float(np.max(filt.epsilon)))
+    X = np.random.default_rng(2).uniform(-np.pi, np.pi, (400, 2))
+    v = sbi(X)
+    starts = X[v > 0.05][:3]
+    assert len(starts) == 3
+    step = jax.jit(filt.step)
+    for x0 in starts:
+        for th in ([0.9, 0.9], [1.1, 0.9], [0.9, 1.1]):
+            for ud in (1.5, -1.5):
+                x = jnp.asarray(x0)
+                for _ in range(60):  # 3 s at the filter's 0.05 s
+                    u, _ = step(x, jnp.array([ud]))
+                    x = integrate(lambda y: pendulum.plant(y, u, jnp.asarray(th)), x, 0.0125, 4, "rk4")[-1]
+                    assert float(jnp.min(pend.safety.h(x))) >= -1e-9
+
+
+def test_robust_sbi_shrinks_with_the_bound(pend):
+    X = np.random.default_rng(3).uniform(-np.pi, np.pi, (600, 2))
+    area = []
+    for w in (0.01, 0.05):
+        ro = robust.additive_vertices([0.0, w])
+        bs = robust.robust_backup_set(pend.system, pend.backup, None, pend.backup_set, rollout=ro)
+        area.append(np.mean(robust.RobustSBI(pend.system, pend.safety, pend.backup, bs, ro, 2.0, 0.05)(X) >= 0))
+    assert 0 < area[1] < area[0]
+
+
+def test_verify_robust_needs_a_bound():
+    from safefilter.verify.cli import check_verify_args
+
+    args = argparse.Namespace(app="pendulum", horizon=None, interpolate=1, dt=None, duration=2.0,
+                              adversaries="max", trials=4, robust=True, mismatch=0.0, disturbance=0.0)
+    with pytest.raises(argparse.ArgumentTypeError, match="declared bound"):
+        check_verify_args(args)
