@@ -15,6 +15,7 @@ nav:
   - Theory and design: theory.md
   - Verification campaigns: verification.md
   - Campaigns on Ray: ray.md
+  - Robust filters (declared bounds): robust.md
   - Gymnasium safety wrapper: gym.md
   - Segway (Sec. VII-A): segway.md
   - Exoskeleton guides (Sec. VII-C): exoskeleton.md
@@ -28,6 +29,7 @@ nav:
       - safefilter.problem: api/problem.md
       - safefilter.params: api/params.md
       - safefilter.rollouts: api/rollouts.md
+      - safefilter.robust: api/robust.md
       - safefilter.flow: api/flow.md
       - safefilter.filters: api/filters.md
       - safefilter.qp: api/qp.md

@@ -102,10 +102,22 @@ def test_tightening_profile_seam(pend):
                           **kw)
     x, ud = np.array([1.5, 1.0]), np.array([1.5])
     assert np.allclose(nom(x, ud)[0], same(x, ud)[0])
-    prof = np.zeros((K, 4))
-    prof[:, 2] = 0.8  # the theta upper face, tightened all along
-    tight = ImplicitFilter(pend.system, pend.safety, pend.backup, pend.backup_set, tightening_profile=prof, **kw)
-    assert tight(x, ud)[0][0] < nom(x, ud)[0][0] - 1e-6  # pushes harder away from theta = pi
+    shift = np.array([0.0, 0.4, 0.0, 0.4])  # both theta_dot faces
+    tight = ImplicitFilter(pend.system, pend.safety, pend.backup, pend.backup_set,
+                           tightening_profile=np.tile(shift, (K, 1)), **kw)
+    # a constant profile is the same as a larger eps (the seam adds to eps at every constraint time)
+    moved = ImplicitFilter(pend.system, pend.safety, pend.backup, pend.backup_set, epsilon=nom.epsilon + shift, **kw)
+    X = np.random.default_rng(4).uniform(-2.5, 2.5, (40, 2))
+    u_nom, u_tight, u_moved = (np.array([f(z, ud)[0][0] for z in X]) for f in (nom, tight, moved))
+    np.testing.assert_allclose(u_tight, u_moved, atol=1e-12)
+    assert np.any(np.abs(u_tight - u_nom) > 1e-3)
+    # a profile that varies along the trajectory: only the last constraint times tightened
+    late = np.zeros((K, 4))
+    late[K // 2:] = 0.4
+    u_late = np.array([ImplicitFilter(pend.system, pend.safety, pend.backup, pend.backup_set,
+                                      tightening_profile=late, **kw)(z, ud)[0][0] for z in X[:10]])
+    assert np.all(np.isfinite(u_late))
+    prof = late
     with pytest.raises(ValueError, match="shape"):
         ImplicitFilter(pend.system, pend.safety, pend.backup, pend.backup_set, tightening_profile=np.zeros((3, 4)),
                        **kw)

@@ -1,0 +1,67 @@
+"""Per-call latency of the robust implicit filter (issue #18) against the nominal one, same process.
+
+    taskset -c 0 .venv/bin/python benchmarks/robust.py [--calls 2000]
+
+Pendulum (Sec. III-C), T = 5 s, dt = 0.01, RK4 steps of 0.1 s with Hermite dense output (interpolate = 10,
+the campaigns' configuration): the nominal ImplicitFilter; the robust filter for +-10 % mismatch on
+(gravity, input gain) (4 parameter-corner rollouts, safefilter.robust.robust_filter); the robust filter
+for |d| <= 0.05 on theta'' (2 additive vertices). Medians over ``--calls`` calls on random states of the
+safety set after warm-up, the jitted ``filt.step`` and the NumPy call. Prints a Markdown table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import safefilter  # noqa: F401  (XLA CPU option before JAX initialises)
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from safefilter.apps import pendulum  # noqa: E402
+from safefilter.apps.pendulum.campaign import robust_parts  # noqa: E402
+from safefilter.robust import robust_filter  # noqa: E402
+
+
+def median_us(fn, X, U, warmup: int = 100) -> float:
+    for i in range(warmup):
+        jax.block_until_ready(fn(X[i % len(X)], U[i % len(U)]))
+    ts = np.empty(len(X))
+    for i in range(len(X)):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(X[i], U[i]))
+        ts[i] = time.perf_counter() - t0
+    return float(np.median(ts) * 1e6)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--calls", type=int, default=2000)
+    args = ap.parse_args()
+    p = pendulum.make()
+    kw = {"interpolate": 10}
+    filters = {"nominal": p.filter(5.0, 0.01, **kw)}
+    for name, decl in (("robust, mismatch 0.1", {"mismatch": 0.1}), ("robust, |d| <= 0.05", {"disturbance": 0.05})):
+        bound, ro = robust_parts(p, **decl)
+        filters[name] = robust_filter(p.system, p.safety, p.backup, p.backup_set, bound, 5.0, 0.01, rollout=ro, **kw)
+    rng = np.random.default_rng(0)
+    X = rng.uniform(-np.pi, np.pi, (args.calls, 2))
+    U = rng.uniform(-1.5, 1.5, (args.calls, 1))
+    rows = []
+    for name, f in filters.items():
+        step = jax.jit(f.step)
+        us_step = median_us(lambda x, u: step(jnp.asarray(x), jnp.asarray(u))[0], X, U)
+        us_call = median_us(lambda x, u: f(x, u)[0], X, U)
+        rows.append((name, us_step, us_call))
+    base = rows[0]
+    print("| filter | jitted step [us] | ratio | NumPy call [us] | ratio |")
+    print("|---|---|---|---|---|")
+    for name, a, b in rows:
+        print(f"| {name} | {a:.0f} | {a / base[1]:.2f} | {b:.0f} | {b / base[2]:.2f} |")
+    print(f"\njax {jax.__version__}, numpy {np.__version__}, {args.calls} calls each")
+
+
+if __name__ == "__main__":
+    main()
