@@ -139,15 +139,19 @@ def test_robust_filter_keeps_every_corner_plant_safe(pend):
     v = sbi(X)
     starts = X[v > 0.05][:3]
     assert len(starts) == 3
-    step = jax.jit(filt.step)
+    @jax.jit
+    def min_h(x0, th, ud):  # 3 s of the filtered loop at the filter's 0.05 s, the plant at corner th
+        def body(x, _):
+            u, _ = filt.step(x, ud)
+            x = integrate(lambda y: pendulum.plant(y, u, th), x, 0.0125, 4, "rk4")[-1]
+            return x, jnp.min(pend.safety.h(x))
+
+        return jnp.min(jax.lax.scan(body, x0, None, length=60)[1])
+
     for x0 in starts:
         for th in ([0.9, 0.9], [1.1, 0.9], [0.9, 1.1]):
             for ud in (1.5, -1.5):
-                x = jnp.asarray(x0)
-                for _ in range(60):  # 3 s at the filter's 0.05 s
-                    u, _ = step(x, jnp.array([ud]))
-                    x = integrate(lambda y: pendulum.plant(y, u, jnp.asarray(th)), x, 0.0125, 4, "rk4")[-1]
-                    assert float(jnp.min(pend.safety.h(x))) >= -1e-9
+                assert float(min_h(jnp.asarray(x0), jnp.asarray(th), jnp.array([ud]))) >= -1e-9
 
 
 def test_robust_sbi_shrinks_with_the_bound(pend):

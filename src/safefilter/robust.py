@@ -469,16 +469,30 @@ def check_robust_invariance(system: ControlAffine, backup: Callable, bound: Dist
     return float(np.max(sampled_map(vdot, X)))
 
 
-def check_vertex_invariance(system: ControlAffine, backup: Callable, rollout, bset: Ellipsoid,
-                            samples: int = 2048, seed: int = 23) -> float:
-    """max over sampled boundary points of S_b and the vertex fields f_j of dV/dt = 2 (x - c)' P f_j(x)."""
-    rng = np.random.default_rng(seed)
-    Z = rng.standard_normal((samples, system.n))
-    Z /= np.linalg.norm(Z, axis=1, keepdims=True)
-    X = bset.center + np.sqrt(bset.level) * Z @ np.linalg.cholesky(np.linalg.inv(bset.P)).T
+def _vertex_vdot(system: ControlAffine, backup: Callable, rollout, bset: Ellipsoid) -> Callable:
+    """Compiled X (B, n) -> (B,) max over the vertex fields f_j of 2 (x - c)' P f_j(x)."""
     P, c = jnp.asarray(bset.P), jnp.asarray(bset.center)
     fields = vertex_fields(system, backup, rollout)
-    return float(max(np.max(sampled_map(lambda x, f=f: 2.0 * (x - c) @ P @ f(x), X)) for f in fields))
+
+    def one(x):
+        return jnp.max(jnp.stack([2.0 * (x - c) @ P @ f(x) for f in fields]))
+
+    return jax.jit(jax.vmap(one))
+
+
+def _boundary(bset: Ellipsoid, samples: int, seed: int) -> np.ndarray:
+    """``samples`` random points on the boundary of the ellipsoid."""
+    rng = np.random.default_rng(seed)
+    Z = rng.standard_normal((samples, bset.n))
+    Z /= np.linalg.norm(Z, axis=1, keepdims=True)
+    return bset.center + np.sqrt(bset.level) * Z @ np.linalg.cholesky(np.linalg.inv(bset.P)).T
+
+
+def check_vertex_invariance(system: ControlAffine, backup: Callable, rollout, bset: Ellipsoid,
+                            samples: int = 2048, seed: int = 23, _vdot: Callable | None = None) -> float:
+    """max over sampled boundary points of S_b and the vertex fields f_j of dV/dt = 2 (x - c)' P f_j(x)."""
+    vdot = _vertex_vdot(system, backup, rollout, bset) if _vdot is None else _vdot
+    return float(np.max(np.asarray(vdot(jnp.asarray(_boundary(bset, samples, seed))))))
 
 
 def robust_backup_set(system: ControlAffine, backup: Callable, bound: DisturbanceBound | None, bset: Ellipsoid,
@@ -491,9 +505,10 @@ def robust_backup_set(system: ControlAffine, backup: Callable, bound: Disturbanc
         ValueError: No level of the ``tries`` tried is robustly invariant.
     """
     level = bset.level
+    vdot = None if rollout is None else _vertex_vdot(system, backup, rollout, bset)  # P and c fixed: compile once
     for _ in range(tries):
         cand = Ellipsoid(bset.P, level, bset.center)
-        worst = (check_vertex_invariance(system, backup, rollout, cand) if rollout is not None
+        worst = (check_vertex_invariance(system, backup, rollout, cand, _vdot=vdot) if rollout is not None
                  else check_robust_invariance(system, backup, bound, cand))
         if worst <= 0:
             return cand
@@ -837,7 +852,7 @@ class WorstCaseReport(NamedTuple):
 def check_vertex_worst_case(rhs: Callable, system: ControlAffine, safety, backup, lower, upper, X0,
                             horizon: float, dt: float, *, signals: int = 16, switches: int = 8,
                             seed: int = 0) -> WorstCaseReport:
-    """Sampled check of the vertex assumption: from each state of X0, min_t min_i h_i along the plant's backup
+    """Sampled check of the vertex assumption: from each state of X0, min_{t > 0} min_i h_i along the plant's backup
     flow with parameters switching at random between interior values and corners (``signals`` random
     piecewise-constant signals of ``switches`` pieces) against the least over the constant corners.
 
@@ -866,7 +881,7 @@ def check_vertex_worst_case(rhs: Callable, system: ControlAffine, safety, backup
             return x, jnp.min(safety.h(x))
 
         _, hs = jax.lax.scan(body, x0, th_seq)
-        return jnp.minimum(jnp.min(safety.h(x0)), jnp.min(hs))
+        return jnp.min(hs)  # t > 0 only: at t = 0 every signal has the same h(x0)
 
     def one(x0):
         v = jax.vmap(lambda s: hmin(x0, s))(sigs)
