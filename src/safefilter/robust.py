@@ -658,10 +658,10 @@ def tightened_filter(system: ControlAffine, safety: Set, backup: Callable, backu
         alpha: Linear class-K gain (positive number). Default 1.0.
         samples: Candidate initial states of the fixed point. Default 4000.
         domain (tuple | None): Sampling box of the safety set.
-        **filter_kw: Further ImplicitFilter arguments (not ``stride``, ``tightening_profile``).
+        **filter_kw (Any): Further ImplicitFilter arguments (not ``stride``, ``tightening_profile``).
 
     Returns:
-        ImplicitFilter with ``.robust``, the RobustTightening.
+        (ImplicitFilter): The filter, with ``.robust`` the RobustTightening.
     """
     from .filters import ImplicitFilter
 
@@ -709,11 +709,11 @@ def robust_filter(system: ControlAffine, safety: Set, backup: Callable, backup_s
         bound: The declared disturbance bound (reported; the vertices come from the same declaration).
         horizon: Horizon T, in seconds.
         dt: Rollout step, in seconds.
-        rollout: rollouts.DisturbanceVertices from the same declared bound.
-        **filter_kw: Further ImplicitFilter arguments.
+        rollout (DisturbanceVertices): Vertex rollout from the same declared bound.
+        **filter_kw (Any): Further ImplicitFilter arguments.
 
     Returns:
-        ImplicitFilter with ``.robust``.
+        (ImplicitFilter): The filter, with ``.robust`` a RobustReport.
     """
     from .filters import ImplicitFilter
     from .rollouts import DisturbanceVertices
@@ -746,7 +746,7 @@ def parameter_vertices(rhs: Callable, system: ControlAffine, backup: Callable, l
         upper (array_like): Parameter upper bounds ``(k,)``.
 
     Returns:
-        rollouts.DisturbanceVertices with 2^k vertices.
+        (DisturbanceVertices): 2^k vertex fields.
     """
     from .rollouts import DisturbanceVertices
 
@@ -770,7 +770,7 @@ def additive_vertices(w):
         w (array_like): Bound, shape ``(n,)``, >= 0, at least one positive.
 
     Returns:
-        rollouts.DisturbanceVertices.
+        (DisturbanceVertices): The box's corners as vertices.
     """
     from .rollouts import DisturbanceVertices
 
@@ -802,10 +802,10 @@ class RobustSBI:
 
     Args:
         system: The nominal model.
-        safety: Safety set S.
-        backup: Backup law u_b.
-        backup_set: Backup set (the robust one).
-        rollout: A DisturbanceVertices (e.g. parameter_vertices, additive_vertices).
+        safety (Set | Callable): Safety set S.
+        backup (Callable): Backup law u_b.
+        backup_set (Set | Callable): Backup set (the robust one).
+        rollout (DisturbanceVertices): Vertex rollout (e.g. parameter_vertices, additive_vertices).
         horizon: Horizon T, in seconds.
         dt: Rollout step, in seconds.
         eps: Tightening subtracted from h_{S_T}. Default 0.
