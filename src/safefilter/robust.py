@@ -38,7 +38,6 @@ from .sets import Ellipsoid, Set, as_set
 from .systems import ControlAffine
 
 Array = jax.Array
-_DEBUG = False
 
 
 class DisturbanceBound:
@@ -627,8 +626,6 @@ def robust_tightening(system: ControlAffine, safety: Set, backup: Callable, back
             continue
         prof, eps_b = np.maximum(prof, np.max(own[R], axis=0)), max(eps_b, float(np.max(own_b[R])))
         R = member(prof, eps_b)
-        if _DEBUG:
-            print(f"tau {tau:.4g}: M {M.sum()} R {R.sum()} eps_b {eps_b:.4g} max prof {prof.max():.4g}")
         if R.any() and (best is None or R.sum() > best[2].sum()):
             best = (prof, eps_b, R)
     if best is None:
