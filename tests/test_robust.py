@@ -171,3 +171,18 @@ def test_verify_robust_needs_a_bound():
                               adversaries="max", trials=4, robust=True, mismatch=0.0, disturbance=0.0)
     with pytest.raises(argparse.ArgumentTypeError, match="declared bound"):
         check_verify_args(args)
+
+
+def test_deviation_tightened_filter_for_a_small_bound(pend):
+    """Route 2: the per-time tightening from the deviation bound, a fixed point on sampled states."""
+    b = robust.DisturbanceBound([0.0, 0.005])
+    filt = robust.tightened_filter(pend.system, pend.safety, pend.backup, pend.backup_set, b, 1.0, 0.05, samples=400)
+    t = filt.robust
+    assert t.profile.shape == (21, 4) and np.all(t.profile >= 0) and np.max(t.profile) > 0
+    assert 0 < t.members <= t.nominal_members
+    assert filt.backup_set.level < pend.backup_set.level  # the terminal deviation eats into S_b
+    u, info = filt(np.array([0.2, 0.1]), np.array([1.5]))
+    assert np.all(np.isfinite(u)) and abs(u[0]) <= 1.5
+    with pytest.raises(ValueError, match="robustly invariant|robust SBI is empty"):  # too large a bound
+        robust.robust_tightening(pend.system, pend.safety, pend.backup, pend.backup_set,
+                                 robust.DisturbanceBound([0.0, 1.0]), 1.0, 0.05, samples=200)

@@ -438,15 +438,6 @@ def _abs_jacobian(safety: Set, domain, samples: int = 4096) -> np.ndarray:
     return SAMPLED_SUP_FACTOR * np.asarray(sampled_max(lambda x: jnp.abs(safety.jacobian(x)), X))
 
 
-def _ellipsoid_terms(bset: Ellipsoid, d: np.ndarray) -> float:
-    """sup over x in S_b and |e| <= d of h_b(x) - h_b(x + e) = 2 (x - c)' P e + e' P e, exactly up to e' |P| e."""
-    best = 0.0
-    for s in itertools.product((-1.0, 1.0), repeat=d.size):
-        v = np.asarray(s) * d
-        best = max(best, float(np.sqrt(v @ bset.P @ v)))
-    return 2.0 * np.sqrt(bset.level) * best + float(d @ np.abs(bset.P) @ d)
-
-
 def check_robust_invariance(system: ControlAffine, backup: Callable, bound: DisturbanceBound, bset: Ellipsoid,
                             samples: int = 2048, seed: int = 23) -> float:
     """max over sampled boundary points of S_b of dV/dt + 2 |P (x - c)| . w_b(x), V = (x-c)' P (x-c).
@@ -601,7 +592,7 @@ def robust_tightening(system: ControlAffine, safety: Set, backup: Callable, back
     V = signs[None] * delta[:, -1][:, None]  # (B, 2^n, n)
     own_b = (2.0 * np.sqrt(lev) * np.sqrt(np.max(np.einsum("bsi,ij,bsj->bs", V, P, V), axis=1))
              + np.einsum("bi,ij,bj->b", delta[:, -1], np.abs(P), delta[:, -1])
-             + np.sum(grad_b * dev.drift[:, -1], axis=1) / alpha_b)  # _ellipsoid_terms + drift, per trajectory
+             + np.sum(grad_b * dev.drift[:, -1], axis=1) / alpha_b)  # sup over S_b and |e| <= delta_T of h_b(x) - h_b(x + e), + drift
     own_b = np.where(fin, own_b, np.inf)
     size = np.where(fin, np.maximum(np.max(own, axis=(1, 2)), own_b), np.inf)
 
