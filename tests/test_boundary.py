@@ -121,3 +121,15 @@ def test_bad_options(pend):
         p.filter(1.0, 0.02, initial_rows="first")
     with pytest.raises(ValueError, match="fallback"):
         p.filter(1.0, 0.02, fallback="blend")
+
+
+def test_shifted_rows_add_the_tightening_profile_unchanged(pend):
+    """Shifted rows: eps_k = (0, 2 eps, eps, ...) at k = 0, 1, 2.. plus the profile's row k, as built."""
+    kw = dict(horizon=1.0, dt=0.05, check_backup_set=False)
+    K = int(round(1.0 / 0.05)) + 1
+    prof = np.tile(np.array([0.0, 0.1, 0.0, 0.2]), (K, 1)) * np.linspace(0.0, 1.0, K)[:, None]
+    f = sf.ImplicitFilter(pend.system, pend.safety, pend.backup, pend.backup_set, tightening_profile=prof, **kw)
+    eps = np.asarray(f.epsilon)
+    got = np.array([np.asarray(f._eps_at(jnp.int32(k))) for k in range(K)])
+    want = np.concatenate([np.zeros((1, 4)), 2 * eps[None], np.tile(eps, (K - 2, 1))]) + prof
+    np.testing.assert_allclose(got, want, atol=1e-15)

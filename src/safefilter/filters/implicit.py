@@ -232,6 +232,9 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
             or ``'paper'`` ((21b) as printed, eps at every time).
         fallback: ``'verified'`` (default: a verified input between the rows' compromise and u_b, see above)
             or ``'backup'`` (u_b). Only the one-input folded QP has the verified fallback.
+        tightening_profile (array_like | None): Extra tightening of (21b) per constraint time, shape
+            ``(N_b + 1, N_s)``, finite and >= 0, added to eps at t_k (robust.py builds it from a declared
+            disturbance bound). Default None: none. Not combined with ``rows_per_step``.
 
     Raises:
         ValueError: Invalid ``stride``, ``interpolate``, ``relax``, ``max_slack``, ``alpha``, ``integrator``,
@@ -246,7 +249,8 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
                  relax: float | None = None, max_slack: float = np.inf, integration_margin: bool | None = None,
                  domain=None, check_backup_set: bool = True, params=None, param_range=None,
                  rollout: NominalRollout | None = None, working_set="auto", working_set_rounds: int = 3,
-                 rows_per_step="auto", initial_rows: str = "shifted", fallback: str = "backup"):
+                 rows_per_step="auto", initial_rows: str = "shifted", fallback: str = "backup",
+                 tightening_profile=None):
         if initial_rows not in ("shifted", "paper"):
             raise ValueError(f"initial_rows must be 'shifted' or 'paper', got {initial_rows!r}")
         if fallback not in ("verified", "backup"):
@@ -277,6 +281,7 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
             err = self.problem.integration_error(self.interpolate)
             self.margins = self.margins._replace(eps=self.margins.eps + err, integration=err)
         self.epsilon = self.margins.eps
+        self.tightening_profile = self._check_profile(tightening_profile)
         # One input, exact solve, no relaxation: fold the rows into the interval as they are produced.
         self._fold = system.m == 1 and relax is None and qp in ("auto", "interval")
         # the verified fallback (one input, folded rows): margins of one step of dt under any input in U
@@ -324,9 +329,8 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
 
             def roll(f_cl):
                 xs = rollout(f_cl, x1, jnp.zeros((s.n, 0)), self.dt, self.steps, self.integrator).xs
-                hs = jax.vmap(pb.safety.h)(xs[k1::self.stride])
-                margin = jnp.concatenate([2.0 * self.epsilon[None], jnp.broadcast_to(
-                    self.epsilon, (hs.shape[0] - 1,) + self.epsilon.shape)], 0)
+                hs = jax.vmap(pb.safety.h)(xs[k1::self.stride])  # constraint times k = 1..N_b of x1's rollout
+                margin = jax.vmap(lambda k: self._eps_at(k, shifted=True))(jnp.arange(1, hs.shape[0] + 1))
                 return jnp.all(hs >= margin) & (pb.backup_set.h(xs[-1]).min() >= 0.0)
 
             ok = pb.over_vertices(roll)
@@ -338,12 +342,37 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
         first = jnp.argmax(ok)
         return jnp.where(ok[first], cands[first], u_b), ok[first]
 
+    def _check_profile(self, prof):
+        """tightening_profile as a (N_b + 1, N_s) float array (or None); ValueError on a bad shape or value."""
+        if prof is None:
+            return None
+        prof = np.asarray(prof, dtype=np.float64)
+        shape = (self.steps // self.stride + 1, self.problem.samples()[0].safety.num_constraints)
+        if prof.shape != shape:
+            raise ValueError(f"tightening_profile must have shape (N_b + 1, N_s) = {shape}, got {prof.shape}")
+        if not (np.all(np.isfinite(prof)) and np.all(prof >= 0)):
+            raise ValueError("tightening_profile must be finite and >= 0")
+        return prof
+
+    def _eps_at(self, k, shifted: bool | None = None):
+        """eps of (21b) at constraint time k (traced int): Theorem 1's eps (``initial_rows='shifted'``: 0 at
+        t_0, 2 eps at t_1, see the class docstring) plus the tightening profile's row k."""
+        eps = jnp.asarray(self.epsilon)
+        if self.initial_rows == "shifted" if shifted is None else shifted:
+            eps = jnp.where(k == 0, 0.0, jnp.where(k == 1, 2.0 * eps, eps))
+        if self.tightening_profile is not None:
+            eps = eps + jnp.asarray(self.tightening_profile)[k]
+        return eps
+
     def _set_rows_per_step(self, k, qp, m: int) -> None:
         """"auto": 1 row per constraint time (and part) for sets of more than 64 components (m > 1, hard QP), else all."""
         n_s = self.problem.samples()[0].safety.num_constraints
         in_jax = not self._fold and get_backend(qp, m).in_jax
         if k == "auto":
-            k = 1 if in_jax and n_s > MANY_COMPONENTS and self.relax is None and self.working_set is None else None
+            k = 1 if (in_jax and n_s > MANY_COMPONENTS and self.relax is None and self.working_set is None
+                      and self.tightening_profile is None) else None
+        elif k is not None and self.tightening_profile is not None:
+            raise ValueError("rows_per_step cannot be combined with tightening_profile (yet)")
         elif k is not None:
             if isinstance(k, bool) or not isinstance(k, numbers.Integral) or k < 1:
                 raise ValueError(f"rows_per_step must be 'auto', None or a positive integer, got {k!r}")
@@ -397,50 +426,45 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
         def rows(h, J, dx, V, alpha):
             return constraint_rows(h, J, dx, V, alpha, ub0)
 
-        def make_observe(eps):  # the rows of (21b) at one constraint time, with margins eps
-            if self._fold and self._pairs is not None:
-                idx, lower, upper = self._pairs[:3]
-                k = idx.size
-                eps_lo, eps_hi = eps[:k], eps[k:]
+        if self._fold and self._pairs is not None:
+            idx, lower, upper, _, _ = self._pairs
+            n_lo = idx.size
 
-                def observe(x, V, dx):  # both bounds of each box coordinate at once
-                    xi, a = x[idx], V[idx, 0]
-                    q = dx[idx] - a * ub0[0]  # grad h (f_cl - V u_b0) for the lower-bound row; negated for the upper
-                    h_lo, h_hi = xi - lower, upper - xi
-                    return _paired_interval_rows(h_lo, h_hi, a, -(q + self.alpha(h_lo - eps_lo)),
-                                                 -(-q + self.alpha(h_hi - eps_hi)))
-            elif not self._fold and self._selector is not None:
-                cols, coef, offset = self._selector
+            def observe_k(x, V, dx, k):  # rows of (21b) at t_k, both bounds of each box coordinate at once
+                eps = self._eps_at(k)
+                eps_lo, eps_hi = eps[:n_lo], eps[n_lo:]
+                xi, a = x[idx], V[idx, 0]
+                q = dx[idx] - a * ub0[0]  # grad h (f_cl - V u_b0) for the lower-bound row; negated for the upper
+                h_lo, h_hi = xi - lower, upper - xi
+                return _paired_interval_rows(h_lo, h_hi, a, -(q + self.alpha(h_lo - eps_lo)),
+                                             -(-q + self.alpha(h_hi - eps_hi)))
+        elif not self._fold and self._selector is not None:
+            cols, coef, offset = self._selector
 
-                def observe(x, V, dx):  # h = coef x[cols] + offset: grad h Q = coef V[cols], a gather, no product
-                    h = coef * x[cols] + offset
-                    a = coef[:, None] * V[cols]
-                    return h, a, -(coef * dx[cols] - matvec(a, ub0) + self.alpha(h - eps))
-            else:
-                def observe(x, V, dx):  # one constraint time t_k (dx = f_cl(x_k)): rows of (21b)
-                    h = h_fn(x)
-                    r = rows(h, J_fn(x), dx, V, self.alpha(h - eps))
-                    return _interval_rows(r) if self._fold else r
-            return observe
+            def observe_k(x, V, dx, k):  # h = coef x[cols] + offset: grad h Q = coef V[cols], a gather, no product
+                h = coef * x[cols] + offset
+                a = coef[:, None] * V[cols]
+                return h, a, -(coef * dx[cols] - matvec(a, ub0) + self.alpha(h - self._eps_at(k)))
+        else:
+            def observe_k(x, V, dx, k):  # one constraint time t_k (dx = f_cl(x_k)): rows of (21b)
+                h = h_fn(x)
+                r = rows(h, J_fn(x), dx, V, self.alpha(h - self._eps_at(k)))
+                return _interval_rows(r) if self._fold else r
 
-        observe = make_observe(self.epsilon)
         shifted = self.initial_rows == "shifted"
-        if shifted:  # t_0 untightened and without its input-free rows; t_1 with 2 eps (see class docstring)
-            observe_0, observe_1 = make_observe(jnp.zeros_like(self.epsilon)), make_observe(2.0 * self.epsilon)
 
-            def first(x, V, dx):
-                return _drop_input_free(observe_0(x, V, dx), self._fold)
+        def observe(x, V, dx, k):
+            o = observe_k(x, V, dx, k)
+            if not shifted:
+                return o
+            # t_0 (k = 0): the measured state's rows that no input can change are dropped (class docstring)
+            return jax.tree.map(lambda d, v: jnp.where(k == 0, d, v), _drop_input_free(o, self._fold), o)
         reduce = _interval_fold if self._fold else None
 
         def roll(f_cl):  # rows of (21b) along the rollout of f_cl, and of (21a) at its end
             obs, (xT, VT) = rollout_observe(
                 f_cl, x0, g0, self.dt, self.steps, observe, self.stride, self.integrator, reduce, self.interpolate,
-                first if shifted else None)
-            if shifted:  # the t_1 rows again, with the first interval's whole Lemma 1 bound 2 eps
-                x1, V1 = (v[-1] for v in rollout(f_cl, x0, g0, self.dt, self.stride, self.integrator))
-                o1 = observe_1(x1, V1, f_cl(x1))
-                obs = (_interval_fold(obs, o1) if self._fold
-                       else jax.tree.map(lambda a, b: jnp.concatenate([a, b[None]], 0), obs, o1))
+                indexed=True)
             hb = pb.backup_set.h(xT)
             return obs, xT, VT, hb, rows(hb, pb.backup_set.jacobian(xT), f_cl(xT), VT, self.alpha_b(hb))
 
