@@ -22,7 +22,7 @@ from .filters import (BlendingExtra, BlendingFilter, ExplicitCBFFilter, FaultTol
                       FilterStatus, FiniteTimeExtra, FiniteTimeFilter, ImplicitFilter, RelaxedCBFExtra,
                       RelaxedCBFFilter)
 from .rollouts import DisturbanceVertices, ExactClosedLoop, NominalRollout  # noqa: E402
-from .sets import Box, Ellipsoid, Embedded, FunctionSet, Intersection, PointCloud, Set, as_set  # noqa: E402
+from .sets import Box, Ellipsoid, Embedded, FunctionSet, Intersection, PointCloud, Set, Union, as_set  # noqa: E402
 from .sim import SimResult, simulate, simulate_batch  # noqa: E402
 from . import verify  # noqa: E402,F401
 from .verify import CampaignResult, replay, run_campaign  # noqa: E402
@@ -32,7 +32,7 @@ from . import optimal  # noqa: E402,F401  (Sec. V; CasADi/equinox/optax/Ray impo
 __version__ = "0.1.0"
 
 __all__ = [
-    "ControlAffine", "Set", "Box", "Ellipsoid", "FunctionSet", "Intersection", "Embedded", "PointCloud", "as_set",
+    "ControlAffine", "Set", "Box", "Ellipsoid", "FunctionSet", "Intersection", "Union", "Embedded", "PointCloud", "as_set",
     "LinearBackup", "SaturatedBackup", "saturate", "smooth_saturation", "lyapunov_backup_set", "LyapunovReport",
     "UnverifiedBackupSetWarning", "check_backup_set_invariance", "check_backup_set_in_safety", "InvarianceReport",
     "BackupProblem", "NominalRollout", "ExactClosedLoop", "DisturbanceVertices",

@@ -143,6 +143,9 @@ class Set:
     def __and__(self, other: "Set") -> "Intersection":
         return Intersection(self, other)
 
+    def __or__(self, other: "Set") -> "Union":
+        return Union(self, other)
+
     parametric: bool = False  # h takes per-call parameters (bind(p) first)
 
     def bind(self, p) -> "Set":
@@ -559,6 +562,80 @@ class PointCloud(Set):
     def __repr__(self):
         size = "per-call" if self.parametric else str(self._points.shape[1])
         return f"PointCloud({size} points, radius={self.radius:g}, coords={self.coords.tolist()}, n={self.n})"
+
+
+
+class Union(Set):
+    """Union of two sets A = {h_A >= 0} and B = {h_B >= 0} (the manipulator's S_b or the human's complement, Sec. VII-B).
+
+    By distributivity, A u B = {x : max(h_A,j(x), h_B,k(x)) >= 0 for every pair (j, k)}: h has
+    N_A N_B components h_jk = max(h_A,j, h_B,k), each the max of two smooth functions. Gradients
+    (and the rows of (21) built from them) are those of the **active** piece, the larger of the two
+    (A on a tie). Why this is sound: along any C^1 curve s -> x(s) the right derivative of a max of
+    C^1 functions exists and equals the largest derivative among the active pieces, so it is at
+    least that of the piece chosen: enforcing grad h_active . v + alpha(h - eps) >= 0 enforces the
+    same inequality for the one-sided derivative of h_jk, which is what the comparison argument
+    behind (21) needs. (A smooth under-approximation would shrink the set; this treatment keeps it
+    exact.) The rows are discontinuous where the active piece switches: a QP filter tolerates that.
+
+    Args:
+        a: The first set (put the one with fewer components here).
+        b: The second set; same state dimension.
+
+    Raises:
+        ValueError: The dimensions differ.
+    """
+
+    def __init__(self, a: Set, b: Set):
+        if a.n != b.n:
+            raise ValueError(f"Union: sets have different state dimensions {a.n} and {b.n}")
+        self.a, self.b, self.n = a, b, a.n
+        self.parametric = a.parametric or b.parametric
+
+    @staticmethod
+    def _pair(ha, hb):  # (N_A, ...) and (N_B, ...) -> (N_A N_B, ...) maxima and whether A is active
+        hA, hB = ha[:, None], hb[None, :]
+        use_a = hA >= hB
+        shape = (ha.shape[0] * hb.shape[0],) + ha.shape[1:]
+        return jnp.where(use_a, hA, hB).reshape(shape), use_a
+
+    def h(self, x):
+        return self._pair(self.a.h(x), self.b.h(x))[0]
+
+    def jacobian(self, x):
+        ha, hb = self.a.h(x), self.b.h(x)
+        Ja, Jb = self.a.jacobian(x), self.b.jacobian(x)
+        use_a = (ha[:, None] >= hb[None, :])[..., None]
+        return jnp.where(use_a, Ja[:, None], Jb[None, :]).reshape(-1, self.n)
+
+    def components(self, x, idx):
+        nb = self.b.num_constraints
+        ha, Ja = self.a.components(x, idx // nb)
+        hb, Jb = self.b.components(x, idx % nb)
+        use_a = ha >= hb
+        return jnp.where(use_a, ha, hb), jnp.where(use_a[:, None], Ja, Jb)
+
+    def h_batch(self, X):
+        return self._pair(self.a.h_batch(X), self.b.h_batch(X))[0]
+
+    def rates(self, X, W):
+        (ha, da), (hb, db) = self.a.rates(X, W), self.b.rates(X, W)
+        h, use_a = self._pair(ha, hb)
+        return h, jnp.where(use_a, da[:, None], db[None, :]).reshape(h.shape)
+
+    def bind(self, p) -> "Union":
+        return Union(self.a.bind(p), self.b.bind(p)) if self.parametric else self
+
+    def bounds(self):
+        (la, ua), (lb, ub) = self.a.bounds(), self.b.bounds()
+        return np.minimum(la, lb), np.maximum(ua, ub)
+
+    def lipschitz(self):
+        la, lb = self.a.lipschitz(), self.b.lipschitz()
+        return None if la is None or lb is None else np.maximum(la[:, None], lb[None, :]).reshape(-1)
+
+    def __repr__(self):
+        return f"Union({self.a!r}, {self.b!r})"
 
 
 def as_set(obj, n: int) -> Set:
