@@ -116,19 +116,21 @@ def _skew(a):
     return jnp.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
 
 
-def _rot(axis: np.ndarray, q):
+def _rot(axis, q):
     """Rotation by angle q about the unit axis (Rodrigues)."""
-    K = _skew(jnp.asarray(axis))
+    K = _skew(axis)
     return jnp.eye(3) + jnp.sin(q) * K + (1.0 - jnp.cos(q)) * (K @ K)
 
 
-def _joint_rotations(chain: Chain, q):
-    """Rotations parent link -> link i, (n, 3, 3) as a list."""
-    return [jnp.asarray(chain.R0[i]) @ _rot(chain.axis[i], q[i]) for i in range(chain.dof)]
+def _link_data(chain: Chain):
+    return tuple(jnp.asarray(a) for a in (chain.R0, chain.p0, chain.axis, chain.mass, chain.com, chain.inertia))
 
 
 def rnea(chain: Chain, q: Array, qd: Array, qdd: Array, gravity: bool = True) -> Array:
     """Inverse dynamics tau = M(q) qdd + b(q, qd) (recursive Newton-Euler in the link frames).
+
+    Both passes are ``lax.scan`` loops over the links: a graph the size of one link (an unrolled
+    6-link RNEA under the filter's vmaps and JVPs compiled ~minutes on XLA CPU).
 
     Args:
         chain: The chain.
@@ -140,36 +142,35 @@ def rnea(chain: Chain, q: Array, qd: Array, qdd: Array, gravity: bool = True) ->
     Returns:
         Joint torques, shape ``(n,)``, N m.
     """
-    n = chain.dof
-    Rs = _joint_rotations(chain, q)
-    w, dw = jnp.zeros(3), jnp.zeros(3)
-    dv = -jnp.asarray(chain.gravity) if gravity else jnp.zeros(3)  # base accelerating upwards = gravity
-    F, N = [], []
-    for i in range(n):
-        RT, a, p = Rs[i].T, jnp.asarray(chain.axis[i]), jnp.asarray(chain.p0[i])
+    R0, p0, axis, mass, com, inertia = _link_data(chain)
+    dv0 = -jnp.asarray(chain.gravity) if gravity else jnp.zeros(3)  # base accelerating upwards = gravity
+
+    def forward(carry, link):
+        w, dw, dv = carry
+        R0i, p, a, m, c, I, qi, qdi, qddi = link
+        R = R0i @ _rot(a, qi)
+        RT = R.T
         dv = RT @ (dv + jnp.cross(dw, p) + jnp.cross(w, jnp.cross(w, p)))
         w_p = RT @ w
-        w = w_p + a * qd[i]
-        dw = RT @ dw + a * qdd[i] + jnp.cross(w_p, a * qd[i])
-        c, I = jnp.asarray(chain.com[i]), jnp.asarray(chain.inertia[i])
+        w = w_p + a * qdi
+        dw = RT @ dw + a * qddi + jnp.cross(w_p, a * qdi)
         ac = dv + jnp.cross(dw, c) + jnp.cross(w, jnp.cross(w, c))
-        F.append(chain.mass[i] * ac)
-        N.append(I @ dw + jnp.cross(w, I @ w))
-    f, nm = jnp.zeros(3), jnp.zeros(3)
-    tau = [None] * n
-    for i in reversed(range(n)):
-        c = jnp.asarray(chain.com[i])
-        if i + 1 < n:  # the child's wrench in this link's frame
-            R, p = Rs[i + 1], jnp.asarray(chain.p0[i + 1])
-            fc = R @ f
-            nm = R @ nm + jnp.cross(p, fc)
-            f = fc
-        else:
-            f, nm = jnp.zeros(3), jnp.zeros(3)
-        f = F[i] + f
-        nm = N[i] + jnp.cross(c, F[i]) + nm
-        tau[i] = jnp.dot(jnp.asarray(chain.axis[i]), nm)
-    return jnp.stack(tau)
+        F = m * ac
+        return (w, dw, dv), (R, F, I @ dw + jnp.cross(w, I @ w))
+
+    z = jnp.zeros(3, dtype=jnp.result_type(q, qd, qdd, float))
+    _, (Rs, F, N) = jax.lax.scan(forward, (z, z, dv0 + z), (R0, p0, axis, mass, com, inertia, q, qd, qdd))
+
+    def backward(carry, link):  # carry: the child's wrench (its frame) and its transform
+        f_c, n_c, R_c, p_c = carry
+        R, p, a, c, Fi, Ni = link
+        fc = R_c @ f_c
+        f = Fi + fc
+        nm = Ni + jnp.cross(c, Fi) + R_c @ n_c + jnp.cross(p_c, fc)
+        return (f, nm, R, p), jnp.dot(a, nm)
+
+    _, tau = jax.lax.scan(backward, (z, z, jnp.eye(3), z), (Rs, p0, axis, com, F, N), reverse=True)
+    return tau
 
 
 def mass_matrix(chain: Chain, q: Array) -> Array:
@@ -242,14 +243,18 @@ def link_frames(chain: Chain, q: Array) -> tuple[Array, Array]:
     Returns:
         ``(R, p)``: link i's frame maps a point r of the link to ``R[i] @ r + p[i]``.
     """
-    R, p = jnp.eye(3), jnp.zeros(3)
-    Rs, ps = [], []
-    for i, Ri in enumerate(_joint_rotations(chain, q)):
-        p = p + R @ jnp.asarray(chain.p0[i])
-        R = R @ Ri
-        Rs.append(R)
-        ps.append(p)
-    return jnp.stack(Rs), jnp.stack(ps)
+    R0, p0, axis = _link_data(chain)[:3]
+
+    def step(carry, link):
+        R, p = carry
+        R0i, pi, a, qi = link
+        p = p + R @ pi
+        R = R @ (R0i @ _rot(a, qi))
+        return (R, p), (R, p)
+
+    z = jnp.zeros(3, dtype=jnp.result_type(q, float))
+    _, (Rs, ps) = jax.lax.scan(step, (jnp.eye(3) + 0 * z[0], z), (R0, p0, axis, q))
+    return Rs, ps
 
 
 def points(chain: Chain, q: Array, link: np.ndarray, offset: np.ndarray) -> Array:
