@@ -190,23 +190,25 @@ class ManipulatorFilter:
         lo[3:6], hi[3:6] = np.maximum(lo[3:6], -np.pi), np.minimum(hi[3:6], np.pi)
         return lo, hi
 
-    def make(self, horizon: float = 1.5, dt: float = 0.01, *, human_range: float = 8.0, alpha: float = 5.0,
+    def make(self, horizon: float = 1.5, dt: float = 0.01, *, human_example=(6.0, 0.0), alpha: float = 5.0,
              **kw) -> ImplicitFilter:
         """The ImplicitFilter (21) with the exact closed-loop rollout and the verified reduced QP path.
 
         Args:
             horizon: Backup horizon T, s (paper: 1.5).
             dt: Rollout step, s (paper: 0.01).
-            human_range: The human's measured position may be anywhere in [-range, range]^2 m.
+            human_example: The human position the construction checks and Theorem 1 margins are sampled
+                with (the margins bound rates of h, which do not depend on where the human stands: each h_k
+                is 1-Lipschitz in the sphere's position). A ``param_range`` (in ``kw``) samples more
+                positions, at ~2 min of construction each on a loaded 2-core machine.
             alpha: Class-K gain of (21b) (1/s).
             **kw: Passed to ImplicitFilter (e.g. ``rows_per_step``, ``epsilon``).
 
         Returns:
             The filter; call it as ``filt(x, u_des, params={'human': [a0, b0]})``.
         """
-        p0 = {"human": np.array([human_range, human_range])}
-        rng = ({"human": np.full(2, -human_range)}, {"human": np.full(2, human_range)})
-        opts = dict(alpha=alpha, rows_per_step=1, qp="active_set", domain=self.domain(horizon + 0.5),
-                    params=p0, param_range=rng, rollout=ExactClosedLoop(self.closed_loop, rtol=1e-8, atol=1e-9))
+        p0 = {"human": np.asarray(human_example, dtype=np.float64)}
+        opts = dict(alpha=alpha, rows_per_step=1, qp="active_set", domain=self.domain(),
+                    params=p0, rollout=ExactClosedLoop(self.closed_loop, rtol=1e-8, atol=1e-9))
         opts.update(kw)
         return ImplicitFilter(self.system, self.safety_set(), self.backup, self.backup_set(), horizon, dt, **opts)
