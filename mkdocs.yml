@@ -17,6 +17,7 @@ nav:
   - Campaigns on Ray: ray.md
   - Gymnasium safety wrapper: gym.md
   - Segway (Sec. VII-A): segway.md
+  - Industrial manipulator (Sec. VII-B): manipulator.md
   - Exoskeleton guides (Sec. VII-C): exoskeleton.md
   - Optimal backup (Sec. V): optimal.md
   - Figure gallery: gallery.md
@@ -37,6 +38,7 @@ nav:
       - safefilter.verify: api/verify.md
       - safefilter.optimal: api/optimal.md
       - safefilter.gym: api/gym.md
+      - safefilter.robots: api/robots.md
       - safefilter.apps: api/apps.md
       - safefilter.plot: api/plot.md
       - safefilter.cli: api/cli.md

@@ -83,7 +83,7 @@ class Gains:
     kp: float = 9.0
     kd: float = 6.0
     c: float = 0.6
-    kr: float = 4.0
+    kr: float = 1.5
     w: float = 0.2
 
 

@@ -27,23 +27,28 @@ from .safety import N_Q, Human, ManipulatorFilter
 CONTROL_DT = 0.005  # 200 Hz (paper)
 
 
-def inverse_kinematics(arm: Arm, target: np.ndarray, q0: np.ndarray, iters: int = 200) -> np.ndarray:
+def inverse_kinematics(arm: Arm, target: np.ndarray, q0: np.ndarray) -> np.ndarray:
     """Joint angles putting the tool at ``target`` (position only; joints 1-3 move, the wrist stays at q0).
 
-    Damped least squares on the autodiff Jacobian, joint ranges respected by clipping.
+    scipy's bounded least squares on the forward kinematics (Jacobian by autodiff), started with joint 1
+    facing the target and the arm half raised; ValueError when the residual stays above 1 cm.
     """
+    from scipy.optimize import least_squares
+
     link, off = np.array([arm.tool[0]]), arm.tool[1][None]
-    fk = jax.jit(lambda q: points(arm.chain, q, link, off)[0])
-    jac = jax.jit(jax.jacfwd(lambda q: points(arm.chain, q, link, off)[0]))
-    q = np.array(q0, float)
-    for _ in range(iters):
-        err = target - np.asarray(fk(q))
-        if np.linalg.norm(err) < 1e-6:
-            break
-        J = np.asarray(jac(q))[:, :3]
-        q[:3] += J.T @ np.linalg.solve(J @ J.T + 1e-3 * np.eye(3), err)
-        q = np.clip(q, arm.q_lo, arm.q_hi)
-    return q
+    q_full = np.array(q0, float)
+
+    def fk3(q3):
+        return points(arm.chain, jnp.concatenate([q3, jnp.asarray(q_full[3:])]), link, off)[0]
+
+    fk, jac = jax.jit(fk3), jax.jit(jax.jacfwd(fk3))
+    start = np.array([np.arctan2(target[1], target[0]), 0.3, 0.0 if arm.name == "irb6640" else -1.0])
+    sol = least_squares(lambda v: np.asarray(fk(v)) - target, start, jac=lambda v: np.asarray(jac(v)),
+                        bounds=(arm.q_lo[:3], arm.q_hi[:3]))
+    if np.linalg.norm(sol.fun) > 0.01:
+        raise ValueError(f"target {target.tolist()} is out of reach (residual {np.linalg.norm(sol.fun):.3f} m)")
+    q_full[:3] = sol.x
+    return q_full
 
 
 def crossing_path(duration: float, v: float = 0.9) -> np.ndarray:
