@@ -38,25 +38,30 @@ def test_human_update_only_grows_the_safety_set(mf):
     """The paper's update argument: a new measurement c1 within v_max (t1 - t0) of c0 restarts the clock and
     the new complement contains the old one (h_new(q, s) >= h_old(q, s + t1 - t0) for every q, s >= 0)."""
     rng = np.random.default_rng(4)
-    hs = mf.human_set()
-    for shape in ("capsule", "ellipsoid"):
-        m = ManipulatorFilter(mf.arm, Human(shape=shape))
-        hs = m.human_set()
-        for _ in range(200):
-            x = _states(m, 1, int(rng.integers(1 << 30)))[0]
-            c0 = rng.uniform(-4, 4, 2)
-            dt = rng.uniform(0, 1)
-            ang = rng.uniform(0, 2 * np.pi)
-            c1 = c0 + rng.uniform(0, 1) * m.human.v_max * dt * np.array([np.cos(ang), np.sin(ang)])
-            s = rng.uniform(0, 1.5)
-            x_old, x_new = x.copy(), x.copy()
-            x_old[-1], x_new[-1] = s + dt, s
-            h_old = np.asarray(hs.bind({"human": c0}).h(x_old))
-            h_new = np.asarray(hs.bind({"human": c1}).h(x_new))
-            if shape == "capsule":
-                assert np.all(h_new >= h_old - 1e-9)
-            else:  # the ellipsoid's vertical axis does not grow: membership only
-                assert not np.any((h_old >= 0) & (h_new < -1e-9) & (np.abs(x[2]) > 10))
+    hs = jax.jit(lambda x, c: mf.human_set().bind({"human": c}).h(x))
+    for _ in range(300):
+        x = _states(mf, 1, int(rng.integers(1 << 30)))[0]
+        c0, dt, ang = rng.uniform(-4, 4, 2), rng.uniform(0, 1), rng.uniform(0, 2 * np.pi)
+        c1 = c0 + rng.uniform(0, 1) * mf.human.v_max * dt * np.array([np.cos(ang), np.sin(ang)])
+        s = rng.uniform(0, 1.5)
+        x_old, x_new = x.copy(), x.copy()
+        x_old[-1], x_new[-1] = s + dt, s
+        assert np.all(np.asarray(hs(x_new, c1)) >= np.asarray(hs(x_old, c0)) - 1e-9)
+
+
+def test_corrected_54_ellipsoid_breaks_the_update_argument():
+    """Why the capsule is the default: the ellipsoid's shift by v_max dt is not matched near its top, so a
+    point safe for the old measurement can be unsafe for the new one (the safety set shrinks)."""
+    hum = Human(shape="ellipsoid")
+    r0, H = hum.r0, hum.height
+    zeta = 0.9
+    p = jnp.asarray([[1.0 + 0.99 * r0 * np.sqrt(1 - zeta ** 2), 0.0, H / 2 * (1 + zeta)]])
+    h_old = float(hum.clearance(p, jnp.zeros(1), jnp.zeros(2), 1.0)[0])  # measured at c0 = 0, 1 s ago
+    h_new = float(hum.clearance(p, jnp.zeros(1), jnp.asarray([1.0, 0.0]), 0.0)[0])  # now at 1 m = v_max * 1 s
+    assert h_old > 0 > h_new
+    cap = Human()
+    assert float(cap.clearance(p, jnp.zeros(1), jnp.asarray([1.0, 0.0]), 0.0)[0]) >= \
+        float(cap.clearance(p, jnp.zeros(1), jnp.zeros(2), 1.0)[0]) - 1e-12
 
 
 def test_backup_set_invariant_and_inside_the_safety_set(mf):
@@ -65,18 +70,25 @@ def test_backup_set_invariant_and_inside_the_safety_set(mf):
     X = lo + (hi - lo) * np.random.default_rng(5).random((3000, lo.size))
     X = X[np.asarray(jax.vmap(S_b.contains)(jnp.asarray(X)))]
     assert len(X) > 50
-    f = jax.jit(jax.vmap(mf.closed_loop))
     safe = mf.safety_set().bind({"human": jnp.asarray([0.0, 0.0])})  # human at the base: only the union helps
-    Y = jnp.asarray(X)
-    for _ in range(150):  # 1.5 s of RK4 at 0.01
-        k1 = f(Y); k2 = f(Y + 0.005 * k1); k3 = f(Y + 0.005 * k2); k4 = f(Y + 0.01 * k3)  # noqa: E702
-        Y = Y + 0.01 / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-        assert np.all(np.asarray(jax.vmap(S_b.h)(Y)) >= -1e-9)
-        assert np.all(np.asarray(jax.vmap(safe.h)(Y)) >= -1e-9)
+    f = jax.vmap(mf.closed_loop)
+
+    @jax.jit
+    def worst(Y):  # 1.5 s of RK4 at 0.01: the smallest h_b and h along the way
+        def step(Y, _):
+            k1 = f(Y); k2 = f(Y + 0.005 * k1); k3 = f(Y + 0.005 * k2); k4 = f(Y + 0.01 * k3)  # noqa: E702
+            Y = Y + 0.01 / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+            return Y, (jnp.min(jax.vmap(S_b.h)(Y)), jnp.min(jax.vmap(safe.h)(Y)))
+
+        return jax.lax.scan(step, Y, None, length=150)[1]
+
+    hb, h = worst(jnp.asarray(X))
+    assert float(jnp.min(hb)) >= -1e-9 and float(jnp.min(h)) >= -1e-9
 
 
 def test_filter_keeps_the_arm_away_and_verifies_every_row(mf):
-    filt = mf.make(horizon=0.5, dt=0.01, epsilon=0.01, check_backup_set=False)  # S_b: the test above
+    filt = mf.make(horizon=0.5, dt=0.01, epsilon=0.01, check_backup_set=False, stride=5,  # S_b: the test above
+                   working_set_rounds=1)
     x = np.concatenate([mf.arm.home, np.zeros(N_Q), [0.0]])
     x[1], x[2] = 0.6, -0.9  # leaning forward, out of the backup box
     u_des = np.clip(np.asarray(jax.jit(lambda x: mf.backup(x))(x)), -mf.arm.tau_max, mf.arm.tau_max)

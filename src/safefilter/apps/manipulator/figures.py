@@ -11,10 +11,13 @@ import numpy as np
 from .safety import N_Q
 from .scenario import Run, Scenario, crossing_path, summary
 
+#: How close the scripted human comes to each arm's base axis (m): just outside its backup tube.
+CLOSEST = {"irb6640": 1.1, "ur10": 0.9}
+
 
 def run_pair(scn: Scenario, duration: float, progress: bool = True) -> tuple[Run, Run]:
     """The scripted crossing with and without the filter (same path, same targets)."""
-    path = crossing_path(duration + 1.0, v=min(0.9, scn.human.v_max))
+    path = crossing_path(duration + 1.0, v=min(0.9, scn.human.v_max), closest=CLOSEST[scn.arm.name])
     snap = (duration * 0.45,)
     return (scn.run(duration, path, filtered=True, snapshots=snap, progress=progress),
             scn.run(duration, path, filtered=False, progress=progress))

@@ -57,6 +57,14 @@ def _rod(m: float, length: float, radius: float, axis: int) -> np.ndarray:
     return np.diag(I)
 
 
+def _tool_targets(chain: Chain, tool: tuple, configs, wrist=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """End-effector targets (J, 3): the tool point at joint configurations (q1, q2, q3) with the wrist given."""
+    from ...robots import points
+
+    return np.array([np.asarray(points(chain, np.array(list(c) + list(wrist)), np.array([tool[0]]), tool[1][None]))[0]
+                     for c in configs])
+
+
 def irb6640(payload: float = 50.0) -> Arm:
     """ABB IRB 6640-185/2.80: offsets 0.78, 0.32, 1.075, 0.2, 1.392, 0.2 m (ABB product specification).
 
@@ -85,7 +93,9 @@ def irb6640(payload: float = 50.0) -> Arm:
     offset = np.array([[0.2, 0, 0.6], [0, 0, 0.25], [0, 0, 0.55], [0, 0, 0.85], [0.0, 0, 0.1],
                        [0.35, 0, 0], [0.7, 0, 0], [1.05, 0, 0], [0, 0, 0], [0.25, 0, 0]])
     radius = np.array([0.45, 0.22, 0.22, 0.22, 0.3, 0.2, 0.2, 0.2, 0.18, 0.2])
-    targets = np.array([[1.8, 1.2, 1.0], [2.2, 0.0, 0.6], [1.8, -1.2, 1.0], [1.4, 0.0, 1.8]])
+    # a work cycle within reach of the backup manoeuvre over T = 1.5 s (joints 2, 3 within ~0.6 rad of S_b)
+    targets = _tool_targets(chain, (5, np.array([0.2, 0.0, 0.0])),
+                            [(0.7, 0.35, -1.0), (0.0, 0.5, -0.95), (-0.7, 0.35, -1.0), (0.0, 0.15, -1.3)])
     return Arm("irb6640", chain, link, offset, radius,
                tau_max=np.array([7000.0, 12000.0, 6000.0, 1200.0, 1200.0, 600.0]),
                qd_max=np.array([100.0, 90.0, 90.0, 170.0, 120.0, 190.0]) * DEG,
@@ -113,7 +123,9 @@ def ur10() -> Arm:
     offset = np.array([[0, 0, 0], [0, 0, 0.0], [0, 0, 0.3], [0, 0, 0.612], [0, 0, 0.0], [0, 0, 0.29],
                        [0, 0, 0.5723], [0, 0, 0], [0, 0, 0], [0, 0.15, 0]])
     radius = np.array([0.1, 0.1, 0.08, 0.08, 0.07, 0.06, 0.06, 0.06, 0.06, 0.08])
-    targets = np.array([[0.8, 0.5, 0.5], [1.0, 0.0, 0.3], [0.8, -0.5, 0.5], [0.6, 0.0, 1.0]])
+    targets = _tool_targets(chain, (5, np.array([0.0, 0.1, 0.0])),
+                            [(0.7, -1.0, 0.6), (0.0, -0.9, 0.7), (-0.7, -1.0, 0.6), (0.0, -1.3, 0.3)],
+                            wrist=(-np.pi / 2, 0.0, 0.0))
     return Arm("ur10", chain, link, offset, radius,
                tau_max=np.array([330.0, 330.0, 150.0, 56.0, 56.0, 56.0]),
                qd_max=np.array([2.16, 2.16, 3.15, 3.2, 3.2, 3.2]),

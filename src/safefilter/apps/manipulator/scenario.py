@@ -31,7 +31,7 @@ def inverse_kinematics(arm: Arm, target: np.ndarray, q0: np.ndarray) -> np.ndarr
     """Joint angles putting the tool at ``target`` (position only; joints 1-3 move, the wrist stays at q0).
 
     scipy's bounded least squares on the forward kinematics (Jacobian by autodiff), started with joint 1
-    facing the target and the arm half raised; ValueError when the residual stays above 1 cm.
+    facing the target and joints 2, 3 a little out of the backup box; ValueError when the residual stays above 1 cm.
     """
     from scipy.optimize import least_squares
 
@@ -42,7 +42,7 @@ def inverse_kinematics(arm: Arm, target: np.ndarray, q0: np.ndarray) -> np.ndarr
         return points(arm.chain, jnp.concatenate([q3, jnp.asarray(q_full[3:])]), link, off)[0]
 
     fk, jac = jax.jit(fk3), jax.jit(jax.jacfwd(fk3))
-    start = np.array([np.arctan2(target[1], target[0]), 0.3, 0.0 if arm.name == "irb6640" else -1.0])
+    start = np.array([np.arctan2(target[1], target[0]), arm.backup_q[0] + 0.4, arm.backup_q[1] + 0.5])
     sol = least_squares(lambda v: np.asarray(fk(v)) - target, start, jac=lambda v: np.asarray(jac(v)),
                         bounds=(arm.q_lo[:3], arm.q_hi[:3]))
     if np.linalg.norm(sol.fun) > 0.01:
@@ -51,11 +51,13 @@ def inverse_kinematics(arm: Arm, target: np.ndarray, q0: np.ndarray) -> np.ndarr
     return q_full
 
 
-def crossing_path(duration: float, v: float = 0.9) -> np.ndarray:
-    """Waypoints (W, 3) of [time, a, b]: from (5, -3) into the work area in front of the arm and out to (5, 3).
+def crossing_path(duration: float, v: float = 0.9, closest: float = 1.6) -> np.ndarray:
+    """Waypoints (W, 3) of [time, a, b]: from (5, -3.5) into the work area in front of the arm and out to (5, 3.5).
 
-    Walks at speed ``v`` <= v_max; it stops 1.4 m from the base axis (the closed-off backup tube)."""
-    pts = np.array([[5.0, -3.5], [2.2, -0.6], [1.6, 0.0], [2.2, 0.6], [5.0, 3.5], [5.0, -3.5]])
+    Walks at speed ``v`` <= v_max; it comes no closer than ``closest`` m to the base axis (outside the
+    closed-off backup tube)."""
+    pts = np.array([[5.0, -3.5], [closest + 0.6, -0.6], [closest, 0.0], [closest + 0.6, 0.6], [5.0, 3.5],
+                    [5.0, -3.5]])
     t = [0.0]
     for a, b in zip(pts[:-1], pts[1:]):
         t.append(t[-1] + np.linalg.norm(b - a) / v)
