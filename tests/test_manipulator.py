@@ -90,15 +90,18 @@ def test_filter_keeps_the_arm_away_and_verifies_every_row(mf):
     filt = mf.make(horizon=0.5, dt=0.01, epsilon=0.01, check_backup_set=False, stride=5,  # S_b: the test above
                    working_set_rounds=1)
     x = np.concatenate([mf.arm.home, np.zeros(N_Q), [0.0]])
-    x[1], x[2] = 0.6, -0.9  # leaning forward, out of the backup box
-    u_des = np.clip(np.asarray(jax.jit(lambda x: mf.backup(x))(x)), -mf.arm.tau_max, mf.arm.tau_max)
-    u_far, info = filt(x, u_des * 0 + 100.0, params={"human": np.array([8.0, 8.0])})
-    assert int(info.status) == 0 and np.allclose(u_far, 100.0)  # nothing near: passed through
-    # human just in front, u_des pushes the arm further forward: the filter must act
-    push = np.array([0.0, 4000.0, 2000.0, 0.0, 0.0, 0.0])
-    u, info = filt(x, push, params={"human": np.array([2.6, 0.0])})
+    x[1], x[2] = 0.3, -1.4  # just outside the backup box (53), at rest
+    u_des = np.asarray(jax.jit(mf.backup)(x))  # the backup torques: they bring it into S_b within T
+    u, info = filt(x, u_des, params={"human": np.array([8.0, 8.0])})
+    assert int(info.status) == 0 and bool(info.extra.converged)  # nothing near: every row verified, passed
+    np.testing.assert_allclose(u, u_des, atol=1e-6 * mf.arm.tau_max.max())
+    # the human touching the lower arm (x outside S, and h cannot rise at once from rest): the QP is
+    # infeasible, the filter says so and applies the backup law, never u_des as "OK"
+    h0 = float(jnp.min(mf.safety_set().bind({"human": jnp.asarray([1.0, 0.0])}).h(jnp.asarray(x))))
+    assert h0 < 0
+    u, info = filt(x, u_des, params={"human": np.array([1.0, 0.0])})
     assert np.all(np.isfinite(u)) and np.all(np.abs(u) <= mf.arm.tau_max + 1e-9)
-    assert int(info.status) in (0, 2, 3) and bool(info.extra.converged)
-    assert not np.allclose(u, push)
+    assert int(info.status) in (2, 3)
+    np.testing.assert_allclose(u, np.clip(info.u_backup, -mf.arm.tau_max, mf.arm.tau_max))
     with pytest.raises(ValueError):
-        filt(x, push, params={"human": np.array([np.nan, 0.0])})
+        filt(x, u_des, params={"human": np.array([np.nan, 0.0])})

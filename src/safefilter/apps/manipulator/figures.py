@@ -18,7 +18,7 @@ CLOSEST = {"irb6640": 1.1, "ur10": 0.9}
 def run_pair(scn: Scenario, duration: float, progress: bool = True) -> tuple[Run, Run]:
     """The scripted crossing with and without the filter (same path, same targets)."""
     path = crossing_path(duration + 1.0, v=min(0.9, scn.human.v_max), closest=CLOSEST[scn.arm.name])
-    snap = (duration * 0.45,)
+    snap = (min(float(path[2, 0]), duration * 0.9),)  # the human's first closest approach
     return (scn.run(duration, path, filtered=True, snapshots=snap, progress=progress),
             scn.run(duration, path, filtered=False, progress=progress))
 
@@ -34,7 +34,7 @@ def plot_h(on: Run, off: Run, path: Path, title: str) -> Path:
     ax[0].plot(off.t, off.h, color="tab:red", label="without filter")
     ax[0].plot(on.t, on.h, color="tab:blue", label="with filter")
     ax[0].axhline(0, color="k", lw=0.8)
-    ax[0].set_ylabel("h(x) (m)")
+    ax[0].set_ylabel("h(x): min of the filter's rows")
     ax[0].set_ylim(max(-1.0, min(np.nanmin(off.h), np.nanmin(on.h)) - 0.1), 1.5)
     ax[0].legend(loc="upper right")
     ax[0].set_title(title)
