@@ -197,12 +197,12 @@ class ManipulatorFilter:
         Args:
             horizon: Backup horizon T, s (paper: 1.5).
             dt: Rollout step, s (paper: 0.01).
-            human_example: The human position the construction checks and Theorem 1 margins are sampled
+            human_example (tuple): The human position the construction checks and Theorem 1 margins are sampled
                 with (the margins bound rates of h, which do not depend on where the human stands: each h_k
                 is 1-Lipschitz in the sphere's position). A ``param_range`` (in ``kw``) samples more
                 positions, at ~2 min of construction each on a loaded 2-core machine.
             alpha: Class-K gain of (21b) (1/s).
-            **kw: Passed to ImplicitFilter (e.g. ``rows_per_step``, ``epsilon``).
+            **kw (Any): Passed to ImplicitFilter (e.g. ``rows_per_step``, ``epsilon``).
 
         Returns:
             The filter; call it as ``filt(x, u_des, params={'human': [a0, b0]})``.
