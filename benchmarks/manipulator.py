@@ -51,7 +51,6 @@ def main() -> None:
     filt(x, push, params={"human": np.array([6.0, 0.0])})
     first = time.perf_counter() - t0
     safety = mf.safety_set()
-    g0 = jax.jit(mf.system.g)
 
     @jax.jit
     def dynamics(x0):  # f(x0), g(x0), u_b(x0) and the stored rollout of the exact closed loop with 6 directions
@@ -80,7 +79,6 @@ def main() -> None:
         print(f"  qp iterations {int(info.qp_iterations)}")
         print(f"| {name} | {call:.2f} | {1e3 / call:.0f} | {dyn:.2f} | {rw:.2f} | {max(call - dyn - rw, 0):.2f} "
               f"| {int(info.status)} | {int(info.extra.working_set)} | {int(info.extra.rounds)} |")
-    del g0
 
 
 if __name__ == "__main__":

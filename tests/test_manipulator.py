@@ -24,13 +24,13 @@ def _states(mf, count, seed=0):
 def test_exact_closed_loop_equals_f_plus_g_ub_where_torques_are_feasible(arm):
     mf = ManipulatorFilter(arm())
     X = jnp.asarray(_states(mf, 400))
-    rows = jax.vmap(mf.torque_set().h)(X)
+    rows = jax.jit(jax.vmap(mf.torque_set().h))(X)
     ok = np.all(np.asarray(rows) >= 0, axis=1)
     assert ok.sum() > 50  # the test means something
-    full = jax.vmap(mf.system.closed_loop(mf.backup))(X[ok])
-    exact = jax.vmap(mf.closed_loop)(X[ok])
+    full = jax.jit(jax.vmap(mf.system.closed_loop(mf.backup)))(X[ok])
+    exact = jax.jit(jax.vmap(mf.closed_loop))(X[ok])
     np.testing.assert_allclose(full, exact, atol=1e-9, rtol=0)
-    U = jax.vmap(mf.backup)(X[ok])
+    U = jax.jit(jax.vmap(mf.backup))(X[ok])
     assert np.all(np.abs(U) <= mf.arm.tau_max)  # feasible rows <=> u_b in U
 
 

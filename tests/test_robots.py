@@ -28,6 +28,7 @@ def test_dynamics_match_pinocchio(name, chain, model):
     jit_b = jax.jit(lambda q, qd: bias(chain, q, qd))
     jit_fd = jax.jit(lambda q, qd, t: forward_dynamics(chain, q, qd, t))
     jit_id = jax.jit(lambda q, qd, a: rnea(chain, q, qd, a))
+    jac = jax.jit(jax.jacfwd(lambda z: rnea(chain, z[:6], z[6:12], z[12:])))
     for _ in range(5):
         q, qd, a = rng.uniform(-2, 2, (3, 6))
         tau = 100 * rng.standard_normal(6)
@@ -40,7 +41,7 @@ def test_dynamics_match_pinocchio(name, chain, model):
         np.testing.assert_allclose(jit_fd(q, qd, tau), pin.aba(model, data, q, qd, tau), atol=1e-9 * scale)
         # RNEA derivatives (what the rollouts' JVPs use)
         dq, dv, da = pin.computeRNEADerivatives(model, data, q, qd, a)
-        J = jax.jacfwd(lambda z: rnea(chain, z[:6], z[6:12], z[12:]))(np.concatenate([q, qd, a]))
+        J = jac(np.concatenate([q, qd, a]))
         np.testing.assert_allclose(J[:, :6], dq, atol=1e-9 * scale)
         np.testing.assert_allclose(J[:, 6:12], dv, atol=1e-9 * scale)
         np.testing.assert_allclose(J[:, 12:], np.triu(da) + np.triu(da, 1).T, atol=1e-9 * scale)
