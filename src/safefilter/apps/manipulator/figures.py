@@ -113,3 +113,27 @@ def summary_text(d: dict) -> str:
                      f"time in contact {s['time_in_contact_s']:.2f} s, targets/min {s['targets_per_minute']:.1f}, "
                      f"intervention rate {s['intervention_rate']:.3f}, fallback steps {s['fallback_steps']}")
     return "\n".join(lines)
+
+
+def random_walks(out: Path, arm_name: str = "irb6640", trials: int = 10, duration: float = 5.0, seed: int = 0,
+                 progress: bool = True) -> dict:
+    """A small random check (not the >= 10^3-trial campaign): ``trials`` filtered runs with the human on a
+    random walk at up to v_max (outside the backup tube), the same task cycle; counts contacts (clearance < 0) and states with h < 0. Writes walks_<arm>.json."""
+    from tqdm import tqdm
+
+    from .model import ARMS
+    from .scenario import random_walk
+
+    scn = Scenario(ARMS[arm_name]())
+    rng = np.random.default_rng(seed)
+    rows = []
+    for _ in tqdm(range(trials), disable=not progress, desc="random walks"):
+        path = random_walk(rng, duration + 1.0, scn.human.v_max, keep_out=CLOSEST[arm_name])
+        s = summary(scn.run(duration, path, filtered=True))
+        rows.append(s)
+    d = {"arm": arm_name, "trials": trials, "duration_s": duration, "seed": seed,
+         "contacts": sum(r["time_in_contact_s"] > 0 for r in rows), "h_negative": sum(r["min_h"] < 0 for r in rows),
+         "min_h": min(r["min_h"] for r in rows), "min_clearance_m": min(r["min_clearance_m"] for r in rows),
+         "fallback_steps": sum(r["fallback_steps"] for r in rows)}
+    (out / f"walks_{arm_name}.json").write_text(json.dumps(d, indent=2))
+    return d
