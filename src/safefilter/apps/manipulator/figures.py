@@ -128,7 +128,7 @@ def random_walks(out: Path, arm_name: str = "irb6640", trials: int = 10, duratio
     rng = np.random.default_rng(seed)
     rows = []
     for _ in tqdm(range(trials), disable=not progress, desc="random walks"):
-        path = random_walk(rng, duration + 1.0, scn.human.v_max, keep_out=CLOSEST[arm_name])
+        path = random_walk(rng, duration + 1.0, scn.human.v_max, keep_out=CLOSEST[arm_name], box=3.5)
         s = summary(scn.run(duration, path, filtered=True))
         rows.append(s)
     d = {"arm": arm_name, "trials": trials, "duration_s": duration, "seed": seed,
