@@ -19,6 +19,7 @@ nav:
   - Gymnasium safety wrapper: gym.md
   - Segway (Sec. VII-A): segway.md
   - "Reproduction: figures vs claims": reproduction.md
+  - Industrial manipulator (Sec. VII-B): manipulator.md
   - Exoskeleton guides (Sec. VII-C): exoskeleton.md
   - Quadrotor cave exploration (Sec. VII-D): quadrotor.md
   - Optimal backup (Sec. V): optimal.md
@@ -41,6 +42,7 @@ nav:
       - safefilter.verify: api/verify.md
       - safefilter.optimal: api/optimal.md
       - safefilter.gym: api/gym.md
+      - safefilter.robots: api/robots.md
       - safefilter.apps: api/apps.md
       - safefilter.plot: api/plot.md
       - safefilter.cli: api/cli.md

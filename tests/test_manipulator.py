@@ -1,0 +1,107 @@
+"""The manipulator app (Sec. VII-B): exact backup closed loop, torque rows, human update argument, backup set,
+and the filter on the IRB 6640 (one build, small)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from safefilter.apps.manipulator.model import irb6640, ur10
+from safefilter.apps.manipulator.safety import N_Q, Human, ManipulatorFilter
+
+
+@pytest.fixture(scope="module")
+def mf():
+    return ManipulatorFilter(irb6640())
+
+
+def _states(mf, count, seed=0):
+    lo, hi = mf.domain()
+    return lo + (hi - lo) * np.random.default_rng(seed).random((count, lo.size))
+
+
+@pytest.mark.parametrize("arm", [irb6640, ur10])
+def test_exact_closed_loop_equals_f_plus_g_ub_where_torques_are_feasible(arm):
+    mf = ManipulatorFilter(arm())
+    X = jnp.asarray(_states(mf, 400))
+    rows = jax.jit(jax.vmap(mf.torque_set().h))(X)
+    ok = np.all(np.asarray(rows) >= 0, axis=1)
+    assert ok.sum() > 50  # the test means something
+    full = jax.jit(jax.vmap(mf.system.closed_loop(mf.backup)))(X[ok])
+    exact = jax.jit(jax.vmap(mf.closed_loop))(X[ok])
+    np.testing.assert_allclose(full, exact, atol=1e-9, rtol=0)
+    U = jax.jit(jax.vmap(mf.backup))(X[ok])
+    assert np.all(np.abs(U) <= mf.arm.tau_max)  # feasible rows <=> u_b in U
+
+
+def test_human_update_only_grows_the_safety_set(mf):
+    """The paper's update argument: a new measurement c1 within v_max (t1 - t0) of c0 restarts the clock and
+    the new complement contains the old one (h_new(q, s) >= h_old(q, s + t1 - t0) for every q, s >= 0)."""
+    rng = np.random.default_rng(4)
+    hs = jax.jit(lambda x, c: mf.human_set().bind({"human": c}).h(x))
+    for _ in range(300):
+        x = _states(mf, 1, int(rng.integers(1 << 30)))[0]
+        c0, dt, ang = rng.uniform(-4, 4, 2), rng.uniform(0, 1), rng.uniform(0, 2 * np.pi)
+        c1 = c0 + rng.uniform(0, 1) * mf.human.v_max * dt * np.array([np.cos(ang), np.sin(ang)])
+        s = rng.uniform(0, 1.5)
+        x_old, x_new = x.copy(), x.copy()
+        x_old[-1], x_new[-1] = s + dt, s
+        assert np.all(np.asarray(hs(x_new, c1)) >= np.asarray(hs(x_old, c0)) - 1e-9)
+
+
+def test_corrected_54_ellipsoid_breaks_the_update_argument():
+    """Why the capsule is the default: the ellipsoid's shift by v_max dt is not matched near its top, so a
+    point safe for the old measurement can be unsafe for the new one (the safety set shrinks)."""
+    hum = Human(shape="ellipsoid")
+    r0, H = hum.r0, hum.height
+    zeta = 0.9
+    p = jnp.asarray([[1.0 + 0.99 * r0 * np.sqrt(1 - zeta ** 2), 0.0, H / 2 * (1 + zeta)]])
+    h_old = float(hum.clearance(p, jnp.zeros(1), jnp.zeros(2), 1.0)[0])  # measured at c0 = 0, 1 s ago
+    h_new = float(hum.clearance(p, jnp.zeros(1), jnp.asarray([1.0, 0.0]), 0.0)[0])  # now at 1 m = v_max * 1 s
+    assert h_old > 0 > h_new
+    cap = Human()
+    assert float(cap.clearance(p, jnp.zeros(1), jnp.asarray([1.0, 0.0]), 0.0)[0]) >= \
+        float(cap.clearance(p, jnp.zeros(1), jnp.zeros(2), 1.0)[0]) - 1e-12
+
+
+def test_backup_set_invariant_and_inside_the_safety_set(mf):
+    S_b = mf.backup_set()
+    lo, hi = S_b.bounds()
+    X = lo + (hi - lo) * np.random.default_rng(5).random((3000, lo.size))
+    X = X[np.asarray(jax.vmap(S_b.contains)(jnp.asarray(X)))]
+    assert len(X) > 50
+    safe = mf.safety_set().bind({"human": jnp.asarray([0.0, 0.0])})  # human at the base: only the union helps
+    f = jax.vmap(mf.closed_loop)
+
+    @jax.jit
+    def worst(Y):  # 1.5 s of RK4 at 0.01: the smallest h_b and h along the way
+        def step(Y, _):
+            k1 = f(Y); k2 = f(Y + 0.005 * k1); k3 = f(Y + 0.005 * k2); k4 = f(Y + 0.01 * k3)  # noqa: E702
+            Y = Y + 0.01 / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+            return Y, (jnp.min(jax.vmap(S_b.h)(Y)), jnp.min(jax.vmap(safe.h)(Y)))
+
+        return jax.lax.scan(step, Y, None, length=150)[1]
+
+    hb, h = worst(jnp.asarray(X))
+    assert float(jnp.min(hb)) >= -1e-9 and float(jnp.min(h)) >= -1e-9
+
+
+def test_filter_keeps_the_arm_away_and_verifies_every_row(mf):
+    filt = mf.make(horizon=0.5, dt=0.01, epsilon=0.01, check_backup_set=False, stride=5,  # S_b: the test above
+                   working_set_rounds=1)
+    x = np.concatenate([mf.arm.home, np.zeros(N_Q), [0.0]])
+    x[1], x[2] = 0.3, -1.4  # just outside the backup box (53), at rest
+    u_des = np.asarray(jax.jit(mf.backup)(x))  # the backup torques: they bring it into S_b within T
+    u, info = filt(x, u_des, params={"human": np.array([8.0, 8.0])})
+    assert int(info.status) == 0 and bool(info.extra.converged)  # nothing near: every row verified, passed
+    np.testing.assert_allclose(u, u_des, atol=1e-6 * mf.arm.tau_max.max())
+    # the human touching the lower arm (x outside S, and h cannot rise at once from rest): the QP is
+    # infeasible, the filter says so and applies the backup law, never u_des as "OK"
+    h0 = float(jnp.min(mf.safety_set().bind({"human": jnp.asarray([1.0, 0.0])}).h(jnp.asarray(x))))
+    assert h0 < 0
+    u, info = filt(x, u_des, params={"human": np.array([1.0, 0.0])})
+    assert np.all(np.isfinite(u)) and np.all(np.abs(u) <= mf.arm.tau_max + 1e-9)
+    assert int(info.status) in (2, 3)
+    np.testing.assert_allclose(u, np.clip(info.u_backup, -mf.arm.tau_max, mf.arm.tau_max))
+    with pytest.raises(ValueError):
+        filt(x, u_des, params={"human": np.array([np.nan, 0.0])})
