@@ -185,14 +185,16 @@ def test_backup_set_that_is_not_invariant_is_refused(pend):
 @pytest.mark.parametrize("qp", ["daqp", "qpax", "quadprog"])
 def test_huge_u_des_is_solved_not_failed(qp):
     """daqp: FALLBACK_INFEASIBLE on trivially feasible QPs; qpax: u = 0 with status OK at 1e50."""
-    filt = _filter2(qp=qp)
+    # rows as printed, so that a row (not the input bound) binds at x = 0: with the default shifted rows
+    # the t_0 row is untightened and the answer would be the input bound 1
+    filt = _filter2(qp=qp, initial_rows="paper")
     x = np.array([0.0, 0.0])
     for target in (1e20, 1e50, 1e308):
         u, info = filt(x, np.array([target, 0.0]))  # the answer is [1 - eps, 0] (the t = 0 row binds)
         assert info.status == int(FilterStatus.OK), (qp, target)
         np.testing.assert_allclose(u, [0.98, 0.0], atol=1e-7)
     x = np.array([0.9, -0.5])  # near a wall: the rows bind
-    ref, _ = _filter2(qp="quadprog")(x, np.array([1e3, 1e3]))
+    ref, _ = _filter2(qp="quadprog", initial_rows="paper")(x, np.array([1e3, 1e3]))
     u, info = filt(x, np.array([1e50, 1e50]))
     assert info.status == int(FilterStatus.OK)
     np.testing.assert_allclose(u, ref, atol=1e-5)

@@ -188,8 +188,9 @@ def rollout_observe(f_cl: Callable, x0: Array, directions: Array, dt: float, ste
     about a microsecond.
 
     ``indexed=True`` calls ``observe(x, V, dx, k)`` with k the constraint-time
-    index (0..steps/stride, an int32 scalar): for tightenings that vary along
-    the trajectory (robust.py).
+    index: the Python int 0 at t_0 (observed before the loop), an int32 scalar
+    1..steps/stride inside it; for tightenings that vary along the trajectory
+    (robust.py, ImplicitFilter's ``initial_rows``).
     """
     F = variational_field(f_cl)
     c = check_interpolate(interpolate, steps, stride)
@@ -199,7 +200,7 @@ def rollout_observe(f_cl: Callable, x0: Array, directions: Array, dt: float, ste
         plain = observe
         observe = lambda x, V, dx, k: plain(x, V, dx)  # noqa: E731
     first = jax.tree.map(lambda o: jnp.broadcast_to(o, (c,) + o.shape),
-                         observe(x0, directions, F0[0], jnp.int32(0)))
+                         observe(x0, directions, F0[0], 0))
 
     def advance(z, Fz, j):
         if stride > 1:  # unobserved steps between constraint times

@@ -359,7 +359,10 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
         t_0, 2 eps at t_1, see the class docstring) plus the tightening profile's row k."""
         eps = jnp.asarray(self.epsilon)
         if self.initial_rows == "shifted" if shifted is None else shifted:
-            eps = jnp.where(k == 0, 0.0, jnp.where(k == 1, 2.0 * eps, eps))
+            if isinstance(k, int):  # t_0 is observed outside the rollout's loop, with a Python int k = 0
+                eps = 0.0 * eps if k == 0 else 2.0 * eps if k == 1 else eps
+            else:
+                eps = jnp.where(k == 0, 0.0, jnp.where(k == 1, 2.0 * eps, eps))
         if self.tightening_profile is not None:
             eps = eps + jnp.asarray(self.tightening_profile)[k]
         return eps
@@ -455,10 +458,9 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
 
         def observe(x, V, dx, k):
             o = observe_k(x, V, dx, k)
-            if not shifted:
-                return o
-            # t_0 (k = 0): the measured state's rows that no input can change are dropped (class docstring)
-            return jax.tree.map(lambda d, v: jnp.where(k == 0, d, v), _drop_input_free(o, self._fold), o)
+            if shifted and isinstance(k, int) and k == 0:  # t_0 (rollout_observe passes a Python 0)
+                return _drop_input_free(o, self._fold)  # the rows no input can change (class docstring)
+            return o
         reduce = _interval_fold if self._fold else None
 
         def roll(f_cl):  # rows of (21b) along the rollout of f_cl, and of (21a) at its end
