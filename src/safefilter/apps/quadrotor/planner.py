@@ -9,7 +9,14 @@
   ``min_cluster`` cells are noise.
 * Global plan: shortest paths on the FREE cells with clearance (8-connected,
   cost = length x (1 + wall penalty)) from the vehicle to every cluster at
-  once (scipy.sparse.csgraph.dijkstra: A* towards many goals at once is
+  once. The clearance adapts: cells with at least ``clearance`` are preferred,
+  cells down to the vehicle's need ``clearance_min`` (the filter keeps
+  Delta_h from the points itself) are walkable at a high cost, so a 1.2 m
+  narrowing (diagonal to the grid, wall voxels inflated) stays open. A start
+  cell inside the inflated walls is replaced by the nearest walkable cell.
+  A failed plan first forgets the abandoned goals; the cave counts as
+  explored only after ``patience`` failed plans in a row with no abandoned
+  goals left (scipy.sparse.csgraph.dijkstra: A* towards many goals at once is
   Dijkstra); the goal minimises path length - ``w_size`` sqrt(cluster area),
   which favours large close clusters (the paper's heuristic).
 * Local plan: a smoothing spline through the path; the look-ahead point
@@ -34,12 +41,17 @@ from .safety import V_MAX
 
 @dataclass(frozen=True)
 class PlannerConfig:
-    """Grid resolution (m), window half-size (m), clearance (m), goal weights and hysteresis (m), look-ahead."""
+    """Grid resolution (m), window half-size (m), preferred and least clearance (m) with the extra cost factor
+    of path below the preferred one, least frontier cluster (cells), failed plans before "explored", goal weights and
+    hysteresis (m), look-ahead."""
 
     res: float = 0.25
     window: float = 45.0
     clearance: float = 0.45
-    min_cluster: int = 6
+    clearance_min: float = 0.25
+    narrow_cost: float = 6.0
+    min_cluster: int = 3
+    patience: int = 5
     w_size: float = 3.0
     lookahead: float = 4.0
     t_lookahead: float = 0.8
@@ -119,21 +131,34 @@ class Planner:
                 self.fails = 0
                 return True
             w0, w1 = np.zeros(2, int), np.array(g.shape)  # nothing near: search the whole map
-        self.fails += 1
         self.path, self.goal = None, None
-        self.done = self.fails >= 3  # three plans in a row found nothing: explored
+        if self.given_up:  # abandoned goals may be reachable now (map grown, vehicle elsewhere): try them again
+            self.given_up = []
+            return self.plan(p)
+        self.fails += 1
+        self.done = self.fails >= c.patience  # nothing reachable, repeatedly: explored
         return False
 
     def _plan_window(self, p, sub, w0):
         c = self.cfg
         clear = ndimage.distance_transform_edt(sub != OCCUPIED) * c.res
-        walk = (sub == FREE) & (clear >= c.clearance)
+        walk = (sub == FREE) & (clear >= c.clearance_min)
         start = self.cell(p[:2]) - w0
         if not (0 <= start[0] < sub.shape[0] and 0 <= start[1] < sub.shape[1]):
             return None
         # the vehicle's own cell may be too close to a wall: let it leave through free cells
         walk[max(start[0] - 2, 0):start[0] + 3, max(start[1] - 2, 0):start[1] + 3] |= \
             sub[max(start[0] - 2, 0):start[0] + 3, max(start[1] - 2, 0):start[1] + 3] == FREE
+        if not walk[start[0], start[1]]:  # inside the inflated walls: start from the nearest walkable cell
+            if not walk.any():
+                return None
+            dw, near = ndimage.distance_transform_edt(~walk, return_indices=True)
+            if dw[start[0], start[1]] * c.res > 2.0:
+                return None
+            start = near[:, start[0], start[1]]
+            snapped = True
+        else:
+            snapped = False
         fr = self.frontiers()[w0[0]:w0[0] + sub.shape[0], w0[1]:w0[1] + sub.shape[1]]
         # frontier cells are next to unknown space; reach them through their walkable free neighbours
         fr_reach = ndimage.binary_dilation(fr, iterations=2) & walk
@@ -144,7 +169,7 @@ class Planner:
         nodes = np.argwhere(walk)
         idx[walk] = np.arange(len(nodes))
         rows, cols, wts = [], [], []
-        penalty = 1.0 + 2.0 * np.exp(-(clear - c.clearance) / 0.5)
+        penalty = 1.0 + 2.0 * np.exp(-(clear - c.clearance) / 0.5) + c.narrow_cost * (clear < c.clearance)
         for di, dj in ((1, 0), (0, 1), (1, 1), (1, -1)):
             a = nodes
             b = a + (di, dj)
@@ -199,7 +224,10 @@ class Planner:
             node = pred[node]
         chain.append(nodes[s])
         pts = self.centre(np.array(chain[::-1]) + w0)
-        pts[0] = p[:2]
+        if snapped:
+            pts = np.vstack([p[:2], pts])
+        else:
+            pts[0] = p[:2]
         return _smooth(pts), pts[-1]
 
     # ------------------------------------------------------------------ local plan
