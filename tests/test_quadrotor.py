@@ -181,3 +181,53 @@ def test_run_logs_are_finite_and_bounded():
     assert np.all(np.isfinite(r.v_safe)) and np.all(np.abs(r.v_safe[:, :2]) <= S.V_MAX + 1e-9)
     assert np.all(np.abs(r.v_safe[:, 2]) <= S.VZ_MAX + 1e-9)
     assert r.sdf.min() > 0 and len(r.t) == len(r.p)
+
+
+def _narrowing_map(width: float = 1.2, angle: float = 0.3):
+    """Planner on a constructed map: explored rooms A [0.5, 6] x [0.5, 5.5] and B [10, 16] x [0.5, 5.5] joined by
+    a corridor ``width`` m wide (between the wall surfaces) at ``angle`` to the grid; B is unknown past x = 13
+    (the frontier). A cell is OCCUPIED where the surface crosses it (the voxel that holds the lidar hits)."""
+    from safefilter.apps.quadrotor.planner import Planner
+
+    pl = Planner(None, np.array([20.0, 8.0]))
+    ij = np.argwhere(np.ones(pl.grid.shape, bool))
+    x, y = pl.centre(ij).T
+    r = pl.cfg.res
+
+    def box(x0, x1, y0, y1):
+        return np.minimum.reduce([x - x0, x1 - x, y - y0, y1 - y])
+
+    rooms = np.maximum(box(0.5, 6, 0.5, 5.5), box(10, 16, 0.5, 5.5))
+    across = np.abs(y - 3 - np.tan(angle) * (x - 6)) * np.cos(angle)
+    corr = np.minimum.reduce([x - 5, 11 - x, width / 2 - across])
+    occ = ((np.abs(rooms) <= r / 2) & (corr < r)) | ((np.abs(corr) <= r / 2 * (np.cos(angle) + np.sin(angle)))
+                                                      & (rooms < r))
+    val = np.where(occ, OCCUPIED, np.where(np.maximum(rooms, corr) > 0, FREE, UNKNOWN)).astype(np.int8)
+    val[x > 13] = UNKNOWN
+    pl.grid[ij[:, 0], ij[:, 1]] = val
+    return pl
+
+
+@pytest.mark.parametrize("start", [(3.0, 3.0), (8.0, 3.25)], ids=["room", "in_narrowing_by_wall"])
+def test_planner_passes_a_1_2_m_narrowing_to_the_frontier_behind_it(start):
+    """Issue #14's full-cave stop: with a fixed 0.45 m clearance the inflated walls closed a 1.2 m narrowing and
+    three failed plans ended the run. Now the path goes through it, over FREE cells, to the frontier in room B."""
+    pl = _narrowing_map()
+    p = np.array([start[0], start[1] + np.tan(0.3) * (start[0] - 6) * (start[0] > 6), 1.5])
+    assert pl.plan(p) and not pl.done
+    assert pl.goal[0] > 12.0  # the frontier behind the narrowing
+    assert np.all(pl.grid[tuple(pl.cell(pl.path[1:]).T)] == FREE)  # the smoothed path crosses no wall cell
+
+
+def test_planner_declares_explored_only_after_patience_and_retries_abandoned_goals():
+    """No frontier: 'explored' after ``patience`` failed plans, not before; an abandoned goal is forgotten
+    (planned again) before a failure counts."""
+    pl = _narrowing_map()
+    p = np.array([3.0, 3.0, 1.5])
+    pl.given_up.append(np.array([12.9, 3.0]))  # its 3 m cover the whole frontier
+    assert pl.plan(p) and pl.goal[0] > 12.0 and not pl.given_up
+    pl.grid[pl.grid == UNKNOWN] = OCCUPIED  # all known: nothing left to explore
+    for i in range(pl.cfg.patience):
+        assert not pl.done
+        assert not pl.plan(p)
+    assert pl.done
