@@ -59,16 +59,22 @@ class OctoMapper:
         out = np.zeros(shape, np.int8)
         origin = k0 * res
         tree = self.tree
+        cs, ss, occ = [], [], []  # the leaves, gathered first: the per-leaf Python work is the cost
         for it in tree.begin_leafs_bbx(origin + 1e-6, k1 * res - 1e-6):
-            c = it.getCoordinate()
-            s = it.getSize()
-            val = OCCUPIED if tree.isNodeOccupied(it) else FREE
-            a = np.floor((c - 0.5 * s - origin) / res + 1e-6).astype(int)
-            b = a + max(int(round(s / res)), 1)
-            a = np.maximum(a, 0)
-            b = np.minimum(b, shape)
-            if np.all(b > a):
-                out[a[0]:b[0], a[1]:b[1], a[2]:b[2]] = val
+            cs.append(it.getCoordinate())
+            ss.append(it.getSize())
+            occ.append(tree.isNodeOccupied(it))
+        if not cs:
+            return out, origin
+        c, s, val = np.array(cs), np.array(ss), np.where(occ, OCCUPIED, FREE).astype(np.int8)
+        n = np.maximum(np.round(s / res).astype(int), 1)
+        a = np.floor((c - 0.5 * s[:, None] - origin) / res + 1e-6).astype(int)
+        one = (n == 1) & np.all((a >= 0) & (a < shape), axis=1)  # finest voxels: one fancy-indexed write
+        out[a[one, 0], a[one, 1], a[one, 2]] = val[one]
+        for ai, ni, vi in zip(a[~one], n[~one], val[~one]):  # pruned (larger) leaves: boxes
+            lo_, hi_ = np.maximum(ai, 0), np.minimum(ai + ni, shape)
+            if np.all(hi_ > lo_):
+                out[lo_[0]:hi_[0], lo_[1]:hi_[1], lo_[2]:hi_[2]] = vi
         return out, origin
 
 
