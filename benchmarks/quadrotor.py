@@ -10,7 +10,9 @@ is timed from NumPy in to NumPy out (``filt(x, u, params=...)``) at states
 along the corridor with random commands; the points and the 64 nearest
 points change every call (per-call parameters, no recompile). Also timed: the
 performance filter (Fig. 30), one lidar scan (sphere tracing), the k-d tree
-build, one OctoMap insertion, one cascade + rigid-body step; and the
+build, one OctoMap insertion, the read-back of the planner's window (90 m x 90 m
+x 1 m) from a map of 60 scans, against the former per-leaf loop as the baseline
+in the same run (``grid_per_leaf``), one cascade + rigid-body step; and the
 simulated-to-wall-clock ratio of ``--sim`` seconds of the small scenario.
 Prints markdown.
 """
@@ -30,6 +32,23 @@ from safefilter.apps.quadrotor.lidar import Scanner, lidar  # noqa: E402
 from safefilter.apps.quadrotor.mapping import OctoMapper  # noqa: E402
 from safefilter.apps.quadrotor.scenario import RunConfig, run  # noqa: E402
 from safefilter.apps.quadrotor.vehicle import QuadParams, controller, hover, plant_step  # noqa: E402
+
+
+def grid_per_leaf(mapper: OctoMapper, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """The baseline: OctoMapper.grid as first written (NumPy work per leaf)."""
+    from safefilter.apps.quadrotor.mapping import FREE, OCCUPIED
+
+    res = mapper.res
+    k0, k1 = np.floor(lo / res).astype(int), np.ceil(hi / res).astype(int)
+    shape = tuple(k1 - k0)
+    out, origin = np.zeros(shape, np.int8), k0 * res
+    for it in mapper.tree.begin_leafs_bbx(origin + 1e-6, k1 * res - 1e-6):
+        c, s = it.getCoordinate(), it.getSize()
+        a = np.maximum(np.floor((c - 0.5 * s - origin) / res + 1e-6).astype(int), 0)
+        b = np.minimum(np.floor((c - 0.5 * s - origin) / res + 1e-6).astype(int) + max(int(round(s / res)), 1), shape)
+        if np.all(b > a):
+            out[a[0]:b[0], a[1]:b[1], a[2]:b[2]] = OCCUPIED if mapper.tree.isNodeOccupied(it) else FREE
+    return out
 
 
 def median_us(fn, calls: int) -> float:
@@ -86,6 +105,17 @@ def main() -> None:
     rows.append(("k-d tree of a scan", median_us(lambda i: S.NearestPoints(pts, cfg.near), 50), "10 Hz"))
     mapper = OctoMapper(0.25)
     rows.append(("OctoMap insertion of a scan", median_us(lambda i: mapper.insert(pts, p0, 15.0), 30), ""))
+    big = OctoMapper(0.25)
+    P = np.c_[rng.uniform(0, cave.size[0], 3000), rng.uniform(0, cave.size[1], 3000), np.full(3000, 1.5)]
+    for p in P[cave.sdf(P) > 0.4][:60]:
+        sp, sh = scanner(p)
+        big.insert(sp[sh | (np.linalg.norm(sp - p, axis=1) >= 15.0 - 1e-6)], p, 15.0)
+    lo, hi = np.r_[p0[:2] - 45.0, 1.0], np.r_[p0[:2] + 45.0, 2.0]
+    if not np.array_equal(big.grid(lo, hi)[0], grid_per_leaf(big, lo, hi)):
+        raise AssertionError("OctoMapper.grid differs from the per-leaf baseline")
+    for name, fn in (("OctoMap read-back, planner window, per-leaf loop (baseline)", grid_per_leaf),
+                     ("OctoMap read-back, planner window, gathered leaves", lambda m, a, b: m.grid(a, b))):
+        rows.append((name, median_us(lambda i: fn(big, lo, hi), 5), f"{big.tree.getNumLeafNodes()} leaves in the map"))
     q, s = QuadParams(), hover(p0)
 
     def ctrl(i):
@@ -95,6 +125,15 @@ def main() -> None:
 
     rows.append(("cascade PID + rigid body step", median_us(ctrl, a.calls), "300 Hz"))
     r = run(RunConfig(small=True, max_time=a.sim), progress=False)
+    fast = OctoMapper.grid
+    OctoMapper.grid = lambda self, lo, hi: (grid_per_leaf(self, np.asarray(lo), np.asarray(hi)),
+                                            np.floor(np.asarray(lo) / self.res).astype(int) * self.res)
+    try:  # the same flight with the baseline read-back, in the same run
+        r0 = run(RunConfig(small=True, max_time=a.sim), progress=False)
+    finally:
+        OctoMapper.grid = fast
+    if r0.metrics["explored fraction"] != r.metrics["explored fraction"]:
+        raise AssertionError("the flights with the two read-backs differ")
     import jax
 
     print(f"Quadrotor (issue #14), one core, JAX {jax.__version__}; {a.calls} calls each; command: "
@@ -104,7 +143,8 @@ def main() -> None:
         print(f"| {name} | {us:.0f} | {1e6 / us:.0f} | {note} |")
     m = r.metrics
     print(f"\nSmall cave, {a.sim:g} s of flight (filter at 300 Hz, lidar 10 Hz, OctoMap every scan): wall "
-          f"{m['wall s']:.1f} s, simulated/wall {m['sim/wall']:.2f}")
+          f"{m['wall s']:.1f} s, simulated/wall {m['sim/wall']:.2f}; with the per-leaf read-back (baseline, same "
+          f"flight): wall {r0.metrics['wall s']:.1f} s, simulated/wall {r0.metrics['sim/wall']:.2f}")
 
 
 if __name__ == "__main__":
