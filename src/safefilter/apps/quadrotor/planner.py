@@ -16,7 +16,8 @@
   cell inside the inflated walls is replaced by the nearest walkable cell.
   A failed plan first forgets the abandoned goals; the cave counts as
   explored only after ``patience`` failed plans in a row with no abandoned
-  goals left (scipy.sparse.csgraph.dijkstra: A* towards many goals at once is
+  goals left (each abandoned goal is retried once); a goal cell needs
+  ``goal_clearance`` (scipy.sparse.csgraph.dijkstra: A* towards many goals at once is
   Dijkstra); the goal minimises path length - ``w_size`` sqrt(cluster area),
   which favours large close clusters (the paper's heuristic).
 * Local plan: a smoothing spline through the path; the look-ahead point
@@ -42,7 +43,7 @@ from .safety import V_MAX
 @dataclass(frozen=True)
 class PlannerConfig:
     """Grid resolution (m), window half-size (m), preferred and least clearance (m) with the extra cost factor
-    of path below the preferred one, least frontier cluster (cells), failed plans before "explored", goal weights and
+    of path below the preferred one, a goal's least clearance, least frontier cluster (cells), failed plans before "explored", goal weights and
     hysteresis (m), look-ahead."""
 
     res: float = 0.25
@@ -50,6 +51,7 @@ class PlannerConfig:
     clearance: float = 0.45
     clearance_min: float = 0.25
     narrow_cost: float = 6.0
+    goal_clearance: float = 0.35
     min_cluster: int = 3
     patience: int = 5
     w_size: float = 3.0
@@ -77,6 +79,7 @@ class Planner:
         self.visited: list = []  # goals reached so far
         self.fails = 0
         self.given_up: list = []  # goals abandoned without progress (their surroundings are not chosen again)
+        self.retried: list = []  # abandoned goals tried once more (abandoned again: for good)
 
     # ------------------------------------------------------------------ map
 
@@ -132,8 +135,11 @@ class Planner:
                 return True
             w0, w1 = np.zeros(2, int), np.array(g.shape)  # nothing near: search the whole map
         self.path, self.goal = None, None
-        if self.given_up:  # abandoned goals may be reachable now (map grown, vehicle elsewhere): try them again
-            self.given_up = []
+        # abandoned goals may be reachable now (map grown, vehicle elsewhere): try each of them once more
+        again = [q for q in self.given_up if not any(np.linalg.norm(q - r) < 3.0 for r in self.retried)]
+        if again:
+            self.retried += again
+            self.given_up = [q for q in self.given_up if not any(q is a for a in again)]
             return self.plan(p)
         self.fails += 1
         self.done = self.fails >= c.patience  # nothing reachable, repeatedly: explored
@@ -161,7 +167,8 @@ class Planner:
             snapped = False
         fr = self.frontiers()[w0[0]:w0[0] + sub.shape[0], w0[1]:w0[1] + sub.shape[1]]
         # frontier cells are next to unknown space; reach them through their walkable free neighbours
-        fr_reach = ndimage.binary_dilation(fr, iterations=2) & walk
+        # goals need room (a pocket tapering below ~0.7 m is seen from its mouth, not entered)
+        fr_reach = ndimage.binary_dilation(fr, iterations=2) & walk & (clear >= c.goal_clearance)
         labels, k = ndimage.label(fr, structure=np.ones((3, 3)))
         if k == 0 or not walk[start[0], start[1]]:
             return None
