@@ -221,13 +221,15 @@ def test_planner_passes_a_1_2_m_narrowing_to_the_frontier_behind_it(start):
 
 def test_planner_declares_explored_only_after_patience_and_retries_abandoned_goals():
     """No frontier: 'explored' after ``patience`` failed plans, not before; an abandoned goal is forgotten
-    (planned again) before a failure counts."""
+    (planned again) once before a failure counts."""
     pl = _narrowing_map()
     p = np.array([3.0, 3.0, 1.5])
     pl.given_up.append(np.array([12.9, 3.0]))  # its 3 m cover the whole frontier
     assert pl.plan(p) and pl.goal[0] > 12.0 and not pl.given_up
+    pl.given_up.append(np.array([12.9, 3.0]))  # abandoned again: for good
+    assert not pl.plan(p) and pl.fails == 1 and not pl.done
     pl.grid[pl.grid == UNKNOWN] = OCCUPIED  # all known: nothing left to explore
-    for i in range(pl.cfg.patience):
+    for i in range(pl.cfg.patience - 1):
         assert not pl.done
         assert not pl.plan(p)
     assert pl.done

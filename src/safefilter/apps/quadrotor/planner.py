@@ -9,17 +9,17 @@
   ``min_cluster`` cells are noise.
 * Global plan: shortest paths on the FREE cells with clearance (8-connected,
   cost = length x (1 + wall penalty)) from the vehicle to every cluster at
-  once. The clearance adapts: cells with at least ``clearance`` are preferred,
-  cells down to the vehicle's need ``clearance_min`` (the filter keeps
-  Delta_h from the points itself) are walkable at a high cost, so a 1.2 m
-  narrowing (diagonal to the grid, wall voxels inflated) stays open. A start
-  cell inside the inflated walls is replaced by the nearest walkable cell.
-  A failed plan first forgets the abandoned goals; the cave counts as
-  explored only after ``patience`` failed plans in a row with no abandoned
-  goals left (each abandoned goal is retried once); a goal cell needs
-  ``goal_clearance`` (scipy.sparse.csgraph.dijkstra: A* towards many goals at once is
+  once (scipy.sparse.csgraph.dijkstra: A* towards many goals at once is
   Dijkstra); the goal minimises path length - ``w_size`` sqrt(cluster area),
-  which favours large close clusters (the paper's heuristic).
+  which favours large close clusters (the paper's heuristic). The clearance
+  adapts: cells with at least ``clearance`` are preferred, cells down to the
+  vehicle's need ``clearance_min`` (the filter keeps Delta_h from the points
+  itself) are walkable at a high cost, so a 1.2 m narrowing (diagonal to the
+  grid, wall voxels inflated) stays open; a goal cell needs
+  ``goal_clearance``. A start cell inside the inflated walls is replaced by
+  the nearest walkable cell. A failed plan first retries the abandoned goals
+  (each once); the cave counts as explored only after ``patience`` failed
+  plans in a row.
 * Local plan: a smoothing spline through the path; the look-ahead point
   ``lookahead`` m ahead of the vehicle's closest point on it gives
   V_des = (target - p) / t_lookahead, capped at V_MAX (5 m/s, the paper's cap),
