@@ -64,6 +64,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--calls", type=int, default=300)
     ap.add_argument("--sim", type=float, default=10.0)
+    ap.add_argument("--full", action="store_true",
+                    help="fly the --sim seconds in the full cave with the CLI's full-cave rates (filter 100 Hz, "
+                         "OctoMap every 5th scan)")
     a = ap.parse_args()
     cave = generate(0, small=True)
     scanner = Scanner(cave, lidar())
@@ -124,12 +127,14 @@ def main() -> None:
         s = plant_step(s, f, tau, 1 / 300, q)
 
     rows.append(("cascade PID + rigid body step", median_us(ctrl, a.calls), "300 Hz"))
-    r = run(RunConfig(small=True, max_time=a.sim), progress=False)
+    fly = RunConfig(small=True, max_time=a.sim) if not a.full else \
+        RunConfig(small=False, max_time=a.sim, filter_rate=100.0, map_every=5, coverage_every=30.0)
+    r = run(fly, progress=False)
     fast = OctoMapper.grid
     OctoMapper.grid = lambda self, lo, hi: (grid_per_leaf(self, np.asarray(lo), np.asarray(hi)),
                                             np.floor(np.asarray(lo) / self.res).astype(int) * self.res)
     try:  # the same flight with the baseline read-back, in the same run
-        r0 = run(RunConfig(small=True, max_time=a.sim), progress=False)
+        r0 = run(fly, progress=False)
     finally:
         OctoMapper.grid = fast
     if r0.metrics["explored fraction"] != r.metrics["explored fraction"]:
@@ -142,7 +147,8 @@ def main() -> None:
     for name, us, note in rows:
         print(f"| {name} | {us:.0f} | {1e6 / us:.0f} | {note} |")
     m = r.metrics
-    print(f"\nSmall cave, {a.sim:g} s of flight (filter at 300 Hz, lidar 10 Hz, OctoMap every scan): wall "
+    print(f"\n{'Full cave' if a.full else 'Small cave'}, {a.sim:g} s of flight (filter at "
+          f"{fly.filter_rate:g} Hz, lidar 10 Hz, OctoMap every {fly.map_every} scan(s)): wall "
           f"{m['wall s']:.1f} s, simulated/wall {m['sim/wall']:.2f}; with the per-leaf read-back (baseline, same "
           f"flight): wall {r0.metrics['wall s']:.1f} s, simulated/wall {r0.metrics['sim/wall']:.2f}")
 
