@@ -43,8 +43,8 @@ from .safety import V_MAX
 @dataclass(frozen=True)
 class PlannerConfig:
     """Grid resolution (m), window half-size (m), preferred and least clearance (m) with the extra cost factor
-    of path below the preferred one, a goal's least clearance, least frontier cluster (cells), failed plans before "explored", goal weights and
-    hysteresis (m), look-ahead."""
+    of path below the preferred one, a goal's least clearance (m), least frontier cluster (cells), failed plans
+    before "explored", goal weights and hysteresis (m), look-ahead."""
 
     res: float = 0.25
     window: float = 45.0
