@@ -774,6 +774,39 @@ def additive_vertices(w):
     return DisturbanceVertices(np.array(out))
 
 
+def declared(rhs: Callable, system: ControlAffine, backup: Callable, n_params: int, channels,
+             mismatch: float = 0.0, disturbance: float = 0.0):
+    """(bound, rollout) for one declared uncertainty: +-``mismatch`` (a fraction) on every one of the
+    model's ``n_params`` parameters, or |d| <= ``disturbance`` on the state coordinates ``channels``.
+
+    Args:
+        rhs: The plant model ``rhs(x, u, theta)``, theta = 1 nominal (parameter_bound).
+        system: The nominal system.
+        backup: The backup law.
+        n_params: Number of scaled parameters.
+        channels (Sequence[int]): State coordinates the additive disturbance acts on.
+        mismatch: Relative parameter mismatch, > 0 to declare it. Default 0.0.
+        disturbance: Additive bound, > 0 to declare it. Default 0.0.
+
+    Returns:
+        (tuple): The pair (DisturbanceBound, DisturbanceVertices) of the declared uncertainty.
+
+    Raises:
+        ValueError: Both or neither declared.
+    """
+    if mismatch > 0 and disturbance > 0:
+        raise ValueError("declare either a parameter mismatch or an additive disturbance bound, not both (yet)")
+    if mismatch > 0:
+        lo, hi = np.full(n_params, 1.0 - mismatch), np.full(n_params, 1.0 + mismatch)
+        bound = parameter_bound(rhs, system, lo, hi, backup=backup, interior=2)
+        return bound, parameter_vertices(rhs, system, backup, lo, hi)
+    if disturbance > 0:
+        w = np.zeros(system.n)
+        w[list(channels)] = disturbance
+        return DisturbanceBound(w, how=f"declared |d| <= {w.tolist()}"), additive_vertices(w)
+    raise ValueError("the robust filter needs a declared bound: mismatch > 0 or disturbance > 0")
+
+
 def vertex_fields(system: ControlAffine, backup: Callable, rollout) -> list[Callable]:
     """The closed-loop fields f_cl + E d_j (or f_cl + d_j) of a DisturbanceVertices rollout, one per vertex."""
     from .rollouts import _push

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import numpy as np
 
 from ...verify.campaign import CampaignSetup, robust_sampler, sbi_sampler
 from .model import make, plant
@@ -18,17 +17,7 @@ def robust_parts(p, mismatch: float = 0.0, disturbance: float = 0.0):
     """(bound, rollout) declared for +-mismatch on (gravity, input_gain) and |d| <= disturbance on theta''."""
     from ... import robust
 
-    if mismatch > 0 and disturbance > 0:
-        raise ValueError("declare either a parameter mismatch or an additive disturbance bound, not both (yet)")
-    if mismatch > 0:
-        lo, hi = np.full(2, 1.0 - mismatch), np.full(2, 1.0 + mismatch)
-        bound = robust.parameter_bound(plant, p.system, lo, hi, backup=p.backup, interior=2)
-        return bound, robust.parameter_vertices(plant, p.system, p.backup, lo, hi)
-    if disturbance > 0:
-        w = np.zeros(2)
-        w[list(DISTURBANCE_CHANNELS)] = disturbance
-        return robust.DisturbanceBound(w, how=f"declared |d| <= {w.tolist()}"), robust.additive_vertices(w)
-    raise ValueError("the robust filter needs a declared bound: mismatch > 0 or disturbance > 0")
+    return robust.declared(plant, p.system, p.backup, len(PARAM_NAMES), DISTURBANCE_CHANNELS, mismatch, disturbance)
 
 
 def setup(horizon: float = HORIZON, dt: float = DT, margin: float = 1e-3, robust: dict | None = None,

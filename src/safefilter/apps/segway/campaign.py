@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from dataclasses import replace
 
-import numpy as np
 
 from ...verify.campaign import CampaignSetup, robust_sampler, sbi_sampler
 from .model import make, rhs, sampling_domain
@@ -21,17 +20,7 @@ def robust_parts(seg, plant, mismatch: float = 0.0, disturbance: float = 0.0):
     """(bound, rollout) declared for +-mismatch on ``MISMATCH`` or |d| <= disturbance on v', psi''."""
     from ... import robust
 
-    if mismatch > 0 and disturbance > 0:
-        raise ValueError("declare either a parameter mismatch or an additive disturbance bound, not both (yet)")
-    if mismatch > 0:
-        lo, hi = np.full(len(MISMATCH), 1.0 - mismatch), np.full(len(MISMATCH), 1.0 + mismatch)
-        bound = robust.parameter_bound(plant, seg.system, lo, hi, backup=seg.backup, interior=2)
-        return bound, robust.parameter_vertices(plant, seg.system, seg.backup, lo, hi)
-    if disturbance > 0:
-        w = np.zeros(4)
-        w[list(DISTURBANCE_CHANNELS)] = disturbance
-        return robust.DisturbanceBound(w, how=f"declared |d| <= {w.tolist()}"), robust.additive_vertices(w)
-    raise ValueError("the robust filter needs a declared bound: mismatch > 0 or disturbance > 0")
+    return robust.declared(plant, seg.system, seg.backup, len(MISMATCH), DISTURBANCE_CHANNELS, mismatch, disturbance)
 
 
 def setup(horizon: float = HORIZON, dt: float = DT, margin: float = 1e-3, v_max: float = 1.0,
