@@ -59,19 +59,27 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
 
     both = jax.jit(lambda zh, zk: jnp.concatenate([f_h.step(zh, jnp.zeros(1))[0], f_k.step(zk, jnp.zeros(1))[0]]))
+    def rates(f, Z, u):
+        """Fallback % and mean |u - u_des| over the same states (a faster filter must not intervene more)."""
+        res = [f(z, u) for z in Z]
+        fell = np.mean([int(info.status) != 0 for _, info in res]) * 100
+        return f"{fell:.1f}", f"{np.mean([np.abs(v - u).sum() for v, _ in res]):.2f}"
+
     rows = [
-        ("joint guide, hip (2 rollouts of 33 steps + jvp)", median_us(lambda z: f_h(z, u0), Zh)),
-        ("joint guides, hip + knee (2 calls)", median_us(lambda i: (f_h(Zh[i], u0), f_k(Zk[i], u0)), np.arange(n))),
+        ("joint guide, hip (2 rollouts of 33 steps + jvp)", median_us(lambda z: f_h(z, u0), Zh), *rates(f_h, Zh, u0)),
+        ("joint guides, hip + knee (2 calls)", median_us(lambda i: (f_h(Zh[i], u0), f_k(Zk[i], u0)), np.arange(n)),
+         *rates(f_k, Zk, u0)),
         ("joint guides, hip + knee in one jitted call of the pure steps (u only)",
-         median_us(lambda i: np.asarray(both(Zh[i], Zk[i])), np.arange(n))),
-        ("foot guide, 2-link leg (4 rollouts of 33 steps + jvp)", median_us(lambda z: f_f(z, u2), Zf)),
+         median_us(lambda i: np.asarray(both(Zh[i], Zk[i])), np.arange(n)), "-", "-"),
+        ("foot guide, 2-link leg (4 rollouts of 33 steps + jvp)", median_us(lambda z: f_f(z, u2), Zf),
+         *rates(f_f, Zf, u2)),
     ]
     print(f"Exoskeleton guide filters, median of {n} calls on one core ({platform.processor() or platform.machine()},"
           " shared machine)\n")
-    print("| filter | median us | rate kHz |")
-    print("|---|---:|---:|")
-    for name, us in rows:
-        print(f"| {name} | {us:.0f} | {1e3 / us:.1f} |")
+    print("| filter | median us | rate kHz | fallback % | mean abs(u - u_des) N m (knee for the 2-call row) |")
+    print("|---|---:|---:|---:|---:|")
+    for name, us, fell, dev in rows:
+        print(f"| {name} | {us:.0f} | {1e3 / us:.1f} | {fell} | {dev} |")
     return 0
 
 
