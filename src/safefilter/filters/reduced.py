@@ -14,8 +14,17 @@ for each part of an ``Intersection`` separately:
    constraint time get rows (``Set.components``: no N x n Jacobian), and the
    QP is solved on them and all of (21a);
 3. its answer z is verified against every component at every constraint
-   time; the worst violated component per part and time joins the working
-   set and the QP is solved again, at most ``working_set_rounds`` times.
+   time; per part, the worst violated component in each of GROW_BLOCKS (m + 1)
+   blocks of constraint times joins the working set and the QP is solved
+   again, at most ``working_set_rounds`` times.
+
+A part of at most DENSE_COMPONENTS components (a box, the manipulator's
+human and torque sets) instead gets every row of (21) once, after the
+rollout, from its m + 1 directional derivatives per state (along f_cl(x_k)
+and the m sensitivities, ``Set.rates`` vmapped over them): the checks of
+steps 1 and 3 are then products with those rows and the kept rows gathers of
+them, with no further evaluation of h (for the manipulator the Jacobians per
+kept row cost 2.8 ms per part and round, the m + 1 directions 1.4 ms once).
 
 Kept rows are a subset of (21): an answer meeting every component is the
 exact answer of the full QP, and infeasible on them is infeasible on all. An
@@ -38,6 +47,14 @@ from ..sets import Intersection, Set
 from ..systems import matvec
 from .base import FEASIBILITY_TOL, Assembly, _as_result, _finish, box_target, cap_target, prepare
 from .working_set import WorkingSetExtra
+
+# Parts of at most this many components get every row of (21) from m + 1 directional derivatives per
+# state, once; larger ones (point clouds) are evaluated along one direction per check (module docstring).
+DENSE_COMPONENTS = 64
+# Each growth round adds, per part, the worst violated row in each of GROW_BLOCKS (m + 1) blocks of
+# constraint times (not one per time: a QP over more than ~600 rows x 6 measured 5-10x slower per
+# iteration on XLA CPU, benchmarks/manipulator.py).
+GROW_BLOCKS = 4
 
 
 def constraint_rows(h, J, dx, V, alpha_h, ub0):
@@ -111,28 +128,65 @@ def reduced_step(filt, pb, x0, u_des):
     X, Vs, DX = (a.reshape((-1,) + a.shape[-d:]) for a, d in zip(stored, (1, 2, 1)))
     B = X.shape[0]  # constraint times (x vertices)
 
+    def margin(h, eps):  # alpha(h - eps_i) for (N_p, B) values of a part
+        return alpha(h - (eps if isinstance(eps, float) else eps[:, None]))
+
+    # parts of few components: every row of (21) once, from m + 1 directional derivatives per state
+    # (f_cl and the m sensitivities; Set.rates vmapped over the directions); then the checks and the
+    # rows below are products and gathers. Gradients per kept row (Set.components) cost a full
+    # Jacobian per state: measured 2.8 ms per part and round for the manipulator's 151 states, vs
+    # 1.4 ms once for the m + 1 directions (benchmarks/manipulator.py).
+    dirs = jnp.concatenate([DX[None], jnp.moveaxis(Vs, -1, 0)])  # (m + 1, B, n)
+    dense = {}
+    for j, (part, eps) in enumerate(split):
+        if part.num_constraints <= DENSE_COMPONENTS:
+            h, D = jax.vmap(lambda W, part=part: part.rates(X, W), out_axes=(None, 0))(dirs)
+            a = jnp.moveaxis(D[1:], 0, -1)  # (N_p, B, m): grad h_i Q(t_k) g(x0)
+            dense[j] = (h, a, -(D[0] - matvec(a, ub0) + margin(h, eps)))  # (h, a, l) of (21b)
+
     def every(z):  # per part: h and a_i z - l_i of its components at every constraint time, (N_p, B) each
-        W = DX + matvec(Vs, z - ub0)
+        W = None
         out = []
-        for part, eps in split:
+        for j, (part, eps) in enumerate(split):
+            if j in dense:
+                h, a, l = dense[j]
+                out.append((h, matvec(a, z) - l))
+                continue
+            W = DX + matvec(Vs, z - ub0) if W is None else W
             h, dh = part.rates(X, W)
-            out.append((h, dh + alpha(h - (eps if isinstance(eps, float) else eps[:, None]))))
+            out.append((h, dh + margin(h, eps)))
         return out
 
-    def rows_of(idx):  # rows (B, k, m), (B, k) of the components idx (B, k) of each part, stacked over parts
-        out = []
-        for (part, eps), i in zip(split, idx):
-            h, J = jax.vmap(part.components)(X, i)
-            e = eps if isinstance(eps, float) else jnp.asarray(eps)[i]
-            out.append(jax.vmap(lambda h, J, dx, V, e: constraint_rows(h, J, dx, V, alpha(h - e), ub0),
-                                in_axes=(0, 0, 0, 0, None if isinstance(e, float) else 0))(h, J, DX, Vs, e))
-        return jnp.concatenate([o[1] for o in out], 1), jnp.concatenate([o[2] for o in out], 1)
+    def rows_at(j, t, comp):  # rows (G, m), (G,) of part j's components comp (G,) at constraint times t (G,)
+        part, eps = split[j]
+        if j in dense:
+            _, a, l = dense[j]
+            return a[comp, t], l[comp, t]
+        h, J = jax.vmap(lambda x, c: part.components(x, c[None]))(X[t], comp)
+        e = eps if isinstance(eps, float) else jnp.asarray(eps)[comp][:, None]
+        _, a, l = jax.vmap(lambda h, J, dx, V, e: constraint_rows(h, J, dx, V, alpha(h - e), ub0),
+                           in_axes=(0, 0, 0, 0, None if isinstance(e, float) else 0))(h, J, DX[t], Vs[t], e)
+        return a[:, 0], l[:, 0]
+
+    def rows_of(idx):  # rows (sum_p B k_p, m), (sum_p B k_p,) of the components idx (B, k_p) of each part p
+        out = [rows_at(j, jnp.repeat(jnp.arange(B), i.shape[1]), i.reshape(-1)) for j, i in enumerate(idx)]
+        return jnp.concatenate([o[0] for o in out]), jnp.concatenate([o[1] for o in out])
+
+    # growth: per part, the constraint times in n_blocks contiguous blocks, the worst row of each block
+    n_blocks = min(B, GROW_BLOCKS * (m + 1))
+    bs = -(-B // n_blocks)
+
+    def block_worst(v, i):  # (times, components, residuals) of the worst row per block; v, i (B,) per time
+        vb = jnp.pad(v, (0, n_blocks * bs - B), constant_values=jnp.inf).reshape(n_blocks, bs)
+        jb = jnp.argmin(vb, axis=1)
+        t = jnp.minimum(jnp.arange(n_blocks) * bs + jb, B - 1)
+        return t, i[t], v[t]
 
     values = every(z0)
     h_min = jnp.min(jnp.stack([jnp.min(h) for h, _ in values]))  # the exact h over every component
     r0_min = jnp.min(jnp.stack([jnp.min(r) for _, r in values]))
     n_kept = B * sum(min(k, part.num_constraints) for part, _ in split)
-    rounds, grow_rows = filt.working_set_rounds, B * len(split)
+    rounds, grow_rows = filt.working_set_rounds, n_blocks * len(split)
     base = n_kept + term[1].reshape(-1, m).shape[0]
 
     def with_rows(a_k, l_k):  # kept rows, (21a), growth slots holding the trivial row 0 z >= -1
@@ -148,12 +202,14 @@ def reduced_step(filt, pb, x0, u_des):
     # z0 meets (21a) and every component at every constraint time: the exact answer, no rows kept, no solve
     shortcut = prep.z_box_ok & (r0_min >= -FEASIBILITY_TOL)
 
-    def verify(z):  # (every component holds at z, per part and constraint time the worst violated row or 0 z >= -1)
+    def verify(z):  # (every component holds at z, per part and block of times the worst violated row or 0 z >= -1)
         worst = [smallest_rows(r, 1) for _, r in every(z)]
-        bad = jnp.concatenate([~(v >= -FEASIBILITY_TOL) for _, v in worst])  # NaN counts as violated
-        a_w, l_w = rows_of([i for i, _ in worst])
-        a_w, l_w = a_w.transpose(1, 0, 2).reshape(-1, m), l_w.T.reshape(-1)  # part-major, like bad
-        return ~jnp.any(bad), jnp.where(bad[:, None], a_w, 0.0), jnp.where(bad, l_w, -1.0)
+        ok = jnp.all(jnp.stack([jnp.all(v >= -FEASIBILITY_TOL) for _, v in worst]))  # NaN counts as violated
+        new = [block_worst(v, i[:, 0]) for i, v in worst]
+        rows = [rows_at(j, t, c) for j, (t, c, _) in enumerate(new)]
+        bad = jnp.concatenate([~(v >= -FEASIBILITY_TOL) for _, _, v in new])
+        a_w, l_w = jnp.concatenate([a for a, _ in rows]), jnp.concatenate([l for _, l in rows])
+        return ok, jnp.where(bad[:, None], a_w, 0.0), jnp.where(bad, l_w, -1.0)
 
     def solve(A, l):  # the QP on the working set; its answer verified when it has one
         sol = _as_result(filt.qp.solve(asm.H, prep.asm.c, A, l, lb, ub))
