@@ -136,15 +136,17 @@ def reduced_step(filt, pb, x0, u_des):
     # rows below are products and gathers. Gradients per kept row (Set.components) cost a full
     # Jacobian per state: measured 2.8 ms per part and round for the manipulator's 151 states, vs
     # 1.4 ms once for the m + 1 directions (benchmarks/manipulator.py).
-    dirs = jnp.concatenate([DX[None], jnp.moveaxis(Vs, -1, 0)])  # (m + 1, B, n)
-    dense = {}
-    for j, (part, eps) in enumerate(split):
-        if part.num_constraints <= DENSE_COMPONENTS:
-            h, D = jax.vmap(lambda W, part=part: part.rates(X, W), out_axes=(None, 0))(dirs)
-            a = jnp.moveaxis(D[1:], 0, -1)  # (N_p, B, m): grad h_i Q(t_k) g(x0)
-            dense[j] = (h, a, -(D[0] - matvec(a, ub0) + margin(h, eps)))  # (h, a, l) of (21b)
+    def dense_rows():  # {part index: (h, a, l) of every row}, for the parts of at most DENSE_COMPONENTS
+        dirs = jnp.concatenate([DX[None], jnp.moveaxis(Vs, -1, 0)])  # (m + 1, B, n)
+        out = {}
+        for j, (part, eps) in enumerate(split):
+            if part.num_constraints <= DENSE_COMPONENTS:
+                h, D = jax.vmap(lambda W, part=part: part.rates(X, W), out_axes=(None, 0))(dirs)
+                a = jnp.moveaxis(D[1:], 0, -1)  # (N_p, B, m): grad h_i Q(t_k) g(x0)
+                out[j] = (h, a, -(D[0] - matvec(a, ub0) + margin(h, eps)))  # (h, a, l) of (21b)
+        return out
 
-    def every(z):  # per part: h and a_i z - l_i of its components at every constraint time, (N_p, B) each
+    def every(z, dense):  # per part: h and a_i z - l_i of its components at every constraint time, (N_p, B) each
         W = None
         out = []
         for j, (part, eps) in enumerate(split):
@@ -157,7 +159,7 @@ def reduced_step(filt, pb, x0, u_des):
             out.append((h, dh + margin(h, eps)))
         return out
 
-    def rows_at(j, t, comp):  # rows (G, m), (G,) of part j's components comp (G,) at constraint times t (G,)
+    def rows_at(j, t, comp, dense):  # rows (G, m), (G,) of part j's components comp (G,) at constraint times t (G,)
         part, eps = split[j]
         if j in dense:
             _, a, l = dense[j]
@@ -168,8 +170,8 @@ def reduced_step(filt, pb, x0, u_des):
                            in_axes=(0, 0, 0, 0, None if isinstance(e, float) else 0))(h, J, DX[t], Vs[t], e)
         return a[:, 0], l[:, 0]
 
-    def rows_of(idx):  # rows (sum_p B k_p, m), (sum_p B k_p,) of the components idx (B, k_p) of each part p
-        out = [rows_at(j, jnp.repeat(jnp.arange(B), i.shape[1]), i.reshape(-1)) for j, i in enumerate(idx)]
+    def rows_of(idx, dense):  # rows (sum_p B k_p, m), (sum_p B k_p,) of the components idx (B, k_p) of each part p
+        out = [rows_at(j, jnp.repeat(jnp.arange(B), i.shape[1]), i.reshape(-1), dense) for j, i in enumerate(idx)]
         return jnp.concatenate([o[0] for o in out]), jnp.concatenate([o[1] for o in out])
 
     # growth: per part, the constraint times in n_blocks contiguous blocks, the worst row of each block
@@ -182,7 +184,8 @@ def reduced_step(filt, pb, x0, u_des):
         t = jnp.minimum(jnp.arange(n_blocks) * bs + jb, B - 1)
         return t, i[t], v[t]
 
-    values = every(z0)
+    # z0 along the one direction DX + V (z0 - u_b(x0)) for every part: enough when it passes (no rows then)
+    values = every(z0, {})
     h_min = jnp.min(jnp.stack([jnp.min(h) for h, _ in values]))  # the exact h over every component
     r0_min = jnp.min(jnp.stack([jnp.min(r) for _, r in values]))
     n_kept = B * sum(min(k, part.num_constraints) for part, _ in split)
@@ -202,23 +205,25 @@ def reduced_step(filt, pb, x0, u_des):
     # z0 meets (21a) and every component at every constraint time: the exact answer, no rows kept, no solve
     shortcut = prep.z_box_ok & (r0_min >= -FEASIBILITY_TOL)
 
-    def verify(z):  # (every component holds at z, per part and block of times the worst violated row or 0 z >= -1)
-        worst = [smallest_rows(r, 1) for _, r in every(z)]
+    def verify(z, dense):  # (every component holds at z, per part and block of times the worst violated row or 0 z >= -1)
+        worst = [smallest_rows(r, 1) for _, r in every(z, dense)]
         ok = jnp.all(jnp.stack([jnp.all(v >= -FEASIBILITY_TOL) for _, v in worst]))  # NaN counts as violated
         new = [block_worst(v, i[:, 0]) for i, v in worst]
-        rows = [rows_at(j, t, c) for j, (t, c, _) in enumerate(new)]
+        rows = [rows_at(j, t, c, dense) for j, (t, c, _) in enumerate(new)]
         bad = jnp.concatenate([~(v >= -FEASIBILITY_TOL) for _, _, v in new])
         a_w, l_w = jnp.concatenate([a for a, _ in rows]), jnp.concatenate([l for _, l in rows])
         return ok, jnp.where(bad[:, None], a_w, 0.0), jnp.where(bad, l_w, -1.0)
 
-    def solve(A, l):  # the QP on the working set; its answer verified when it has one
+    def solve(A, l, dense):  # the QP on the working set; its answer verified when it has one
         sol = _as_result(filt.qp.solve(asm.H, prep.asm.c, A, l, lb, ub))
         unverified = (jnp.bool_(False), jnp.zeros((grow_rows, m)), -jnp.ones(grow_rows))
-        return (sol,) + jax.lax.cond(sol.status == QPStatus.SOLVED, lambda: verify(sol.u), lambda: unverified)
+        return (sol,) + jax.lax.cond(sol.status == QPStatus.SOLVED, lambda: verify(sol.u, dense),
+                                     lambda: unverified)
 
     def working_set():  # keep the k components least satisfied at z0 per part and time, solve, verify, grow
-        A, l = with_rows(*rows_of([smallest_rows(r, min(k, r.shape[0]))[0] for _, r in values]))
-        state, r = (A, l, solve(A, l)), jnp.int32(1)
+        dense = dense_rows()  # only here: not needed when z0 passes
+        A, l = with_rows(*rows_of([smallest_rows(r, min(k, r.shape[0]))[0] for _, r in values], dense))
+        state, r = (A, l, solve(A, l, dense)), jnp.int32(1)
         # growth rounds unrolled under lax.cond, not a while loop: XLA CPU compiles a loop with a small
         # state into one kernel, which does not vectorise the (N, B) evaluation (measured ~10x slower)
         for i in range(rounds):
@@ -226,7 +231,7 @@ def reduced_step(filt, pb, x0, u_des):
                 A, l, (_, _, A_new, l_new) = state
                 at = slice(base + i * grow_rows, base + (i + 1) * grow_rows)
                 A, l = A.at[at].set(A_new), l.at[at].set(l_new)
-                return A, l, solve(A, l)
+                return A, l, solve(A, l, dense)
 
             more = (state[2][0].status == QPStatus.SOLVED) & ~state[2][1]
             state, r = jax.lax.cond(more, grow, lambda st: st, state), r + more
