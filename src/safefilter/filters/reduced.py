@@ -205,7 +205,7 @@ def reduced_step(filt, pb, x0, u_des):
     # z0 meets (21a) and every component at every constraint time: the exact answer, no rows kept, no solve
     shortcut = prep.z_box_ok & (r0_min >= -FEASIBILITY_TOL)
 
-    def verify(z, dense):  # (every component holds at z, per part and block of times the worst violated row or 0 z >= -1)
+    def verify(z, dense):  # (all components hold at z, per part and block of times the worst violated row or 0 z >= -1)
         worst = [smallest_rows(r, 1) for _, r in every(z, dense)]
         ok = jnp.all(jnp.stack([jnp.all(v >= -FEASIBILITY_TOL) for _, v in worst]))  # NaN counts as violated
         new = [block_worst(v, i[:, 0]) for i, v in worst]
