@@ -105,3 +105,64 @@ def test_filter_keeps_the_arm_away_and_verifies_every_row(mf):
     np.testing.assert_allclose(u, np.clip(info.u_backup, -mf.arm.tau_max, mf.arm.tau_max))
     with pytest.raises(ValueError):
         filt(x, u_des, params={"human": np.array([np.nan, 0.0])})
+
+
+# --------------------------------------------------------------------------- the campaign (safefilter verify manipulator)
+
+
+def test_campaign_keep_out_puts_the_human_beyond_the_folded_arm(mf):
+    """keep_out (tube radius + r0 + 0.1) is what makes the union safety set imply physical clearance: with joints
+    2, 3 anywhere in the box (53) and the human's body at keep_out, no sphere touches it (other samples than
+    tube_radius's)."""
+    from safefilter.apps.manipulator.campaign import tube_radius
+
+    keep = tube_radius(mf) + mf.human.r0 + 0.1
+    rng = np.random.default_rng(11)
+    Q = rng.uniform(-np.pi, np.pi, (4000, N_Q))
+    Q[:, 1:3] = mf.arm.backup_q + mf.arm.backup_half * rng.uniform(-1, 1, (4000, 2))
+    body = Human(mf.human.r0, mf.human.height, 0.0)
+    ang = rng.uniform(0, 2 * np.pi, 4000)
+    C = keep * np.column_stack([np.cos(ang), np.sin(ang)])
+    clear = jax.jit(jax.vmap(lambda q, c: jnp.min(body.clearance(mf.sphere_centres(q), jnp.asarray(mf.arm.sphere_radius),
+                                                                   c, 0.0))))(jnp.asarray(Q), jnp.asarray(C))
+    assert float(jnp.min(clear)) > 0.0
+    assert 1.2 < keep < 2.5  # the IRB's folded arm reaches ~1.5 m
+
+
+def test_campaign_scene_walks_at_v_max_outside_keep_out_and_cycles_targets(mf):
+    from safefilter.apps.manipulator.campaign import HumanTaskScene
+
+    targets = np.array([np.full(6, 0.1 * j) for j in range(4)])
+    scene = HumanTaskScene(mf, targets, keep_out=1.9, box=3.5, leg=0.5, hold=(0.2, 0.4))
+    W = scene.draw(np.random.default_rng(3), 800, 0.005)  # 4 s
+    assert W.shape == (800, scene.width)
+    C, C1 = W[:, :2], W[:, 2:4]
+    np.testing.assert_allclose(C1[:-1], C[1:])  # the next row's measurement is this row's "next"
+    step = np.linalg.norm(C1 - C, axis=1)
+    assert np.all(step <= mf.human.v_max * 0.005 + 1e-12) and np.median(step) > 0.9 * mf.human.v_max * 0.005
+    assert np.min(np.linalg.norm(C, axis=1)) >= 1.9 - 1e-9 and np.max(np.abs(C)) <= 3.5 + 1e-9
+    assert np.linalg.norm(C[0]) <= 1.9 + 1.5 + 1e-9  # starts near the arm
+    seen = [int(round(v * 10)) for v in W[:, 4]]
+    assert len(set(seen)) >= 3 and all((b - a) % 4 in (0, 1) for a, b in zip(seen[:-1], seen[1:]))  # cycle order
+    # jump restarts the clock; the true h: body at clock 0 (the row does not grow with x[12]), torque rows last
+    x = jnp.concatenate([jnp.asarray(mf.arm.home), jnp.zeros(N_Q), jnp.array([0.7])])
+    assert float(scene.jump(x, W[0])[12]) == 0.0
+    h = scene.h(x, jnp.asarray(W[0]), 0.5)
+    assert h.shape == (len(mf.arm.sphere_radius) + 6,)
+    np.testing.assert_allclose(h, scene.h(x.at[12].set(0.0), jnp.asarray(W[0]), 0.5), atol=0)
+
+
+def test_tiny_manipulator_campaign_through_the_runner():
+    """Two trials of 0.05 s through run_campaign (T = 0.5 s, numeric eps: the CI-sized filter)."""
+    from safefilter.verify import run_campaign
+
+    from safefilter.apps.manipulator.campaign import setup
+
+    s = setup(horizon=0.5, dt=0.01, stride=5, epsilon=0.01, check_backup_set=False)
+    r = run_campaign(s, trials=2, duration=0.05, dt=0.005, adversaries=("nominal",), chunk=2, progress=False)
+    assert r.trials == 2 and sum(r.status_counts.values()) == 2 * 10 and r.bad_outputs == 0
+    assert r.violations == 0 and r.min_h > 0  # starts at rest in S_b with the human beyond keep_out
+    w = r.worst
+    assert w["scene"].shape == (10, 10) and w["feedback"] == 1.0
+    np.testing.assert_allclose(w["u_des_used"][0], np.asarray(s.scene.nominal(jnp.asarray(w["x0"]),
+                                                                             jnp.asarray(w["scene"][0]))), atol=1e-9)

@@ -4,10 +4,11 @@ mismatch, in batched closed-loop simulations (see docs/verification.md).
 The apps' setups are the registry's (``safefilter.apps.registry.get(name).setup``); the old names
 ``pendulum_setup`` / ``segway_setup`` (any ``<app>_setup``) still resolve, through the registry."""
 
-from .campaign import ADVERSARIES, CampaignResult, CampaignSetup, as_setup, replay, run_campaign, sbi_sampler
+from .campaign import (ADVERSARIES, FEEDBACK, CampaignResult, CampaignSetup, Scene, as_setup, replay, run_campaign,
+                       sbi_sampler)
 from .cli import add_parser, cmd_verify
 
-__all__ = ["ADVERSARIES", "CampaignResult", "CampaignSetup", "as_setup", "sbi_sampler", "run_campaign", "replay",
+__all__ = ["ADVERSARIES", "FEEDBACK", "CampaignResult", "CampaignSetup", "Scene", "as_setup", "sbi_sampler", "run_campaign", "replay",
            "add_parser", "cmd_verify"]
 
 

@@ -18,6 +18,13 @@ mismatch (plant parameters scaled by 1 + mismatch * random sign).
 The worst trial is stored as an ``.npz`` with everything needed to re-run it
 (``replay(path)``), and a PNG shows the histogram of min h and the worst run.
 
+Per-step parameters (``CampaignSetup.scene``, a ``Scene``): what changes along a trial besides the
+state, e.g. a walking human measured at every filter step. The scene draws one data row per control
+step for each trial (from the trial's own seed, here, like the noise), gives the filter its per-call
+``params`` from that row, may make the state jump at the start of the step (a clock restarting on a
+measurement), defines the *true* safety value violations are counted against (evaluated at every plant
+substep) and may offer a closed-loop nominal controller (adversary ``"nominal"``).
+
 Chunks run in this process (``backend="local"``) or on Ray workers (``backend="ray"``, runners.py):
 every random draw happens here, in the same order, so the per-trial results and seeds are the same
 whatever the backend. ``resume=<folder>`` stores every finished chunk and reloads it on a rerun.
@@ -43,11 +50,45 @@ from ..systems import ControlAffine
 from .runners import ChunkCache, LocalRunner, RayRunner, inputs_hash, setup_payload
 
 ADVERSARIES = ("max", "min", "bangbang", "cem")
+#: Adversaries a setup may add: ``"nominal"``, u_des from its scene's closed-loop nominal controller.
+FEEDBACK = ("nominal",)
 BACKENDS = ("local", "ray")
 N_STATUS = len(FilterStatus)
 
 
 # ----------------------------------------------------------------------------- setup
+
+
+class Scene:
+    """Per-step data of a trial and what it means (the campaign's per-step parameters); subclass it.
+
+    ``width``: columns of the per-step data. ``draw(rng, steps, dt)`` returns the ``(steps, width)`` rows
+    of one trial (called once per trial with that trial's own generator; stored with the worst case).
+    Inside the compiled loop, for row ``w`` (a ``(width,)`` array) of the current step:
+    ``params(w)``: the filter's per-call parameters (None: the filter takes none); ``jump(x, w)``: the state
+    at the start of the step (default: unchanged; e.g. a clock restarting on a measurement);
+    ``h(x, w, frac)``: the true safety rows at the plant state x, ``frac`` in [0, 1] of the way through the
+    step (counted at every plant substep); ``nominal(x, w)``: u_des of the ``"nominal"`` adversary, or None.
+    """
+
+    width: int = 0
+    nominal = None
+
+    def draw(self, rng: np.random.Generator, steps: int, dt: float) -> np.ndarray:
+        """The ``(steps, width)`` per-step rows of one trial."""
+        raise NotImplementedError
+
+    def params(self, w):
+        """The filter's per-call parameters at a step with row ``w``."""
+        return None
+
+    def jump(self, x, w):
+        """The state at the start of a step with row ``w`` (a discrete update; default: none)."""
+        return x
+
+    def h(self, x, w, frac):
+        """The true safety rows at plant state x, ``frac`` of the way through a step with row ``w``."""
+        raise NotImplementedError
 
 
 @dataclass
@@ -56,7 +97,8 @@ class CampaignSetup:
 
     ``plant(x, u, theta) -> x'`` is the true dynamics with a parameter scaling
     vector ``theta`` (ones = the filter's model); ``sample(rng, count)``
-    returns ``count`` initial states inside the SBI.
+    returns ``count`` initial states inside the SBI. ``scene``: per-step data of each trial (Scene; e.g. a
+    moving obstacle the filter gets as per-call params), default None.
     """
 
     name: str
@@ -67,6 +109,7 @@ class CampaignSetup:
     sample: Callable
     param_names: tuple = ()
     meta: dict = field(default_factory=dict)
+    scene: Scene | None = None
 
 
 def sbi_sampler(system, safety, backup, backup_set, horizon: float, dt: float, lower, upper,
@@ -168,56 +211,94 @@ def as_setup(obj, **kw) -> CampaignSetup:
 
 
 class _Sim:
-    """Compiled batched simulations for one setup (closed loop over filt.step)."""
+    """Compiled batched simulations for one setup (closed loop over filt.step).
+
+    Inputs per trial: x0, u_des (steps, m), noise (steps, n), theta; with a scene also its rows W
+    (steps, width) and ``fb`` (1.0: u_des from the scene's nominal controller instead of the sequence)."""
 
     def __init__(self, setup: CampaignSetup, dt: float, steps: int, delay: bool, substeps: int = 4):
         filt = setup.filt
         if getattr(filt, "step", None) is None:
             raise ValueError("a campaign needs a filter with an in-JAX QP backend (qp='interval', 'active_set' or 'qpax')")
         self.setup, self.dt, self.steps, self.delay, self.substeps = setup, dt, steps, delay, substeps
-        safety = filt.safety
+        self.scene = scene = setup.scene
         sysm = setup.system
         lo, hi = jnp.asarray(sysm.u_min), jnp.asarray(sysm.u_max)
         h = dt / substeps
+        if scene is None:
+            safety = filt.safety
 
-        def one(x0, uds, noise, theta):
-            hmin0 = jnp.min(safety.h(x0))
-            u0, _ = filt.step(x0 + noise[0], uds[0])
+            def true_h(x, w, frac):
+                return safety.h(x)
+
+            def jump(x, w):
+                return x
+
+            def command(x, ud, w, fb):
+                return ud
+
+            def filt_step(x, ud, w):
+                return filt.step(x, ud)
+        else:
+            true_h, jump = scene.h, scene.jump
+
+            def command(x, ud, w, fb):
+                return ud if scene.nominal is None else jnp.where(fb > 0, scene.nominal(x, w), ud)
+
+            def filt_step(x, ud, w):
+                p = scene.params(w)
+                return filt.step(x, ud) if p is None else filt.step(x, ud, p)
+
+        def one(x0, uds, noise, theta, W, fb):
+            x0j = jump(x0, W[0])
+            hmin0 = jnp.min(true_h(x0j, W[0], 0.0))
+            u0, _ = filt_step(x0j + noise[0], command(x0j, uds[0], W[0], fb), W[0])
 
             def body(carry, inp):
                 x, u_prev = carry
-                ud, w = inp
-                u, info = filt.step(x + w, ud)
+                ud, wn, w = inp
+                x = jump(x, w)
+                ud = command(x, ud, w, fb)
+                u, info = filt_step(x + wn, ud, w)
                 ua = u_prev if delay else u
 
-                def sub(z, _):
-                    return rk_step(lambda s: setup.plant(s, ua, theta), z, h, "rk4"), None
+                def sub(z, i):
+                    z = rk_step(lambda s: setup.plant(s, ua, theta), z, h, "rk4")
+                    return z, (jnp.min(true_h(z, w, (i + 1.0) / substeps)) if scene is not None else None)
 
-                xn = jax.lax.scan(sub, x, None, length=substeps)[0]
-                return (xn, u), (xn, u, ua, info.status, jnp.min(safety.h(xn)))
+                xn, hsub = jax.lax.scan(sub, x, jnp.arange(substeps, dtype=jnp.float64))
+                # with a scene: the true h at every plant substep; without: at the step's end (as always)
+                hstep = jnp.min(hsub) if scene is not None else jnp.min(true_h(xn, w, 1.0))
+                return (xn, u), (xn, u, ua, ud, info.status, hstep)
 
-            _, (xs, us, uas, st, hs) = jax.lax.scan(body, (x0, u0), (uds, noise))
-            return xs, us, uas, st, jnp.concatenate([hmin0[None], hs])
+            _, (xs, us, uas, udu, st, hs) = jax.lax.scan(body, (x0, u0), (uds, noise, W))
+            return xs, us, uas, udu, st, jnp.concatenate([hmin0[None], hs])
 
-        def reduce(x0, uds, noise, theta):
-            xs, us, uas, st, hs = one(x0, uds, noise, theta)
-            du = jnp.max(jnp.abs(us - uds), axis=1)
+        def reduce(x0, uds, noise, theta, W, fb):
+            xs, us, uas, udu, st, hs = one(x0, uds, noise, theta, W, fb)
+            du = jnp.max(jnp.abs(us - udu), axis=1)
             bad = ~jnp.all(jnp.isfinite(us), axis=1) | jnp.any(us < lo - 1e-12, axis=1) | jnp.any(us > hi + 1e-12, axis=1)
             hmin = jnp.min(jnp.where(jnp.isfinite(hs), hs, -jnp.inf))
             counts = jnp.sum(jax.nn.one_hot(st, N_STATUS, dtype=jnp.int32), axis=0)
             return hmin, jnp.sum(du > 1e-6), jnp.sum(du), counts, jnp.sum(bad)
 
-        self._batch = jax.jit(batched(reduce, filt, (0, 0, 0, 0)))  # vmapped, or mapped where faster (sim.py)
+        batch = jax.jit(batched(reduce, filt, (0, 0, 0, 0, 0, 0)))  # vmapped, or mapped where faster (sim.py)
+        self._batch = batch if scene is not None else jax.jit(
+            lambda x0s, uds, noise, theta: batch(x0s, uds, noise, theta, jnp.zeros(uds.shape[:2] + (0,)),
+                                                 jnp.zeros(uds.shape[:1])))
         self._one = jax.jit(one)
 
-    def batch(self, x0s, uds, noise, theta):
-        return [np.asarray(a) for a in self._batch(x0s, uds, noise, theta)]
+    def batch(self, x0s, uds, noise, theta, *scene_in):
+        """One chunk: (x0s, uds, noise, theta) and, with a scene, (W, fb); the five reduced outputs."""
+        return [np.asarray(a) for a in self._batch(x0s, uds, noise, theta, *scene_in)]
 
-    def trajectory(self, x0, uds, noise, theta):
-        xs, us, uas, st, hs = self._one(jnp.asarray(x0), jnp.asarray(uds), jnp.asarray(noise), jnp.asarray(theta))
+    def trajectory(self, x0, uds, noise, theta, W=None, fb=0.0):
+        W = np.zeros((len(uds), 0)) if W is None else W
+        xs, us, uas, udu, st, hs = self._one(jnp.asarray(x0), jnp.asarray(uds), jnp.asarray(noise),
+                                             jnp.asarray(theta), jnp.asarray(W, jnp.float64), jnp.asarray(float(fb)))
         x = np.concatenate([np.asarray(x0)[None], np.asarray(xs)])
         return {"x": x, "u": np.asarray(us), "u_applied": np.asarray(uas), "status": np.asarray(st),
-                "h": np.asarray(hs)}
+                "h": np.asarray(hs), "u_des_used": np.asarray(udu)}
 
 
 class ChunkWorker:
@@ -233,8 +314,17 @@ class ChunkWorker:
         setup = as_setup(payload[1], **payload[2]) if payload[0] == "app" else pickle.loads(payload[1])
         self.sim = _Sim(setup, *sim_args)
 
-    def batch(self, x0s, uds, noise, theta):
-        return self.sim.batch(x0s, uds, noise, theta)
+    def batch(self, x0s, uds, noise, theta, *scene_in):
+        return self.sim.batch(x0s, uds, noise, theta, *scene_in)
+
+
+def _scene_rows(scene: Scene, seed: int, steps: int, dt: float) -> np.ndarray:
+    """One trial's ``(steps, width)`` scene rows from its seed, shape-checked."""
+    W = np.asarray(scene.draw(np.random.default_rng(seed), steps, dt), dtype=np.float64)
+    if W.shape != (steps, scene.width) or not np.all(np.isfinite(W)):
+        raise ValueError(f"{type(scene).__name__}.draw must return finite rows of shape ({steps}, {scene.width}), "
+                         f"got {W.shape}")
+    return W
 
 
 def _segments_to_steps(seg: np.ndarray, steps: int) -> np.ndarray:
@@ -355,18 +445,20 @@ class CampaignResult:
 
 
 def check_adversaries(adversaries) -> tuple:
-    """The adversaries as a tuple of distinct known names (a string is read as a comma list)."""
+    """The adversaries as a tuple of distinct known names (a string is read as a comma list); ``"nominal"``
+    (FEEDBACK) is known too, for setups whose scene has a nominal controller."""
     if isinstance(adversaries, str):
         adversaries = [a.strip() for a in adversaries.split(",") if a.strip()]
     try:
         adversaries = tuple(adversaries)
     except TypeError:
-        raise ValueError(f"adversaries must be a sequence of names from {ADVERSARIES}, got {adversaries!r}") from None
+        raise ValueError(f"adversaries must be a sequence of names from {ADVERSARIES + FEEDBACK}, "
+                         f"got {adversaries!r}") from None
     if not adversaries:
-        raise ValueError(f"adversaries is empty: name at least one of {ADVERSARIES}")
+        raise ValueError(f"adversaries is empty: name at least one of {ADVERSARIES + FEEDBACK}")
     for a in adversaries:
-        if a not in ADVERSARIES:
-            raise ValueError(f"unknown adversary {a!r}; choose from {ADVERSARIES}")
+        if a not in ADVERSARIES + FEEDBACK:
+            raise ValueError(f"unknown adversary {a!r}; choose from {ADVERSARIES + FEEDBACK}")
     dup = sorted({a for a in adversaries if adversaries.count(a) > 1})
     if dup:
         raise ValueError(f"adversaries lists {', '.join(dup)} more than once")
@@ -405,7 +497,8 @@ def run_campaign(app, *, trials: int = 1024, duration: float = 3.0, dt: float | 
         trials: Number of trials (>= one per adversary). Default 1024.
         duration: Simulated time per trial, in seconds. Default 3.0.
         dt: Control period, in seconds; default None: the filter's rollout step.
-        adversaries (tuple[str, ...]): Subset of ``('max', 'min', 'bangbang', 'cem')`` (default: all).
+        adversaries (tuple[str, ...]): Subset of ``('max', 'min', 'bangbang', 'cem')`` (default: all), or
+            ``'nominal'``: u_des from the setup scene's closed-loop nominal controller (e.g. a task cycle).
         mismatch: Plant-parameter perturbation in [0, 1). Default 0.0.
         noise: Std of the measurement noise, in state units, >= 0. Default 0.0.
         delay: Apply the previous step's filtered input. Default False.
@@ -486,6 +579,10 @@ def run_campaign(app, *, trials: int = 1024, duration: float = 3.0, dt: float | 
     n, m = sysm.n, sysm.m
     dt = float(setup.filt.dt if dt is None else dt)
     steps = check_steps(duration, dt)
+    scene = setup.scene
+    if "nominal" in adversaries and (scene is None or scene.nominal is None):
+        raise ValueError(f"adversary 'nominal' needs a setup whose scene has a nominal controller ({setup.name!r} "
+                         "has none)")
     if mismatch > 0 and setup.n_params == 0:
         raise ValueError("this setup has no plant parameters to perturb (mismatch needs plant and n_params)")
     chunk = int(max(1, min(chunk, trials * (cem_population if "cem" in adversaries else 1))))
@@ -521,6 +618,8 @@ def run_campaign(app, *, trials: int = 1024, duration: float = 3.0, dt: float | 
             U_fixed.append(np.broadcast_to(lo, (len(idx), steps, m)))
         elif a == "bangbang":
             U_fixed.append(_bangbang(rng, len(idx), steps, m, lo, hi, *hold))
+        elif a == "nominal":  # the scene's controller replaces the (unused) sequence
+            U_fixed.append(np.zeros((len(idx), steps, m)))
         else:
             cem_idx = idx
             continue
@@ -533,6 +632,16 @@ def run_campaign(app, *, trials: int = 1024, duration: float = 3.0, dt: float | 
             return np.zeros((len(ti), steps, n))
         return np.stack([np.random.default_rng(int(noise_seeds[i])).normal(0.0, noise, (steps, n)) for i in ti])
 
+    # per-trial scene rows (drawn after everything else: setups without a scene keep their random sequence)
+    scene_seeds = rng.integers(0, 2**31 - 1, size=trials) if scene is not None else None
+    fb_all = (adv_of == "nominal").astype(np.float64)
+
+    def scene_for(ti: np.ndarray) -> tuple:
+        if scene is None:
+            return ()
+        W = np.stack([_scene_rows(scene, int(scene_seeds[i]), steps, dt) for i in ti])
+        return (np.ascontiguousarray(W, np.float64), np.ascontiguousarray(fb_all[ti]))
+
     # chunked evaluation: inputs drawn here, chunks run by the runner, optionally stored / reloaded
     cache = None
     if resume is not None:
@@ -544,7 +653,8 @@ def run_campaign(app, *, trials: int = 1024, duration: float = 3.0, dt: float | 
             "epsilon": np.asarray(getattr(f, "epsilon", np.nan)).tolist(), "system": sysm.name,
             "u_min": sysm.u_min.tolist(), "u_max": sysm.u_max.tolist(), "n_params": setup.n_params,
             **({"disturbance": disturbance, "robust": setup.meta.get("robust")} if disturbance or
-               setup.meta.get("robust") else {})})
+               setup.meta.get("robust") else {}),
+            **({"scene": repr(scene)} if scene is not None else {})})
     chunk_stats = {"computed": 0, "loaded": 0, "backend": backend}
 
     def evaluate(stage: str, trial_idx: np.ndarray, U: np.ndarray, bar=None):
@@ -556,7 +666,8 @@ def run_campaign(app, *, trials: int = 1024, duration: float = 3.0, dt: float | 
             tip = np.concatenate([ti, np.repeat(ti[:1], pad)]) if pad else ti
             Ucp = np.concatenate([Uc, np.repeat(Uc[:1], pad, 0)]) if pad else Uc
             job = (np.ascontiguousarray(X0[tip], np.float64), np.ascontiguousarray(Ucp, np.float64),
-                   np.ascontiguousarray(noise_for(tip), np.float64), np.ascontiguousarray(theta_all[tip], np.float64))
+                   np.ascontiguousarray(noise_for(tip), np.float64), np.ascontiguousarray(theta_all[tip], np.float64),
+                   *scene_for(tip))
             lens[c] = len(ti)
             if cache is not None:
                 keys[c] = inputs_hash(job)
@@ -657,7 +768,8 @@ def run_campaign(app, *, trials: int = 1024, duration: float = 3.0, dt: float | 
                 "mismatch": mismatch, "noise": noise, "delay": bool(delay), "seed": seed, "chunk": chunk,
                 "disturbance": disturbance,
                 "segments": segments, "cem_population": cem_population, "cem_iterations": cem_iterations,
-                "substeps": substeps, "horizon": getattr(setup.filt, "horizon", None)}
+                "substeps": substeps, "horizon": getattr(setup.filt, "horizon", None),
+                **({"scene": repr(scene)} if scene is not None else {})}
     res = CampaignResult(
         app=setup.name, trials=trials, simulations=simulations, violations=int(viol.sum()), tol=tol,
         min_h=float(hmin.min()), min_h_per_trial=hmin, adversary_per_trial=adv_of.astype(str),
@@ -672,7 +784,10 @@ def run_campaign(app, *, trials: int = 1024, duration: float = 3.0, dt: float | 
         chunks=chunk_stats)
     worst = {"x0": X0[w], "u_des": U_trial[w], "noise": noise_for(np.array([w]))[0], "theta": theta_all[w],
              "adversary": str(adv_of[w]), "min_h": float(hmin[w]), "trial": w}
-    traj = sim.trajectory(worst["x0"], worst["u_des"], worst["noise"], worst["theta"])
+    if scene is not None:
+        worst["scene"], worst["feedback"] = (a[0] for a in scene_for(np.array([w])))
+    traj = sim.trajectory(worst["x0"], worst["u_des"], worst["noise"], worst["theta"], worst.get("scene"),
+                          worst.get("feedback", 0.0))
     worst.update(traj)
     res.worst = worst
     if out is not None:
@@ -695,7 +810,9 @@ def save_worst(path, setup: CampaignSetup, res: CampaignResult, worst: dict) -> 
         path, app=setup.name, x0=worst["x0"], u_des=worst["u_des"], noise=worst["noise"], theta=worst["theta"],
         dt=s["dt"], delay=s["delay"], substeps=s["substeps"], horizon=np.nan if s["horizon"] is None else s["horizon"],
         filter_dt=getattr(setup.filt, "dt", s["dt"]), adversary=worst["adversary"], min_h=worst["min_h"],
-        x=worst["x"], u=worst["u"], u_applied=worst["u_applied"], status=worst["status"], h=worst["h"])
+        x=worst["x"], u=worst["u"], u_applied=worst["u_applied"], status=worst["status"], h=worst["h"],
+        u_des_used=worst["u_des_used"], **({"scene": worst["scene"], "feedback": worst["feedback"]} if "scene" in worst
+                                           else {}))
     return path
 
 
@@ -726,7 +843,7 @@ def replay(path, setup: CampaignSetup | None = None) -> dict:
         setup = as_setup(app, horizon=float(d["horizon"]), dt=float(d["filter_dt"]))
     steps = d["u_des"].shape[0]
     sim = _Sim(setup, float(d["dt"]), steps, bool(d["delay"]), int(d["substeps"]))
-    traj = sim.trajectory(d["x0"], d["u_des"], d["noise"], d["theta"])
+    traj = sim.trajectory(d["x0"], d["u_des"], d["noise"], d["theta"], d.get("scene"), float(d.get("feedback", 0.0)))
     traj["stored"] = d
     return traj
 
@@ -761,7 +878,7 @@ def figure(path, res: CampaignResult, setup: CampaignSetup | None = None) -> Pat
     ax.set_xlabel("t [s]")
     ax.set_ylabel("h", color="tab:red")
     ax2 = ax.twinx()
-    ax2.plot(t[:-1], w["u_des"][:, 0], color="0.6", lw=0.8, label=r"$u_{des}$")
+    ax2.plot(t[:-1], w.get("u_des_used", w["u_des"])[:, 0], color="0.6", lw=0.8, label=r"$u_{des}$")
     ax2.plot(t[:-1], w["u"][:, 0], color="tab:blue", lw=0.8, label=r"$u$")
     ax2.set_ylabel("input")
     ax.set_title(f"worst: {w['adversary']}, min h = {w['min_h']:.4g}", fontsize=9)

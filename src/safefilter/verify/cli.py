@@ -19,6 +19,10 @@ def adversary_list(text: str) -> tuple:
         raise argparse.ArgumentTypeError(str(e)) from None
 
 
+class _DefaultAdversaries(tuple):
+    """The --adversaries default (all four): an app's own default (``defaults['adversaries']``) replaces it."""
+
+
 def add_parser(sub) -> argparse.ArgumentParser:
     """Add `verify` to an argparse subparsers object."""
     p = sub.add_parser("verify", help="verification campaign: adversarial closed loops inside the SBI")
@@ -27,12 +31,15 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--trials", type=positive_int, default=1024,
                    help="trials, split over the adversaries (default 1024)")
     p.add_argument("--duration", type=positive_float, default=3.0, help="simulated time per trial [s] (default 3)")
-    p.add_argument("--dt", type=positive_float, default=None, help="control period [s] (default: the filter's step)")
+    p.add_argument("--dt", type=positive_float, default=None,
+                   help="control period [s] (default: the app's control_dt, else the filter's step)")
     p.add_argument("--horizon", type=positive_float, default=None, help="backup horizon T (default: the app's)")
     p.add_argument("--interpolate", type=positive_int, default=1,
                    help="filter RK steps of this many control periods, Hermite-interpolated between (default 1)")
-    p.add_argument("--adversaries", type=adversary_list, default="max,min,bangbang,cem",
-                   help="comma list of max,min,bangbang,cem")
+    p.add_argument("--adversaries", type=adversary_list,
+                   default=_DefaultAdversaries(("max", "min", "bangbang", "cem")),
+                   help="comma list of max,min,bangbang,cem (and nominal: the app's own controller, where it has one); "
+                        "default: the app's, else max,min,bangbang,cem")
     p.add_argument("--mismatch", type=unit_fraction, default=0.0,
                    help="plant parameters scaled by 1 +/- this, in [0, 1)")
     p.add_argument("--disturbance", type=nonnegative_float, default=0.0,
@@ -65,6 +72,26 @@ def _setup_default(app: str, name: str) -> float:
     return float(registry.get(app).defaults[name])
 
 
+def _app_default(app: str, name: str, fallback):
+    """The app's campaign default ``name`` (``control_dt``, ``adversaries``) or ``fallback``."""
+    return registry.get(app).defaults.get(name, fallback)
+
+
+def _adversaries(args) -> tuple:
+    a = args.adversaries
+    if isinstance(a, _DefaultAdversaries):
+        a = _app_default(args.app, "adversaries", a)
+    return adversary_list(a) if isinstance(a, str) else tuple(a)
+
+
+def _control_dt(args) -> float | None:
+    """--dt, else the app's ``control_dt``, else None (the campaign then uses the filter's step)."""
+    if args.dt is not None:
+        return args.dt
+    dt = _app_default(args.app, "control_dt", None)
+    return None if dt is None else float(dt)
+
+
 def check_verify_args(args) -> None:
     """Cross-option checks before the campaign builds anything: --horizon a whole number of filter steps,
     --interpolate dividing them, --duration a whole number of control periods (--dt)."""
@@ -76,12 +103,12 @@ def check_verify_args(args) -> None:
     if steps % args.interpolate:
         raise argparse.ArgumentTypeError(
             f"--interpolate {args.interpolate} must divide the {steps} filter steps of the horizon {horizon:g}")
-    dt = filter_dt if args.dt is None else args.dt
-    dt_what = "--dt" if args.dt is not None else f"the {args.app} filter's dt"
+    dt = filter_dt if _control_dt(args) is None else _control_dt(args)
+    dt_what = "--dt" if args.dt is not None else f"the {args.app} control period"
     whole_steps(args.duration, dt, "--duration", dt_what)
     if args.robust and not (args.mismatch > 0 or args.disturbance > 0):
         raise argparse.ArgumentTypeError("--robust needs a declared bound: --mismatch > 0 or --disturbance > 0")
-    n_adv = len(adversary_list(args.adversaries) if isinstance(args.adversaries, str) else args.adversaries)
+    n_adv = len(_adversaries(args))
     if args.trials < n_adv:
         raise argparse.ArgumentTypeError(f"--trials {args.trials} is fewer than the {n_adv} adversaries "
                                          "(at least one trial per adversary)")
@@ -97,8 +124,8 @@ def cmd_verify(args) -> int:
         setup_kw["interpolate"] = args.interpolate
     if args.robust:
         setup_kw["robust"] = {"mismatch": args.mismatch, "disturbance": args.disturbance}
-    adversaries = adversary_list(args.adversaries) if isinstance(args.adversaries, str) else tuple(args.adversaries)
-    res = run_campaign(args.app, trials=args.trials, duration=args.duration, dt=args.dt,
+    adversaries = _adversaries(args)
+    res = run_campaign(args.app, trials=args.trials, duration=args.duration, dt=_control_dt(args),
                        adversaries=adversaries,
                        mismatch=args.mismatch, noise=args.noise, delay=args.delay, chunk=args.chunk,
                        seed=args.seed, tol=args.tol, cem_population=args.cem_population,

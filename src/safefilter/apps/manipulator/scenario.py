@@ -68,17 +68,20 @@ def crossing_path(duration: float, v: float = 0.9, closest: float = 1.6) -> np.n
 
 
 def random_walk(rng: np.random.Generator, duration: float, v_max: float, keep_out: float = 1.4,
-                box: float = 5.0, leg: float = 1.0) -> np.ndarray:
-    """A random walk of straight legs of ``leg`` s at speeds up to v_max in [-box, box]^2, outside ``keep_out``."""
+                box: float = 5.0, leg: float = 1.0, speed: tuple = (0.3, 1.0), start: tuple | None = None) -> np.ndarray:
+    """A random walk of straight legs of ``leg`` s at speeds ``speed`` (fractions of v_max) in [-box, box]^2,
+    every leg (not only its end) at least ``keep_out`` from the base axis; ``start``: the range of the first
+    point's distance from the axis (default: keep_out + 1 to the box)."""
+    r_lo, r_hi = (keep_out + 1.0, np.inf) if start is None else start
     p = rng.uniform(-box, box, 2)
-    while np.linalg.norm(p) < keep_out + 1.0:
+    while not r_lo <= np.linalg.norm(p) <= r_hi:
         p = rng.uniform(-box, box, 2)
     T, P = [0.0], [p.copy()]
     while T[-1] < duration:
         for _ in range(50):
-            ang, speed = rng.uniform(0, 2 * np.pi), rng.uniform(0.3, 1.0) * v_max
-            q = p + speed * leg * np.array([np.cos(ang), np.sin(ang)])
-            if np.linalg.norm(q) >= keep_out and np.all(np.abs(q) <= box):
+            ang, v = rng.uniform(0, 2 * np.pi), rng.uniform(*speed) * v_max
+            q = p + v * leg * np.array([np.cos(ang), np.sin(ang)])
+            if _segment_distance(p, q) >= keep_out and np.all(np.abs(q) <= box):
                 break
         else:
             q = p
@@ -86,6 +89,13 @@ def random_walk(rng: np.random.Generator, duration: float, v_max: float, keep_ou
         P.append(q)
         p = q
     return np.column_stack([T, np.array(P)])
+
+
+def _segment_distance(p: np.ndarray, q: np.ndarray) -> float:
+    """Distance from the origin (the base axis) to the segment [p, q] in the plane."""
+    d = q - p
+    s = np.clip(-p @ d / max(d @ d, 1e-300), 0.0, 1.0)
+    return float(np.linalg.norm(p + s * d))
 
 
 def human_at(path: np.ndarray, t: float) -> np.ndarray:
