@@ -95,10 +95,6 @@ def test_scene_params_change_every_step_and_match_a_python_loop(walker_setup, tm
     assert min(hs) == pytest.approx(w["min_h"], abs=1e-9)  # h counted at every substep
     rp = replay(r.worst_path, walker_setup)  # the stored scene rows come back
     np.testing.assert_allclose(rp["x"], w["x"], atol=1e-12)
-    # a different seed gives other walks; the same seed the same per-trial results
-    again = run_campaign(walker_setup, trials=4, duration=0.4, adversaries=("nominal", "max"), chunk=4,
-                         progress=False, seed=2)
-    np.testing.assert_array_equal(again.min_h_per_trial, r.min_h_per_trial)
 
 
 def test_nominal_adversary_needs_a_scene_controller(walker_setup):

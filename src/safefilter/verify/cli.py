@@ -104,7 +104,8 @@ def check_verify_args(args) -> None:
         raise argparse.ArgumentTypeError(
             f"--interpolate {args.interpolate} must divide the {steps} filter steps of the horizon {horizon:g}")
     dt = filter_dt if _control_dt(args) is None else _control_dt(args)
-    dt_what = "--dt" if args.dt is not None else f"the {args.app} control period"
+    dt_what = ("--dt" if args.dt is not None else f"the {args.app} filter's dt" if _control_dt(args) is None
+               else f"the {args.app} control period")
     whole_steps(args.duration, dt, "--duration", dt_what)
     if args.robust and not (args.mismatch > 0 or args.disturbance > 0):
         raise argparse.ArgumentTypeError("--robust needs a declared bound: --mismatch > 0 or --disturbance > 0")
