@@ -159,10 +159,11 @@ def test_tiny_manipulator_campaign_through_the_runner():
     from safefilter.apps.manipulator.campaign import setup
 
     s = setup(horizon=0.5, dt=0.01, stride=5, epsilon=0.01, check_backup_set=False)
-    r = run_campaign(s, trials=2, duration=0.05, dt=0.005, adversaries=("nominal",), chunk=2, progress=False)
+    r = run_campaign(s, trials=2, duration=0.05, dt=0.005, adversaries=("nominal",), chunk=2, progress=False,
+                     worst=False)  # one compile: the worst trial's re-simulation is tested in test_verify_scene
     assert r.trials == 2 and sum(r.status_counts.values()) == 2 * 10 and r.bad_outputs == 0
     assert r.violations == 0 and r.min_h > 0  # starts at rest in S_b with the human beyond keep_out
+    assert r.settings["scene"].startswith("HumanTaskScene(irb6640")
     w = r.worst
     assert w["scene"].shape == (10, 10) and w["feedback"] == 1.0
-    np.testing.assert_allclose(w["u_des_used"][0], np.asarray(s.scene.nominal(jnp.asarray(w["x0"]),
-                                                                             jnp.asarray(w["scene"][0]))), atol=1e-9)
+    assert np.min(np.linalg.norm(w["scene"][:, :2], axis=1)) >= s.meta["keep_out"] - 1e-9

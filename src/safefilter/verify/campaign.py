@@ -473,7 +473,7 @@ def run_campaign(app, *, trials: int = 1024, duration: float = 3.0, dt: float | 
                  setup_kw: dict | None = None, backend: str = "local", workers: int | None = None,
                  ray_address: str | None = None, ray_init_kwargs: dict | None = None,
                  resume: str | Path | None = None, disturbance: float = 0.0,
-                 on_chunk: Callable[[str, int], None] | None = None) -> CampaignResult:
+                 on_chunk: Callable[[str, int], None] | None = None, worst: bool = True) -> CampaignResult:
     """Run ``trials`` adversarial closed loops (split evenly over ``adversaries``) and report.
 
     ``app``: a registered app's name ('pendulum', 'segway'), an app bundle, a CampaignSetup or (system, filt, sampler).
@@ -523,6 +523,8 @@ def run_campaign(app, *, trials: int = 1024, duration: float = 3.0, dt: float | 
         on_chunk: Callback ``on_chunk(stage, i)`` after each stored chunk; default None.
         disturbance: Bound W >= 0 of a constant additive disturbance per trial, +-W (random sign) on each of the
             app's ``meta['disturbance_channels']``. Default 0.0.
+        worst: Re-simulate the worst trial in full (``res.worst``, and with ``out`` its .npz and the figure);
+            False skips that second compile (``res.worst`` then holds its inputs only). Default True.
 
     Returns:
         CampaignResult (``.ok``, ``.summary()``, ``.to_dict()``).
@@ -534,6 +536,7 @@ def run_campaign(app, *, trials: int = 1024, duration: float = 3.0, dt: float | 
             parameters).
     """
     t_start = time.perf_counter()
+    worst_traj = bool(worst)
     # arguments first (cheap), before the setup builds its filter
     trials = check_positive_int("trials", trials)
     duration = check_positive_float("duration", duration)
@@ -786,15 +789,16 @@ def run_campaign(app, *, trials: int = 1024, duration: float = 3.0, dt: float | 
              "adversary": str(adv_of[w]), "min_h": float(hmin[w]), "trial": w}
     if scene is not None:
         worst["scene"], worst["feedback"] = (a[0] for a in scene_for(np.array([w])))
-    traj = sim.trajectory(worst["x0"], worst["u_des"], worst["noise"], worst["theta"], worst.get("scene"),
-                          worst.get("feedback", 0.0))
-    worst.update(traj)
     res.worst = worst
+    if worst_traj:
+        worst.update(sim.trajectory(worst["x0"], worst["u_des"], worst["noise"], worst["theta"], worst.get("scene"),
+                                    worst.get("feedback", 0.0)))
     if out is not None:
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
-        res.worst_path = str(save_worst(out / f"worst_{setup.name}.npz", setup, res, worst))
-        res.figure_path = str(figure(out / f"campaign_{setup.name}.png", res, setup))
+        if worst_traj:
+            res.worst_path = str(save_worst(out / f"worst_{setup.name}.npz", setup, res, worst))
+            res.figure_path = str(figure(out / f"campaign_{setup.name}.png", res, setup))
         (out / f"campaign_{setup.name}.json").write_text(json.dumps(res.to_dict(), indent=2, default=float) + "\n")
     return res
 
