@@ -107,7 +107,7 @@ def test_filter_keeps_the_arm_away_and_verifies_every_row(mf):
         filt(x, u_des, params={"human": np.array([np.nan, 0.0])})
 
 
-# --------------------------------------------------------------------------- the campaign (safefilter verify manipulator)
+# --------------------------------------------------------------------------- campaign (safefilter verify manipulator)
 
 
 def test_campaign_keep_out_puts_the_human_beyond_the_folded_arm(mf):
@@ -123,8 +123,9 @@ def test_campaign_keep_out_puts_the_human_beyond_the_folded_arm(mf):
     body = Human(mf.human.r0, mf.human.height, 0.0)
     ang = rng.uniform(0, 2 * np.pi, 4000)
     C = keep * np.column_stack([np.cos(ang), np.sin(ang)])
-    clear = jax.jit(jax.vmap(lambda q, c: jnp.min(body.clearance(mf.sphere_centres(q), jnp.asarray(mf.arm.sphere_radius),
-                                                                   c, 0.0))))(jnp.asarray(Q), jnp.asarray(C))
+    rho = jnp.asarray(mf.arm.sphere_radius)
+    clear = jax.jit(jax.vmap(lambda q, c: jnp.min(body.clearance(mf.sphere_centres(q), rho, c, 0.0))))(
+        jnp.asarray(Q), jnp.asarray(C))
     assert float(jnp.min(clear)) > 0.0
     assert 1.2 < keep < 2.5  # the IRB's folded arm reaches ~1.5 m
 

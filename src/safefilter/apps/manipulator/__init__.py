@@ -1,9 +1,9 @@
 """Industrial manipulator next to a moving human, paper Sec. VII-B, eqs. (51)-(57), Fig. 17.
 
 model.py (IRB 6640 and UR10 arms), safety.py (the filter: exact backup closed loop, torque rows, human
-set (54), Union safety set), scenario.py (plant, task giver, computed torque, human), figures.py, cli.py, campaign.py (``safefilter verify
-manipulator``). Registers the apps ``manipulator`` (command ``safefilter manipulator``, campaign of the IRB 6640)
-and ``manipulator-ur10`` (the UR10's campaign).
+set (54), Union safety set), scenario.py (plant, task giver, computed torque, human), figures.py, cli.py,
+campaign.py (``safefilter verify manipulator``). Registers the apps ``manipulator`` (command
+``safefilter manipulator``, campaign of the IRB 6640) and ``manipulator-ur10`` (the UR10's campaign).
 """
 
 from functools import partial

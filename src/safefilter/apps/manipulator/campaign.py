@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ...filters.base import FilterInfo
 from ...robots import forward_dynamics, rnea
 from ...verify.campaign import CampaignSetup, Scene
 from .model import ARMS
@@ -52,7 +53,8 @@ class HumanTaskScene(Scene):
         box: The walk stays in [-box, box]^2, m.
         leg: Duration of one straight leg of the walk, s.
         hold: (min, max) seconds each target is held.
-        kp, kd: Gains of the computed-torque nominal controller (accelerations capped at 3 rad/s^2).
+        kp: Position gain of the computed-torque nominal controller (accelerations capped at 3 rad/s^2).
+        kd: Its velocity gain.
     """
 
     width = 4 + N_Q
@@ -106,6 +108,21 @@ class HumanTaskScene(Scene):
         return jnp.clip(rnea(self.mf.chain, q, qd, a), -self._tau, self._tau)
 
 
+class Unfiltered:
+    """The campaign's comparison run without a filter: u = u_des clipped into U, the backup law reported as
+    u_backup (filter-like: ``step(x, u_des, p)``, ``safety``, ``dt``, ``horizon``)."""
+
+    def __init__(self, mf: ManipulatorFilter, horizon: float, dt: float):
+        self.mf, self.safety, self.dt, self.horizon = mf, mf.safety_set(), dt, horizon
+        self._lo, self._hi = jnp.asarray(-mf.arm.tau_max), jnp.asarray(mf.arm.tau_max)
+
+    def step(self, x, u_des, p=None):
+        u = jnp.clip(u_des, self._lo, self._hi)
+        z = jnp.zeros(())
+        return u, FilterInfo(status=jnp.int32(0), slack=z, h_min=z, h_backup_end=z, n_active=jnp.int32(0),
+                             qp_iterations=jnp.int32(0), u_backup=self.mf.backup(x))
+
+
 def _sampler(mf: ManipulatorFilter, margin: float = 1e-3):
     """Initial states at rest in S_b: joint 1 in [-1, 1] rad, joints 2, 3 in the box (53), wrist within 0.3 rad
     of home, clock 0; kept where every row of S_b exceeds ``margin``."""
@@ -129,7 +146,7 @@ def _sampler(mf: ManipulatorFilter, margin: float = 1e-3):
 
 def setup(horizon: float = HORIZON, dt: float = DT, arm: str = "irb6640", stride: int = STRIDE,
           working_set_rounds: int = 1, keep_out: float | None = None, box: float = 3.5, interpolate: int = 1,
-          **filter_kw) -> CampaignSetup:
+          filtered: bool = True, **filter_kw) -> CampaignSetup:
     """The campaign setup: the ManipulatorFilter's implicit filter (T = ``horizon``, rollout step ``dt``,
     constraint times every ``stride`` steps, Theorem 1 margins), the rigid-body plant, the human/task scene.
 
@@ -142,6 +159,8 @@ def setup(horizon: float = HORIZON, dt: float = DT, arm: str = "irb6640", stride
         keep_out: The human's least distance from the base axis, m; default: tube_radius + r0 + 0.1.
         box: The walk's square half-width, m.
         interpolate: Passed to the filter (Hermite interpolation between rollout steps).
+        filtered: False: the comparison without a filter (``Unfiltered``; same scene, nominal and true h;
+            no filter is built).
         **filter_kw (Any): Passed to ManipulatorFilter.make.
 
     Returns:
@@ -155,7 +174,10 @@ def setup(horizon: float = HORIZON, dt: float = DT, arm: str = "irb6640", stride
         keep_out = tube_radius(mf) + mf.human.r0 + 0.1
     if interpolate != 1:
         filter_kw["interpolate"] = interpolate
-    filt = mf.make(horizon, dt, stride=stride, working_set_rounds=working_set_rounds, **filter_kw)
+    if filtered:
+        filt = mf.make(horizon, dt, stride=stride, working_set_rounds=working_set_rounds, **filter_kw)
+    else:
+        filt = Unfiltered(mf, horizon, dt)
     q_targets = np.array([inverse_kinematics(a, tg, a.home) for tg in a.targets])
     scene = HumanTaskScene(mf, q_targets, keep_out, box)
     chain = a.chain

@@ -11,7 +11,7 @@ import numpy as np
 from .safety import N_Q
 from .scenario import Run, Scenario, crossing_path, summary
 
-#: How close the scripted human comes to each arm's base axis (m): just outside its backup tube.
+#: How close the scripted human comes to each arm's base axis (m); inside the folded arm's reach (campaign.tube_radius).
 CLOSEST = {"irb6640": 1.1, "ur10": 0.9}
 
 

@@ -68,7 +68,8 @@ def crossing_path(duration: float, v: float = 0.9, closest: float = 1.6) -> np.n
 
 
 def random_walk(rng: np.random.Generator, duration: float, v_max: float, keep_out: float = 1.4,
-                box: float = 5.0, leg: float = 1.0, speed: tuple = (0.3, 1.0), start: tuple | None = None) -> np.ndarray:
+                box: float = 5.0, leg: float = 1.0, speed: tuple = (0.3, 1.0),
+                start: tuple | None = None) -> np.ndarray:
     """A random walk of straight legs of ``leg`` s at speeds ``speed`` (fractions of v_max) in [-box, box]^2,
     every leg (not only its end) at least ``keep_out`` from the base axis; ``start``: the range of the first
     point's distance from the axis (default: keep_out + 1 to the box)."""
