@@ -45,6 +45,7 @@ class App:
     setup: Callable[..., Any] | None = None
     defaults: Mapping[str, float] = field(default_factory=dict)
     bundle_types: tuple = ()
+    verify: Callable[[Any], int] | None = None
 
 
 _APPS: dict[str, App] = {}
@@ -77,9 +78,11 @@ def apps() -> dict[str, App]:
     return dict(sorted(_APPS.items()))
 
 
-def names(*, with_setup: bool = False) -> list[str]:
-    """Names of the apps (``with_setup``: only those with a campaign setup)."""
-    return [n for n, a in apps().items() if a.setup is not None or not with_setup]
+def names(*, with_setup: bool = False, with_verify: bool = False) -> list[str]:
+    """Names of the apps (``with_setup``: only those with a campaign setup; ``with_verify``: with a campaign
+    setup or their own ``verify``)."""
+    return [n for n, a in apps().items()
+            if (a.setup is not None or not with_setup) and (a.setup is not None or a.verify is not None or not with_verify)]
 
 
 def get(name: str) -> App:

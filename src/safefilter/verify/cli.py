@@ -22,7 +22,7 @@ def adversary_list(text: str) -> tuple:
 def add_parser(sub) -> argparse.ArgumentParser:
     """Add `verify` to an argparse subparsers object."""
     p = sub.add_parser("verify", help="verification campaign: adversarial closed loops inside the SBI")
-    apps = registry.names(with_setup=True)
+    apps = registry.names(with_verify=True)
     p.add_argument("app", choices=apps, help=f"application (with a campaign setup): {', '.join(apps)}")
     p.add_argument("--trials", type=positive_int, default=1024,
                    help="trials, split over the adversaries (default 1024)")
@@ -91,6 +91,9 @@ def cmd_verify(args) -> int:
     """Exit 1 on a violation beyond --tol in the nominal setting (or any non-finite / out-of-U output)."""
     from .campaign import run_campaign
 
+    own = registry.get(args.app).verify
+    if own is not None:  # the app's own campaign (App.verify)
+        return own(args)
     out = Path(args.out).resolve()
     setup_kw = {} if args.horizon is None else {"horizon": args.horizon}
     if args.interpolate != 1:

@@ -5,7 +5,7 @@ cave.py (procedural seeded cave, a distance field), lidar.py (ray-cast 360-degre
 depth camera), vehicle.py (rigid body + velocity-attitude-rate cascade PID), safety.py (velocity-loop model,
 backup law, performance filter, blending filter over the cloud), mapping.py (OctoMap), planner.py
 (frontier clusters, graph search, spline look-ahead), scenario.py (the run and its metrics), figures.py,
-cli.py. Registers the app ``quadrotor``.
+cli.py, campaign.py (`safefilter verify quadrotor`: batched adversarial flights). Registers the app ``quadrotor``.
 """
 
 from ..registry import App, register
@@ -16,5 +16,11 @@ from .safety import FilterConfig, backup_velocity, make_filter, performance_filt
 from .scenario import RunConfig, RunResult, run, summary_text  # noqa: F401
 from .vehicle import QuadParams, QuadState  # noqa: F401
 
+def _verify(args) -> int:
+    from .campaign import cmd_verify
+
+    return cmd_verify(args)
+
+
 register(App("quadrotor", "quadrotor cave exploration with point-cloud safety sets (Sec. VII-D)", _add_commands,
-             None, {"horizon": 1.0, "dt": 0.01}))
+             None, {"horizon": 1.0, "dt": 0.01}, verify=_verify))

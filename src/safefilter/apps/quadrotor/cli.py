@@ -18,7 +18,7 @@ def cmd_quadrotor(args) -> int:
     base = RunConfig(small=args.small, seed=args.seed, max_time=args.max_time,
                      filter_rate=args.filter_rate if args.filter_rate else (300.0 if args.small else 100.0),
                      map_every=1 if args.small else 5, checkpoint=str(out / "progress.json"),
-                     coverage_every=5.0 if args.small else 30.0)
+                     coverage_every=5.0 if args.small else 30.0, max_wall=args.max_wall)
     runs = [("lidar", base), ("lidar_noperf", replace(base, performance=False)), ("fov", replace(base, fov=True))]
     keep = {"fov"} if args.only_fov else ({"lidar"} if args.only_main else {"lidar", "lidar_noperf"}) | (
         {"fov"} if args.fov else set())
@@ -48,6 +48,8 @@ def _configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--only-main", action="store_true", help="skip the run without the performance filter")
     p.add_argument("--only-fov", action="store_true", help="only the restricted-FOV run")
     p.add_argument("--max-time", type=positive_float, default=None, help="flight time limit, s")
+    p.add_argument("--max-wall", type=positive_float, default=None,
+                   help="wall-time limit per run, s: the flight ends there and reports as usual")
     p.add_argument("--filter-rate", type=positive_float, default=None,
                    help="safety-filter rate, Hz (default 300 small, 100 full)")
     p.add_argument("--figures", action="store_true", help="write PNG figures of each run")

@@ -43,8 +43,12 @@ from .safety import V_MAX
 @dataclass(frozen=True)
 class PlannerConfig:
     """Grid resolution (m), window half-size (m), preferred and least clearance (m) with the extra cost factor
-    of path below the preferred one, a goal's least clearance (m), least frontier cluster (cells), failed plans
-    before "explored", goal weights and hysteresis (m), look-ahead."""
+    of path below the preferred one, a goal's least clearance (m), the clearance a goal should have
+    (``goal_pref``; below it a goal costs up to ``narrow_goal_cost`` m more, and a cluster of fewer than
+    ``tiny_cluster`` cells with no cell that wide is skipped: the frontier at the end of a tapering pocket),
+    the speed cap by passage width ``v_narrow = (c0, c1, f0)`` (V_MAX x a ramp from f0 at clearance c0 to 1
+    at c1 along the look-ahead), least frontier cluster (cells), failed plans before "explored", goal weights
+    and hysteresis (m), look-ahead."""
 
     res: float = 0.25
     window: float = 45.0
@@ -52,6 +56,10 @@ class PlannerConfig:
     clearance_min: float = 0.25
     narrow_cost: float = 6.0
     goal_clearance: float = 0.35
+    goal_pref: float = 0.6
+    narrow_goal_cost: float = 30.0
+    tiny_cluster: int = 8
+    v_narrow: tuple = (0.2, 1.0, 0.25)
     min_cluster: int = 3
     patience: int = 5
     w_size: float = 3.0
@@ -80,6 +88,7 @@ class Planner:
         self.fails = 0
         self.given_up: list = []  # goals abandoned without progress (their surroundings are not chosen again)
         self.retried: list = []  # abandoned goals tried once more (abandoned again: for good)
+        self.clear = None  # (clearance grid (m), its first cell) of the last plan's window: the speed cap
 
     # ------------------------------------------------------------------ map
 
@@ -148,6 +157,7 @@ class Planner:
     def _plan_window(self, p, sub, w0):
         c = self.cfg
         clear = ndimage.distance_transform_edt(sub != OCCUPIED) * c.res
+        self.clear = (clear, w0)
         walk = (sub == FREE) & (clear >= c.clearance_min)
         start = self.cell(p[:2]) - w0
         if not (0 <= start[0] < sub.shape[0] and 0 <= start[1] < sub.shape[1]):
@@ -210,7 +220,12 @@ class Planner:
                 cells = cells[~near_visited]
             if len(cells) == 0:
                 continue
-            d = dist[idx[cells[:, 0], cells[:, 1]]]
+            cl = clear[cells[:, 0], cells[:, 1]]
+            if size < c.tiny_cluster and cl.max() < c.goal_pref:
+                continue  # a small frontier in a narrow place: the tip of a pocket, seen from its mouth
+            # narrow goals cost more: the filter's soft margin (1 m) makes a vehicle crawl there
+            narrow = c.narrow_goal_cost * np.clip((c.goal_pref - cl) / (c.goal_pref - c.goal_clearance), 0, 1)
+            d = dist[idx[cells[:, 0], cells[:, 1]]] + narrow
             j = int(np.argmin(d))
             if not np.isfinite(d[j]):
                 continue
@@ -252,9 +267,24 @@ class Planner:
         target = self.path[min(j, len(self.path) - 1)]
         v = (target - p[:2]) / c.t_lookahead
         n = np.linalg.norm(v)
-        if n > V_MAX:
-            v *= V_MAX / n
+        cap = V_MAX * self._width_factor(self.path[i:j + 1])
+        if n > cap:
+            v *= cap / n
         return np.r_[v, vz]
+
+    def _width_factor(self, pts: np.ndarray) -> float:
+        """Speed factor by passage width: a ramp from f0 at clearance c0 to 1 at c1 of the least map clearance
+        along ``pts`` (the path to the look-ahead point); 1 without a clearance grid."""
+        if self.clear is None or len(pts) == 0:
+            return 1.0
+        clear, w0 = self.clear
+        ij = self.cell(pts) - w0
+        ok = (ij[:, 0] >= 0) & (ij[:, 0] < clear.shape[0]) & (ij[:, 1] >= 0) & (ij[:, 1] < clear.shape[1])
+        if not ok.any():
+            return 1.0
+        cmin = float(clear[ij[ok, 0], ij[ok, 1]].min())
+        c0, c1, f0 = self.cfg.v_narrow
+        return float(f0 + (1.0 - f0) * np.clip((cmin - c0) / (c1 - c0), 0.0, 1.0))
 
     def reached(self, p: np.ndarray) -> bool:
         """Whether p is at the goal (then remembered: a frontier still there later is not chosen again)."""

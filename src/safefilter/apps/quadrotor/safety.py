@@ -60,6 +60,7 @@ class FilterConfig:
     horizon: float = 1.0  # s
     dt: float = 0.01  # s
     near: int = 64  # nearest points used by the backup law and the performance filter
+    margin: float = 0.0  # m, tracking margin: the filter keeps the points delta_h + margin away (model mismatch)
 
 
 def velocity_model(cfg: FilterConfig) -> sf.ControlAffine:
@@ -88,12 +89,13 @@ def make_filter(cfg: FilterConfig, n_points: int) -> sf.BlendingFilter:
     """The blending filter (66)-(67) for clouds of ``n_points`` points (pad smaller scans by repetition)."""
     system = velocity_model(cfg)
     lo = np.r_[-1e4 * np.ones(3), -V_MAX * np.ones(3)]
-    cloud = sf.PointCloud(lambda p: p["points"], cfg.delta_h, range(3), 6, bounds=(lo, -lo))
+    dh = cfg.delta_h + cfg.margin
+    cloud = sf.PointCloud(lambda p: p["points"], dh, range(3), 6, bounds=(lo, -lo))
     vb2 = cfg.v_b ** 2
     backup_set = sf.FunctionSet(lambda x: jnp.array([vb2 - jnp.sum(x[3:] ** 2)]), 6, bounds=(lo, -lo))
     example = {"points": _example_points(n_points), "near": _example_points(cfg.near)}
     return sf.BlendingFilter(system, cloud, lambda x, p: backup_velocity(x, p["near"], cfg), backup_set,
-                             cfg.horizon, cfg.dt, switching="exp", delta=cfg.delta_s ** 2 - cfg.delta_h ** 2,
+                             cfg.horizon, cfg.dt, switching="exp", delta=cfg.delta_s ** 2 - dh ** 2,
                              scale=1.0, scale_b=vb2 / 3.0, params=example, check_backup_set=False,
                              domain=(np.r_[-5.0 * np.ones(3), -V_MAX * np.ones(3)],
                                      np.r_[5.0 * np.ones(3), V_MAX * np.ones(3)]))

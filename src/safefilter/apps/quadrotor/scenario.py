@@ -42,6 +42,7 @@ class RunConfig:
     log_every: int = 3
     coverage_every: float | None = None  # s between explored-fraction evaluations; default 5 (small) / 60 (full)
     checkpoint: str | None = None  # a JSON file rewritten at every coverage evaluation (progress of long runs)
+    max_wall: float | None = None  # s of wall time: the flight ends early (metrics as usual) past it
     filter: FilterConfig = field(default_factory=FilterConfig)
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     quad: QuadParams = field(default_factory=QuadParams)
@@ -143,6 +144,7 @@ def run(cfg: RunConfig = RunConfig(), progress: bool = True, snapshot_times=()) 
     free = free_points(cave)
     last_plan = -10 ** 9
     progress_ref = None
+    sdf_done = np.zeros(0)
     for k in range(steps):
         t = k * dt
         x = np.r_[s.p, s.v]
@@ -228,10 +230,17 @@ def run(cfg: RunConfig = RunConfig(), progress: bool = True, snapshot_times=()) 
 
                 from pathlib import Path
 
+                part = {key: val[:li] for key, val in {**L, **L1}.items()}
+                sdf_done = np.r_[sdf_done, cave.sdf(part["p"][len(sdf_done):])]
+                wall_now = time.perf_counter() - wall0
+                now = _metrics(cfg, cave, part, sdf_done, counts, t, wall_now, done_time, coverage, rays=False)
                 Path(cfg.checkpoint).write_text(json.dumps(
-                    {"t": t, "wall s": time.perf_counter() - wall0, "p": s.p.tolist(), "coverage": coverage,
-                     **counts}, indent=1))
+                    {"t": t, "wall s": wall_now, "p": s.p.tolist(), "coverage": coverage, **counts,
+                     "metrics so far": now}, indent=1))
         if planner.done and np.linalg.norm(s.v) < 0.2:
+            break
+        if cfg.max_wall is not None and k % int(cfg.control_rate) == 0 and time.perf_counter() - wall0 > cfg.max_wall:
+            counts["stopped at the wall-time limit"] = 1
             break
     if bar is not None:
         bar.close()
@@ -246,9 +255,10 @@ def run(cfg: RunConfig = RunConfig(), progress: bool = True, snapshot_times=()) 
                      logs["weight"], logs["h"], logs["d_points"], sdf, metrics, coverage, g, origin, snaps)
 
 
-def _metrics(cfg, cave, logs, sdf, counts, flight, wall, done_time, coverage) -> dict:
+def _metrics(cfg, cave, logs, sdf, counts, flight, wall, done_time, coverage, rays: bool = True) -> dict:
     """The run's numbers. "min distance to cave surface" is the least sdf along the flight (a lower bound);
-    "min true clearance" the ray-sampled distance to the solid at the 5 positions of least sdf."""
+    "min true clearance" the ray-sampled distance to the solid at the 5 positions of least sdf (``rays``
+    False: not evaluated, None)."""
     explored = coverage[-1][1]
     t90 = next((tc for tc, f in coverage if f >= 0.9), None)
     t = logs["t"]
@@ -268,7 +278,8 @@ def _metrics(cfg, cave, logs, sdf, counts, flight, wall, done_time, coverage) ->
         "mean commanded speed m/s": float(np.mean(np.linalg.norm(logs["v_des"], axis=1))),
         "mean actual speed m/s": float(np.mean(np.linalg.norm(logs["v"], axis=1))),
         "min distance to cave surface m": float(np.min(sdf)),
-        "min true clearance m": float(min(cave.clearance(q) for q in logs["p"][np.argsort(sdf)[:5]])),
+        "min true clearance m": float(min(cave.clearance(q) for q in logs["p"][np.argsort(sdf)[:5]])) if rays
+        else None,
         "min distance to points m": float(np.min(logs["d_points"])),
         "delta_h m": cfg.filter.delta_h,
         "intervention rate": counts["interventions"] / calls,
@@ -278,6 +289,7 @@ def _metrics(cfg, cave, logs, sdf, counts, flight, wall, done_time, coverage) ->
         "infeasible calls": counts["infeasible_calls"],
         "infeasible after a scan": counts["infeasible_after_scan"],
         "fallbacks": counts["fallback"],
+        "stopped at the wall-time limit": bool(counts.get("stopped at the wall-time limit", 0)),
         "envelope radius min m": counts.get("envelope_radius_min"),
         "scans": counts["scans"],
         "plans": counts["plans"],
