@@ -233,3 +233,88 @@ def test_planner_declares_explored_only_after_patience_and_retries_abandoned_goa
         assert not pl.done
         assert not pl.plan(p)
     assert pl.done
+
+
+def test_planner_prefers_a_wide_frontier_to_a_closer_narrow_pocket_and_slows_in_narrow_passages():
+    """The full-cave stall: goals in a narrow pocket cost up to ``narrow_goal_cost`` m more, so a wider frontier
+    further away wins; the look-ahead speed is capped by the least clearance along the path."""
+    from safefilter.apps.quadrotor.planner import Planner
+
+    from scipy import ndimage
+
+    pl = Planner(None, np.array([30.0, 10.0]))
+    ij = np.argwhere(np.ones(pl.grid.shape, bool))
+    x, y = (v.reshape(pl.grid.shape) for v in pl.centre(ij).T)
+    room = (x > 2) & (x < 12) & (y > 2) & (y < 8)
+    pocket = (x >= 12) & (x < 16) & (np.abs(y - 6.5) < 0.45)  # 0.9 m wide, unknown past x = 15
+    hall = (x >= 12) & (x < 26) & (y > 2) & (y < 4.5)  # 2.5 m wide, unknown past x = 24
+    free = room | pocket | hall
+    wall = ndimage.binary_dilation(free) & ~free  # the voxels the surface crosses
+    pl.grid[:] = np.where(free, FREE, np.where(wall, OCCUPIED, UNKNOWN))
+    pl.grid[(pocket & (x > 15)) | (hall & (x > 24))] = UNKNOWN
+    p = np.array([10.0, 6.0, 1.5])
+    assert pl.plan(p)
+    assert pl.goal[0] > 20.0  # the hall's frontier, ~14 m away, not the pocket's ~5 m away
+    far = pl.velocity(p)
+    from dataclasses import replace
+
+    pl2 = Planner(None, np.array([30.0, 10.0]), replace(pl.cfg, narrow_goal_cost=0.0, tiny_cluster=0))
+    pl2.grid[:] = pl.grid
+    assert pl2.plan(p) and pl2.goal[0] < 16.0  # without the penalty: into the pocket
+    # in the pocket the speed is capped (clearance ~0.35 m), in the room it is not
+    pl2.path = np.c_[np.linspace(12.5, 15.0, 20), np.full(20, 6.5)]
+    slow = pl2.velocity(np.array([12.5, 6.5, 1.5]))
+    assert np.hypot(*slow[:2]) < 0.6 * S.V_MAX and np.hypot(*far[:2]) > 0.9 * S.V_MAX
+
+
+
+def test_campaign_vehicle_and_lidar_match_the_numpy_ones(cave):
+    """The campaign's JAX cascade + rigid body follows vehicle.py; its JAX lidar returns Scanner's points (all
+    capsules, enough march steps) and, with the campaign's capsule and step limits, points on the surface or in
+    front of it, never behind a wall."""
+    import jax.numpy as jnp
+
+    from safefilter.apps.quadrotor import campaign as C
+
+    q = QuadParams()
+    s = hover(np.zeros(3))
+    st = (jnp.zeros(3), jnp.zeros(3), jnp.eye(3), jnp.zeros(3), jnp.zeros(3))
+    for i in range(150):
+        V = np.array([2.0, -1.0, 0.5]) * (1 if i < 75 else -2)
+        f, tau = controller(s, V, 0.0, 1 / 300, q)
+        s = plant_step(s, f, tau, 1 / 300, q)
+        st = C.controller_step(st, jnp.asarray(V), 1 / 300, q)
+    assert np.abs(np.asarray(st[0]) - s.p).max() < 1e-4 and np.abs(np.asarray(st[2]) - s.R).max() < 1e-4
+    cfg = C.CampaignConfig()
+    sensor = C.pack_sensor(cfg)
+    A, B, R, K = C.pack_caves([0])
+    p = cave.start + np.array([3.0, 0.2, 0.0])
+    exact = np.asarray(C.scan(jnp.asarray(p), (A[0], B[0], R[0], K[0], 3.0), sensor,
+                              C.CampaignConfig(capsules=128, iterations=400)))
+    ref, _ = Scanner(cave, lidar(cfg.azimuths, cfg.elevations))(p)
+    assert np.abs(exact - ref).max() < 3e-3
+    pts = np.asarray(C.scan(jnp.asarray(p), (A[0], B[0], R[0], K[0], 3.0), sensor, cfg))
+    assert cave.sdf(pts).min() > -1e-9
+    assert np.all(np.linalg.norm(pts - p, axis=1) <= np.linalg.norm(ref - p, axis=1) + 3e-3)
+
+
+def test_verify_quadrotor_flies_resumes_and_rejects_generic_options(tmp_path, capsys):
+    """`safefilter verify quadrotor`: a tiny campaign (3 flights of 1 s, one per adversary) without collision,
+    resumed from its flights.jsonl; options of the generic campaign are refused with a clear error."""
+    import json
+
+    from safefilter.cli import main
+
+    args = ["verify", "quadrotor", "--trials", "4", "--duration", "1", "--chunk", "4", "--out", str(tmp_path)]
+    assert main(args) == 0
+    s = json.loads((tmp_path / "quadrotor" / "summary.json").read_text())
+    assert s["all"]["flights"] == 4 and s["all"]["collisions (sdf <= 0)"] == 0
+    assert s["all"]["min distance to the true surface m"] > 0 and s["all"]["fallbacks"] == 0
+    assert {"wall", "bangbang", "random"} <= set(s)
+    lines = (tmp_path / "quadrotor" / "flights.jsonl").read_text().splitlines()
+    assert len(lines) == 4
+    assert main(args) == 0  # resumed: nothing flown again
+    assert len((tmp_path / "quadrotor" / "flights.jsonl").read_text().splitlines()) == 4
+    with pytest.raises(SystemExit):
+        main(["verify", "quadrotor", "--trials", "4", "--mismatch", "0.1", "--out", str(tmp_path)])
+    assert "not supported" in capsys.readouterr().err

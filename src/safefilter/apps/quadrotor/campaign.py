@@ -298,7 +298,7 @@ def run_campaign(cfg: CampaignConfig = CampaignConfig(), out: str | Path | None 
         log = out / "flights.jsonl"
         if log.exists():
             rows = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
-            if rows and rows[0].get("config") != asdict(cfg):
+            if rows and rows[0].get("config") != json.loads(json.dumps(asdict(cfg))):
                 raise ValueError(f"{log} holds flights of another configuration: remove it or use another --out")
     done = len(rows)
     bar = None
@@ -372,12 +372,13 @@ def cmd_verify(args) -> int:
     """`safefilter verify quadrotor` (App.verify): --trials flights of --duration s (use 60) in chunks of
     min(--chunk, 32), seed --seed, results and resume in --out; exit 1 on a collision or a non-finite state.
     The generic campaign's options that have no meaning here must stay at their defaults."""
-    import argparse
+    import sys
 
     bad = [k for k, v in _GENERIC.items() if getattr(args, k, v) != v]
-    if bad:
-        raise argparse.ArgumentTypeError(f"verify quadrotor: {', '.join('--' + k for k in bad)} not supported (its "
-                                         "campaign replaces the planner by adversarial commands on the real loop)")
+    if bad:  # like argparse's parser.error: message on stderr, exit status 2, before any work
+        print(f"safefilter verify: error: verify quadrotor: {', '.join('--' + k for k in bad)} not supported (its "
+              "campaign replaces the planner by adversarial commands on the real loop)", file=sys.stderr)
+        raise SystemExit(2)
     cfg = CampaignConfig(flights=args.trials, duration=args.duration, chunk=min(args.chunk, 32), seed=args.seed)
     out = Path(args.out) / "quadrotor"
     s = run_campaign(cfg, out=out, progress=True)
