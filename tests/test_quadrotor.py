@@ -272,28 +272,29 @@ def test_campaign_vehicle_and_lidar_match_the_numpy_ones(cave):
     """The campaign's JAX cascade + rigid body follows vehicle.py; its JAX lidar returns Scanner's points (all
     capsules, enough march steps) and, with the campaign's capsule and step limits, points on the surface or in
     front of it, never behind a wall."""
+    import jax
     import jax.numpy as jnp
 
     from safefilter.apps.quadrotor import campaign as C
 
     q = QuadParams()
     s = hover(np.zeros(3))
-    st = (jnp.zeros(3), jnp.zeros(3), jnp.eye(3), jnp.zeros(3), jnp.zeros(3))
-    for i in range(150):
-        V = np.array([2.0, -1.0, 0.5]) * (1 if i < 75 else -2)
+    Vs = np.array([2.0, -1.0, 0.5]) * np.where(np.arange(150) < 75, 1.0, -2.0)[:, None]
+    for V in Vs:
         f, tau = controller(s, V, 0.0, 1 / 300, q)
         s = plant_step(s, f, tau, 1 / 300, q)
-        st = C.controller_step(st, jnp.asarray(V), 1 / 300, q)
+    st = (jnp.zeros(3), jnp.zeros(3), jnp.eye(3), jnp.zeros(3), jnp.zeros(3))
+    st, _ = jax.lax.scan(lambda z, V: (C.controller_step(z, V, 1 / 300, q), None), st, jnp.asarray(Vs))
     assert np.abs(np.asarray(st[0]) - s.p).max() < 1e-4 and np.abs(np.asarray(st[2]) - s.R).max() < 1e-4
     cfg = C.CampaignConfig()
     sensor = C.pack_sensor(cfg)
     A, B, R, K = C.pack_caves([0])
     p = cave.start + np.array([3.0, 0.2, 0.0])
-    exact = np.asarray(C.scan(jnp.asarray(p), (A[0], B[0], R[0], K[0], 3.0), sensor,
-                              C.CampaignConfig(capsules=128, iterations=400)))
+    exact = np.asarray(jax.jit(lambda p: C.scan(p, (A[0], B[0], R[0], K[0], 3.0), sensor,
+                                                C.CampaignConfig(capsules=128, iterations=400)))(jnp.asarray(p)))
     ref, _ = Scanner(cave, lidar(cfg.azimuths, cfg.elevations))(p)
     assert np.abs(exact - ref).max() < 3e-3
-    pts = np.asarray(C.scan(jnp.asarray(p), (A[0], B[0], R[0], K[0], 3.0), sensor, cfg))
+    pts = np.asarray(jax.jit(lambda p: C.scan(p, (A[0], B[0], R[0], K[0], 3.0), sensor, cfg))(jnp.asarray(p)))
     assert cave.sdf(pts).min() > -1e-9
     assert np.all(np.linalg.norm(pts - p, axis=1) <= np.linalg.norm(ref - p, axis=1) + 3e-3)
 

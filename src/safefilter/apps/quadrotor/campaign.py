@@ -46,7 +46,7 @@ from .lidar import HIT_TOL, lidar
 from .safety import V_MAX, VZ_MAX, FilterConfig, make_filter
 from .vehicle import G, QuadParams
 
-ADVERSARIES = ("wall", "bangbang", "random")
+ADVERSARIES = ("wall", "bangbang", "random")  # the default campaign; "corners" (outside the planner's set) on request
 
 
 @dataclass(frozen=True)
@@ -197,17 +197,22 @@ def commands(rng: np.random.Generator, kind: str, scans: int) -> np.ndarray:
     """(scans, 4) per-scan command rows: (Vx, Vy, Vz, at-wall flag), inside the planner's command set
     (|V_xy| <= V_MAX, |V_z| <= VZ_MAX). ``wall``: flag 1 (aimed in the loop); ``bangbang``: full speed in a
     random horizontal direction and full up or down, held 0.2-2 s; ``random``: uniform in that set, held
-    0.1-1 s."""
+    0.1-1 s. ``corners``: the corners of the filter's input box (|V_x| = |V_y| = 5, |V_xy| = 7.1 m/s, beyond the
+    planner's cap), held 0.2-2 s."""
+    if kind not in ADVERSARIES + ("corners",):
+        raise ValueError(f"unknown adversary {kind!r}: choose from {ADVERSARIES + ('corners',)}")
     out = np.zeros((scans, 4))
     if kind == "wall":
         out[:, 3] = 1.0
         return out
-    lo, hi = (2, 20) if kind == "bangbang" else (1, 10)
+    lo, hi = (1, 10) if kind == "random" else (2, 20)
     i = 0
     while i < scans:
         n = int(rng.integers(lo, hi + 1))
         ang = rng.uniform(0, 2 * np.pi)
-        if kind == "bangbang":
+        if kind == "corners":
+            v = np.array([V_MAX, V_MAX, VZ_MAX]) * rng.choice([-1.0, 1.0], 3)
+        elif kind == "bangbang":
             v = np.r_[V_MAX * np.cos(ang), V_MAX * np.sin(ang), VZ_MAX * rng.choice([-1.0, 1.0])]
         else:
             v = np.r_[V_MAX * np.sqrt(rng.uniform()) * np.array([np.cos(ang), np.sin(ang)]), VZ_MAX * rng.uniform(-1, 1)]
@@ -355,7 +360,7 @@ def summarise(rows: list, cfg: CampaignConfig) -> dict:
     out = {"config": asdict(cfg), "all": part(rows),
            "chunk wall s (median)": float(np.median([r["chunk wall s"] for r in rows])),
            "simulated s": len(rows) * cfg.duration}
-    for k in ADVERSARIES:
+    for k in ADVERSARIES + ("corners",):
         rs = [r for r in rows if r["adversary"] == k]
         if rs:
             out[k] = part(rs)
