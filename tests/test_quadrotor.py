@@ -319,3 +319,14 @@ def test_verify_quadrotor_flies_resumes_and_rejects_generic_options(tmp_path, ca
     with pytest.raises(SystemExit):
         main(["verify", "quadrotor", "--trials", "4", "--mismatch", "0.1", "--out", str(tmp_path)])
     assert "not supported" in capsys.readouterr().err
+
+
+def test_planner_blocks_the_bottleneck_where_the_vehicle_got_stuck():
+    """Giving a goal up blocks the narrowest path cell ahead (a passage too narrow for the filter's margins, the
+    full cave's stall at two pocket tips): the only route to room B is then closed and the plan fails."""
+    pl = _narrowing_map()
+    p = np.array([5.0, 3.0, 1.5])
+    assert pl.plan(p) and pl.goal[0] > 12.0
+    pl.give_up(p)
+    assert len(pl.blocked) == 1 and 5.5 < pl.blocked[0][0] < 11.0  # in the corridor
+    assert not pl.plan(p)

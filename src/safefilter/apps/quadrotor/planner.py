@@ -47,7 +47,8 @@ class PlannerConfig:
     (``goal_pref``; below it a goal costs up to ``narrow_goal_cost`` m more, and a cluster of fewer than
     ``tiny_cluster`` cells with no cell that wide is skipped: the frontier at the end of a tapering pocket),
     the speed cap by passage width ``v_narrow = (c0, c1, f0)`` (V_MAX x a ramp from f0 at clearance c0 to 1
-    at c1 along the look-ahead), least frontier cluster (cells), failed plans before "explored", goal weights
+    at c1 along the look-ahead), the bottleneck blocked when a goal is given up (the narrowest path cell
+    within ``block_ahead`` m, cells within ``block_radius`` m of it), least frontier cluster (cells), failed plans before "explored", goal weights
     and hysteresis (m), look-ahead."""
 
     res: float = 0.25
@@ -60,6 +61,8 @@ class PlannerConfig:
     narrow_goal_cost: float = 30.0
     tiny_cluster: int = 8
     v_narrow: tuple = (0.2, 1.0, 0.25)
+    block_ahead: float = 4.0
+    block_radius: float = 0.75
     min_cluster: int = 3
     patience: int = 5
     w_size: float = 3.0
@@ -89,6 +92,7 @@ class Planner:
         self.given_up: list = []  # goals abandoned without progress (their surroundings are not chosen again)
         self.retried: list = []  # abandoned goals tried once more (abandoned again: for good)
         self.clear = None  # (clearance grid (m), its first cell) of the last plan's window: the speed cap
+        self.blocked: list = []  # bottlenecks where the vehicle got stuck: not walkable any more
 
     # ------------------------------------------------------------------ map
 
@@ -154,11 +158,39 @@ class Planner:
         self.done = self.fails >= c.patience  # nothing reachable, repeatedly: explored
         return False
 
+    def give_up(self, p: np.ndarray) -> None:
+        """The vehicle at p made no progress towards the goal: abandon it, and block the bottleneck that stopped
+        it (the least-clearance cell of the path within ``block_ahead`` m of p, if narrower than
+        ``clearance``): a passage too narrow for the filter's margins is not planned through again."""
+        c = self.cfg
+        if self.goal is not None:
+            self.given_up.append(self.goal.copy())
+        if self.path is None or self.clear is None:
+            return
+        clear, w0 = self.clear
+        d = np.linalg.norm(self.path - p[:2], axis=1)
+        near = self.path[d < c.block_ahead]
+        if len(near) == 0:
+            return
+        ij = self.cell(near) - w0
+        ok = (ij[:, 0] >= 0) & (ij[:, 0] < clear.shape[0]) & (ij[:, 1] >= 0) & (ij[:, 1] < clear.shape[1])
+        if not ok.any():
+            return
+        cl = clear[ij[ok, 0], ij[ok, 1]]
+        k = int(np.argmin(cl))
+        if cl[k] < c.clearance:
+            self.blocked.append(near[ok][k].copy())
+
     def _plan_window(self, p, sub, w0):
         c = self.cfg
         clear = ndimage.distance_transform_edt(sub != OCCUPIED) * c.res
         self.clear = (clear, w0)
         walk = (sub == FREE) & (clear >= c.clearance_min)
+        if self.blocked:  # bottlenecks that stopped the vehicle before
+            cen = self.centre(np.argwhere(np.ones(sub.shape, bool)) + w0).reshape(sub.shape + (2,))
+            for q in self.blocked:
+                if np.all(np.abs(q - cen[0, 0]) < 2 * c.window + 2):
+                    walk &= np.sum((cen - q) ** 2, axis=-1) > c.block_radius ** 2
         start = self.cell(p[:2]) - w0
         if not (0 <= start[0] < sub.shape[0] and 0 <= start[1] < sub.shape[1]):
             return None

@@ -170,10 +170,10 @@ def run(cfg: RunConfig = RunConfig(), progress: bool = True, snapshot_times=()) 
         if planner.goal is not None and k % plan_every == 0:  # no progress towards the goal for 8 s: give it up
             dist_goal = float(np.linalg.norm(s.p[:2] - planner.goal))
             if progress_ref is None or dist_goal < progress_ref[1] - 0.5 or \
-                    np.linalg.norm(planner.goal - progress_ref[2]) > 1e-9:
+                    np.linalg.norm(planner.goal - progress_ref[2]) > 2.0:  # a new goal (not the frontier's drift)
                 progress_ref = (t, dist_goal, planner.goal.copy())
             elif t - progress_ref[0] > 8.0:
-                planner.given_up.append(planner.goal.copy())
+                planner.give_up(s.p)
                 counts["goals given up"] = counts.get("goals given up", 0) + 1
                 progress_ref = None
                 last_plan = -10 ** 9
