@@ -330,3 +330,10 @@ def test_planner_blocks_the_bottleneck_where_the_vehicle_got_stuck():
     pl.give_up(p)
     assert len(pl.blocked) == 1 and 5.5 < pl.blocked[0][0] < 11.0  # in the corridor
     assert not pl.plan(p)
+
+
+def test_max_wall_ends_the_flight_with_metrics():
+    """RunConfig.max_wall (`--max-wall`): past the wall-time limit the flight ends early and still reports."""
+    r = run(RunConfig(small=True, max_time=30.0, max_wall=1e-9, filter_rate=100.0), progress=False)
+    assert r.metrics["stopped at the wall-time limit"] and r.metrics["flight time s"] < 1.0
+    assert r.metrics["min distance to cave surface m"] > 0

@@ -369,6 +369,30 @@ def summarise(rows: list, cfg: CampaignConfig) -> dict:
     return out
 
 
+def figure(rows: list, path: str | Path) -> Path:
+    """Histogram of each flight's least distance to the true surface (sdf) per adversary, with Delta_h."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    kinds = [k for k in ADVERSARIES + ("corners",) if any(r["adversary"] == k for r in rows)]
+    vals = [[r["sdf"] for r in rows if r["adversary"] == k] for k in kinds]
+    ax.hist(vals, bins=30, label=[f"{k} ({len(v)})" for k, v in zip(kinds, vals)], stacked=True)
+    ax.axvline(FilterConfig().delta_h, color="k", ls="--", label="Delta_h")
+    ax.axvline(0.0, color="r", label="surface")
+    ax.set_xlabel("least distance to the true cave surface over a flight (sdf lower bound) [m]")
+    ax.set_ylabel("flights")
+    ax.set_title(f"verify quadrotor: {len(rows)} flights of {rows[0]['config']['duration']:g} s")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 _GENERIC = {"mismatch": 0.0, "disturbance": 0.0, "robust": False, "noise": 0.0, "delay": False, "interpolate": 1,
             "horizon": None, "dt": None, "backend": "local"}
 
@@ -389,9 +413,11 @@ def cmd_verify(args) -> int:
     s = run_campaign(cfg, out=out, progress=True)
     text = json.dumps(s, indent=1)
     (out / "summary_quadrotor.txt").write_text(text + "\n")
+    rows = [json.loads(line) for line in (out / "flights.jsonl").read_text().splitlines() if line.strip()]
+    figure(rows, out / "quadrotor_verify.png")
     print(text)
     return 1 if s["all"]["collisions (sdf <= 0)"] or s["all"]["non-finite states"] else 0
 
 
-__all__ = ["cmd_verify", "CampaignConfig", "ADVERSARIES", "run_campaign", "make_flights", "controller_step", "scan",
+__all__ = ["cmd_verify", "figure", "CampaignConfig", "ADVERSARIES", "run_campaign", "make_flights", "controller_step", "scan",
            "summarise", "commands", "pack_caves", "pack_sensor", "start_points"]
