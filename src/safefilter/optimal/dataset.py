@@ -118,7 +118,8 @@ def _read_chunk(folder: Path, i: int, states: np.ndarray) -> dict | None:
 def solve_dataset(settings: OCPSettings, states, *, cache_dir: str | Path | None = DEFAULT_CACHE,
                   chunk_size: int = 100, backend: str = "process", workers: int | None = None,
                   progress: bool = True, ray_address: str | None = None, ray_init_kwargs: dict | None = None,
-                  call_log: str | Path | None = None, on_chunk: Callable[[int], None] | None = None) -> OCPDataset:
+                  call_log: str | Path | None = None, on_chunk: Callable[[int], None] | None = None,
+                  priority=None) -> OCPDataset:
     """Solve (39) at every state (B, n), in chunks, cached per chunk, in parallel.
 
     ``cache_dir=None`` disables the cache. ``workers`` (process backend):
@@ -127,6 +128,10 @@ def solve_dataset(settings: OCPSettings, states, *, cache_dir: str | Path | None
     again at the end). ``call_log``: a file the workers append one line to per
     solved chunk. ``on_chunk(i)``: called in this process after chunk i is
     stored (an exception there stops the job; finished chunks stay cached).
+    ``priority``: chunk indices to solve first, in that order (the rest follow
+    in order); e.g. grid rows spread over the grid, so that a job stopped early
+    leaves an evenly spaced subset (see chunk_priority). It changes only the
+    order of the work, not the results or the cache.
     """
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
@@ -153,7 +158,7 @@ def solve_dataset(settings: OCPSettings, states, *, cache_dir: str | Path | None
         if r is not None:
             results[i] = r
             loaded.append(i)
-    todo = [i for i in range(len(bounds)) if i not in results]
+    todo = _ordered([i for i in range(len(bounds)) if i not in results], priority, len(bounds))
     computed: list[int] = []
 
     bar = None
@@ -190,6 +195,25 @@ def solve_dataset(settings: OCPSettings, states, *, cache_dir: str | Path | None
     merged = {k: np.concatenate([results[i][k] for i in range(len(bounds))]) for k in FIELDS}
     return OCPDataset(settings, states, cache_path=folder, computed=sorted(computed), loaded=loaded,
                       wall_time=time.perf_counter() - t0, **merged)
+
+
+def _ordered(todo: list[int], priority, n: int) -> list[int]:
+    """``todo`` with the chunks named in ``priority`` first (in its order), the rest after them in order."""
+    if priority is None:
+        return todo
+    first = [int(i) for i in priority]
+    if any(i < 0 or i >= n for i in first) or len(set(first)) != len(first):
+        raise ValueError(f"priority must name distinct chunk indices in [0, {n}), got {list(priority)!r}")
+    left = set(todo)
+    head = [i for i in first if i in left]
+    return head + [i for i in todo if i not in set(head)]
+
+
+def chunk_priority(n: int) -> list[int]:
+    """0..n-1 in van der Corput (bit-reversed) order: every prefix is spread evenly over the range."""
+    bits = max(1, int(np.ceil(np.log2(max(n, 2)))))
+    rev = [int(format(i, f"0{bits}b")[::-1], 2) for i in range(2 ** bits)]
+    return [i for i in rev if i < n]
 
 
 def _run_process_pool(settings, states, bounds, todo, workers, call_log, done):

@@ -65,15 +65,118 @@ def solve_grid(p, num: int, *, horizon: float = HORIZON, cache_dir=None, backend
     return X, Y, ds
 
 
-def fit_backup(ds, p, *, steps: int = 10000, seed: int = 0, **kw):
-    """MLP backup law fitted to the feasible OCP states of dataset ``ds``."""
+def row_priority(num: int) -> list[int]:
+    """Grid rows (theta_dot index; one chunk per row) in the order the full grid solves them.
+
+    The pendulum's OCP is point-symmetric (f(-x, -u) = -f(x, u), symmetric cost, box and
+    terminal ellipse), so row j and row num-1-j have mirrored feasible sets. The lower half is
+    solved first, in van der Corput order (every prefix spread evenly over it), with the mirror of
+    its second row early as a check of the symmetry; the upper half follows.
+    """
+    from ...optimal.dataset import chunk_priority
+
+    half = chunk_priority(num // 2)
+    first = half[:2] + [num - 1 - half[1]] + half[2:]
+    return first + [j for j in range(num) if j not in set(first)]
+
+
+def grid_progress(p, num: int, cache_dir, horizon: float = HORIZON) -> dict:
+    """Feasible fraction of the num x num OCP grid from the rows solved so far (one chunk per row).
+
+    Each solved row also stands for its mirror (row_priority); ``area_estimate`` is the feasible
+    fraction over the solved rows and their mirrors (exact when every row is solved), and
+    ``symmetry_mismatch`` counts grid points where a row and its mirror, both solved, disagree.
+    """
+    from ...optimal import grid_states
+    from ...optimal.dataset import _read_chunk, states_key
+
+    s = ocp_settings(p, horizon)
+    _, _, G = grid_states(s, num)
+    folder = Path(cache_dir) / states_key(s, G, num)
+    rows, times = {}, []
+    for j in range(num):
+        r = _read_chunk(folder, j, G[j * num:(j + 1) * num])
+        if r is not None:
+            rows[j] = r["feasible"].astype(bool)
+            times.append(float(np.sum(r["solve_time"])))
+    covered = {}
+    for j, f in rows.items():
+        covered[j] = f
+        covered.setdefault(num - 1 - j, f[::-1])  # (theta, theta_dot) -> (-theta, -theta_dot)
+    mism = sum(int(np.sum(rows[j] != rows[num - 1 - j][::-1])) for j in rows if num - 1 - j in rows and j < num - 1 - j)
+    pairs = sum(1 for j in rows if num - 1 - j in rows and j < num - 1 - j)
+    return {"rows_solved": len(rows), "rows": num, "states_solved": len(rows) * num,
+            "rows_covered_with_mirrors": len(covered),
+            "area_estimate": float(np.mean(np.concatenate(list(covered.values())))) if covered else float("nan"),
+            "complete": len(rows) == num, "symmetry_pairs_checked": pairs, "symmetry_mismatch": mism,
+            "solve_time_per_state_s": float(np.sum(times) / (len(rows) * num)) if rows else float("nan"),
+            "cache": str(folder)}
+
+
+def boundary_weights(feasible_grid: np.ndarray, weight: float) -> np.ndarray:
+    """Loss weight per grid state (flattened like the grid): ``weight`` on feasible states with an
+    infeasible (or off-grid) 4-neighbour, the optimal set's boundary, 1 elsewhere."""
+    F = np.asarray(feasible_grid, bool)
+    pad = np.pad(F, 1, constant_values=False)
+    inner = pad[:-2, 1:-1] & pad[2:, 1:-1] & pad[1:-1, :-2] & pad[1:-1, 2:]
+    return np.where(F & ~inner, float(weight), 1.0).ravel()
+
+
+def trajectory_tails(ds, intervals: int) -> tuple[np.ndarray, np.ndarray]:
+    """(states, inputs) at the first ``intervals`` OCP nodes after t = 0 of each feasible solution.
+
+    By the principle of optimality the tail of u* from node k is optimal for the remaining horizon
+    T - t_k, close to the T-problem's u*(x_k) for small t_k: extra samples along the optimal paths
+    (near the origin, where the grid alone has few)."""
+    from ...optimal import get_ocp
+
+    ocp = get_ocp(ds.settings)
+    X, U = [], []
+    for i in np.nonzero(ds.feasible)[0]:
+        nodes, _ = ocp.rollout(ds.states[i], ds.U[i])
+        X.append(nodes[1:intervals + 1])
+        U.append(ds.U[i][1:intervals + 1])
+    return np.concatenate(X), np.concatenate(U)
+
+
+#: Training-data choices of the Fig. 8 MLP (see ``training_data``); the default is the best measured
+#: variant of docs/reproduction.md ("Fig. 8").
+TRAINING = {"mirror": True, "boundary_weight": 1.0, "tails": 0}
+
+
+def training_data(ds, grid_shape=None, *, mirror: bool = False, boundary_weight: float = 1.0, tails: int = 0):
+    """(states, u*, weights) for the MLP fit from the OCP dataset ``ds``.
+
+    ``mirror``: add (-x, -u*) for each (x, u*) (the pendulum's OCP is point-symmetric, row_priority);
+    ``boundary_weight``: loss weight on the optimal set's boundary states (boundary_weights; needs
+    ``grid_shape``); ``tails``: add the first ``tails`` nodes of each optimal path (trajectory_tails).
+    """
+    F = ds.feasible
+    X, U = ds.states[F], ds.u0[F]
+    w = np.ones(len(X))
+    if boundary_weight != 1.0:
+        if grid_shape is None:
+            raise ValueError("boundary_weight needs grid_shape (the OCP grid's (ny, nx))")
+        w = boundary_weights(F.reshape(grid_shape), boundary_weight)[F]
+    if tails:
+        Xt, Ut = trajectory_tails(ds, tails)
+        X, U, w = np.concatenate([X, Xt]), np.concatenate([U, Ut]), np.concatenate([w, np.ones(len(Xt))])
+    if mirror:
+        X, U, w = np.concatenate([X, -X]), np.concatenate([U, -U]), np.concatenate([w, w])
+    return X, U, w
+
+
+def fit_backup(ds, p, *, steps: int = 10000, seed: int = 0, grid_shape=None, training: dict | None = None, **kw):
+    """MLP backup law fitted to the feasible OCP states of dataset ``ds`` (``training``: training_data's
+    options, default TRAINING; kw: fit_mlp_backup's, e.g. width, depth)."""
     from ...optimal import fit_mlp_backup
 
     F = ds.feasible
     if F.sum() < 10:
         raise ValueError(f"only {int(F.sum())} feasible OCP states: too few to fit a backup law")
-    return fit_mlp_backup(ds.states[F], ds.u0[F], p.system.u_min, p.system.u_max, steps=steps, seed=seed,
-                          in_scale=p.safety.upper, **kw)
+    X, U, w = training_data(ds, grid_shape, **(TRAINING if training is None else training))
+    return fit_mlp_backup(X, U, p.system.u_min, p.system.u_max, steps=steps, seed=seed,
+                          in_scale=p.safety.upper, weights=w, **kw)
 
 
 def _invariant_under(system, law, bset, horizon: float = 10.0, dt: float = 0.01, samples: int = 720) -> float:
@@ -182,8 +285,10 @@ def demo(out_dir="out/optimal", grid: int = 30, full: bool = False, *, backend: 
     cache_dir = out / "ocp_cache" if cache_dir is None else Path(cache_dir)
     t0 = time.time()
     p = make((3.0, 3.0))
-    X, Y, ds = solve_grid(p, num, cache_dir=cache_dir, backend=backend, workers=workers, progress=progress)
-    law, rep = fit_backup(ds, p, steps=train_steps, progress=progress)
+    # one chunk per grid row, the lower half first (row_priority): a run stopped early leaves evenly spread rows
+    X, Y, ds = solve_grid(p, num, cache_dir=cache_dir, backend=backend, workers=workers, progress=progress,
+                          chunk_size=num, priority=row_priority(num))
+    law, rep = fit_backup(ds, p, steps=train_steps, progress=progress, grid_shape=X.shape)
     weights = save_mlp_backup(out / "mlp_backup.eqx", law)
     law_set, set_desc = mlp_backup_set(p, law)
     areas = figure8(out / "fig8_optimal_backup.png", p, X, Y, ds.feasible, law, law_set)

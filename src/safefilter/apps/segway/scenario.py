@@ -106,6 +106,84 @@ def summarize_run(seg: Segway, res, tr: Tracker, settle: float = 4.0) -> dict:
     return d
 
 
+def input_metrics(seg: Segway, res, tr: Tracker, step=(2.0, 7.0)) -> dict:
+    """What a reader sees in Fig. 13's input panel: fallbacks, total variation of u (A), the closest
+    approach to the box per coordinate, and the mean |u - u_des| during the step to p_ref = 0.5 m
+    (``step``: that command's interval, a target inside the set)."""
+    d = summarize_run(seg, res, tr)
+    u, t = res.u[:, 0], res.t[:-1]
+    st = np.zeros(len(t), int) if res.info is None else np.asarray(res.info.status).reshape(-1)
+    sel = (t >= step[0]) & (t < step[1])
+    counts = res.status_counts()
+    return {
+        "steps": int(len(t)), "ok": int(np.sum(st == 0)),
+        "fallbacks": int(np.sum(st >= 2)),  # FALLBACK_* (u_b or a verified input): the QP was empty
+        "fallback_rate": float(np.mean(st >= 2)), "relaxed": int(np.sum(st == 1)), "status_counts": counts,
+        "total_variation_A": float(np.sum(np.abs(np.diff(u)))),
+        "min_distance_p_m": -d["max_violation_p_m"], "min_distance_psi_rad": -d["max_violation_psi_rad"],
+        "mean_change_in_step_A": float(np.mean(np.abs(res.u[sel, 0] - res.u_des[sel, 0]))),
+        "tracking_err_inside_rms": d["tracking_err_inside_rms"], "fell": d["fell"],
+    }
+
+
+def blending_filter(seg: Segway, horizon: float = 1.0, dt: float = 0.01, switching="ramp6", **kw):
+    """The blending filter (Sec. VI) on the Segway, the smooth comparison of Fig. 13: h in m / rad
+    (scale 1), the terminal term on half the backup level (scale_b), as the pendulum's Fig. 9."""
+    from ...filters.blending import BlendingFilter
+
+    kw = {"scale": 1.0, "scale_b": 0.5 * seg.backup_set.level, "domain": seg.domain} | kw
+    return BlendingFilter(seg.system, seg.safety, seg.backup, seg.backup_set, horizon, dt, switching=switching, **kw)
+
+
+#: Filter formulations compared on Fig. 13's run (docs/segway.md, "Fallbacks at the boundary"): name ->
+#: (kind, keyword arguments of Segway.filter / blending_filter). "default" is Segway.filter's default.
+FORMULATIONS = {
+    "default": ("qp", {}),
+    "paper rows, alpha = 1": ("qp", {"initial_rows": "paper", "alpha": 1.0, "alpha_b": 1.0}),
+    "shifted rows, alpha = 1": ("qp", {"alpha": 1.0, "alpha_b": 1.0}),
+    "shifted rows, alpha = 1, verified fallback": ("qp", {"alpha": 1.0, "alpha_b": 1.0, "fallback": "verified"}),
+    "shifted rows, alpha = 1, T = 0.5 s": ("qp", {"alpha": 1.0, "alpha_b": 1.0, "horizon": 0.5}),
+    "shifted rows, alpha = 10, alpha_b = 1": ("qp", {"alpha": 10.0, "alpha_b": 1.0}),
+    "shifted rows, alpha = 1, alpha_b = 0.1": ("qp", {"alpha": 1.0, "alpha_b": 0.1}),
+    "shifted rows, alpha = 1, relaxed (M = 1e4)": ("qp", {"alpha": 1.0, "alpha_b": 1.0, "relax": 1e4}),
+    "blending ramp (46)": ("blend", {}),
+}
+
+
+def compare_formulations(seg: Segway | None = None, names=None, horizon: float = 1.0, dt: float = 0.01,
+                         progress: bool = False) -> dict:
+    """input_metrics of Fig. 13's run for each of ``FORMULATIONS`` (``names``: a subset), same run."""
+    seg = make() if seg is None else seg
+    out = {}
+    names = list(FORMULATIONS) if names is None else list(names)
+    it = names
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(names, desc="Fig. 13 formulations", unit="run")
+    for name in it:
+        kind, kw = FORMULATIONS[name]
+        kw = dict(kw)
+        T = kw.pop("horizon", horizon)
+        filt = blending_filter(seg, T, dt, **kw) if kind == "blend" else seg.filter(T, dt, **kw)
+        res, tr = run(seg, filt)
+        out[name] = input_metrics(seg, res, tr) | {"horizon": T}
+    return out
+
+
+def comparison_text(table: dict) -> str:
+    """One line per formulation of compare_formulations()."""
+    lines = ["  formulation: fallbacks of steps, total variation of u, closest approach p / psi, "
+             "mean |u - u_des| in the step to 0.5 m"]
+    for name, m in table.items():
+        lines.append(f"  {name}: {m['fallbacks']} of {m['steps']} ({100 * m['fallback_rate']:.1f} %"
+                     + (f"; {m['relaxed']} relaxed" if m["relaxed"] else "") + "), "
+                     f"TV {m['total_variation_A']:.0f} A, {m['min_distance_p_m']:.3f} m / "
+                     f"{m['min_distance_psi_rad']:.3f} rad, {m['mean_change_in_step_A']:.2f} A"
+                     + (" (fell)" if m["fell"] else ""))
+    return "\n".join(lines)
+
+
 def figure13(out_dir, seg: Segway | None = None, schedule=SCHEDULE, duration: float = DURATION,
              horizon: float = 1.0, dt: float = 0.01, substeps: int = 4) -> dict:
     """Fig. 13: position, pitch and input vs time with and without the filter; writes fig13_segway.png."""
