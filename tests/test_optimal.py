@@ -216,3 +216,72 @@ class _Passthrough:
 
     def step(self, x, ud):
         return jnp.clip(ud, self.system.u_min, self.system.u_max), jnp.zeros(())
+
+
+def test_chunk_priority_spreads_every_prefix_and_orders_the_work():
+    from safefilter.optimal.dataset import _ordered, chunk_priority
+
+    order = chunk_priority(100)
+    assert sorted(order) == list(range(100))
+    assert max(order[:4]) - min(order[:4]) >= 50  # the first four already span half the range
+    assert _ordered([0, 1, 2, 3, 4], [3, 1], 5) == [3, 1, 0, 2, 4]
+    assert _ordered([0, 2, 4], [3, 4], 5) == [4, 0, 2]  # chunks already done are skipped
+    with pytest.raises(ValueError, match="distinct chunk indices"):
+        _ordered([0, 1], [1, 1], 2)
+    with pytest.raises(ValueError, match="distinct chunk indices"):
+        _ordered([0, 1], [2], 2)
+
+
+def test_row_priority_solves_the_lower_half_first_with_one_mirror_check():
+    order = po.row_priority(200)
+    assert sorted(order) == list(range(200))
+    assert 199 - order[1] in order[:3]  # the mirror of an early row, as the symmetry check
+    assert all(j < 100 for j in order[:3] if j != 199 - order[1]) and set(order[:101]) >= set(range(100))
+
+
+def test_grid_progress_counts_mirrored_rows(pend, settings, tmp_path):
+    """Rows written as the full grid's chunks (one per row): the estimate uses each row and its mirror."""
+    from safefilter.optimal.dataset import FIELDS, _write_chunk, states_key
+
+    num = 6
+    _, _, G = grid_states(settings, num)
+    folder = tmp_path / states_key(settings, G, num)
+    folder.mkdir()
+    feas = np.sum(G ** 2, axis=1) < 6.0  # point-symmetric, like the OCP's feasible set
+
+    def write(j, flip=None):
+        rows = slice(j * num, (j + 1) * num)
+        f = feas[rows].copy()
+        if flip is not None:
+            f[flip] = ~f[flip]
+        res = {k: np.zeros(num) for k in FIELDS}
+        res |= {"feasible": f, "status": np.array(["x"] * num), "U": np.zeros((num, settings.intervals, 1)),
+                "u0": np.zeros((num, 1)), "solve_time": np.full(num, 0.5)}
+        _write_chunk(folder, j, G[rows], res)
+
+    write(0)
+    write(2)
+    g = po.grid_progress(pend, num, tmp_path)
+    assert g["rows_solved"] == 2 and g["rows_covered_with_mirrors"] == 4 and not g["complete"]
+    covered = np.concatenate([feas[j * num:(j + 1) * num] for j in (0, 2, 3, 5)])
+    assert g["area_estimate"] == pytest.approx(covered.mean()) and g["solve_time_per_state_s"] == 0.5
+    write(5, flip=1)  # the mirror of row 0, one point disagreeing
+    g = po.grid_progress(pend, num, tmp_path)
+    assert g["symmetry_pairs_checked"] == 1 and g["symmetry_mismatch"] == 1
+
+
+def test_training_data_mirrors_weights_the_boundary_and_adds_path_tails(data8):
+    F = data8.feasible
+    X0, U0, w0 = po.training_data(data8)
+    assert len(X0) == F.sum() and np.all(w0 == 1.0)
+    X, U, w = po.training_data(data8, (8, 8), mirror=True, boundary_weight=4.0)
+    assert len(X) == 2 * F.sum() and np.allclose(X[len(X0):], -X0) and np.allclose(U[len(X0):], -U0)
+    wb = po.boundary_weights(F.reshape(8, 8), 4.0)
+    assert set(np.unique(wb)) <= {1.0, 4.0} and wb[~F].max() == 1.0  # only feasible states are weighted
+    Fg = F.reshape(8, 8)
+    assert wb.reshape(8, 8)[0].max() == 4.0 if Fg[0].any() else True  # the grid's edge counts as boundary
+    assert np.array_equal(w[:len(X0)], wb[F])
+    Xt, Ut, _ = po.training_data(data8, tails=2)
+    assert len(Xt) == 3 * F.sum() and np.all(np.abs(Ut) <= 1.5 + 1e-9)
+    with pytest.raises(ValueError, match="grid_shape"):
+        po.training_data(data8, boundary_weight=2.0)

@@ -180,6 +180,40 @@ def test_random_commands_with_filter_stay_inside(seg, filt, seed):
     assert segway.fall_index(seg, r.x) is None
 
 
+def test_fig13_default_meets_issue17_targets_against_the_blending_filter(seg, fig13_runs):
+    """Issue #17 on Fig. 13's own run: fallbacks < 0.5 %, total variation of u within 3x the blending
+    filter's on the same commands, and still inside the box (closest approach > 0 in p and psi)."""
+    tr, _, r1 = fig13_runs
+    m = segway.input_metrics(seg, r1, tr)
+    rb, _ = segway.run(seg, segway.blending_filter(seg))
+    mb = segway.input_metrics(seg, rb, tr)
+    assert m["steps"] == 2600 and m["fallback_rate"] < 0.005 and m["relaxed"] == 0
+    assert m["total_variation_A"] <= 3.0 * mb["total_variation_A"]
+    assert m["min_distance_p_m"] > 0.0 and m["min_distance_psi_rad"] > 0.0 and not m["fell"]
+    assert mb["min_distance_p_m"] > 0.0 and mb["fallbacks"] == 0
+
+
+def test_unit_class_k_gains_fall_back_on_the_approach(seg):
+    """The cause the default gains remove: with alpha = alpha_b = 1 the QP empties while the Segway
+    approaches p = 1 (command 1.5 m from t = 7 s), at states well inside the set (|p| < 0.8)."""
+    sch = segway.SCHEDULE[:3]
+    r, tr = segway.run(seg, seg.filter(1.0, 0.01, alpha=1.0, alpha_b=1.0), sch, 10.0)
+    m = segway.input_metrics(seg, r, tr)
+    st = np.asarray(r.info.status)
+    assert m["fallbacks"] > 20 and np.min(np.abs(r.x[:-1][st >= 2, 0])) < 0.8
+    r2, _ = segway.run(seg, seg.filter(1.0, 0.01), sch, 10.0)
+    assert segway.input_metrics(seg, r2, tr)["fallbacks"] == 0
+
+
+def test_comparison_text_lists_every_formulation():
+    m = {"steps": 10, "fallbacks": 1, "fallback_rate": 0.1, "relaxed": 2, "total_variation_A": 5.0,
+         "min_distance_p_m": 0.1, "min_distance_psi_rad": 0.2, "mean_change_in_step_A": 0.3, "fell": False}
+    text = segway.comparison_text({"a": m, "b": m | {"relaxed": 0, "fell": True}})
+    assert "a: 1 of 10 (10.0 %; 2 relaxed), TV 5 A, 0.100 m / 0.200 rad, 0.30 A" in text
+    assert "b: 1 of 10 (10.0 %), TV 5 A" in text and "(fell)" in text
+    assert set(segway.FORMULATIONS) >= {"default (alpha = 3, alpha_b = 0.25)", "blending ramp (46)"}
+
+
 def test_figure13_writes_png_and_summary(seg, tmp_path):
     d = segway.figure13(tmp_path, seg, duration=22.0)
     png = tmp_path / "fig13_segway.png"
@@ -188,3 +222,4 @@ def test_figure13_writes_png_and_summary(seg, tmp_path):
     assert d["without_filter"]["left_safety_set"] is True and d["without_filter"]["fell"] is True
     text = segway.summary_text(d)
     assert "with filter" in text and "without filter" in text and "psi_eq = 0.1383" in text
+    assert "alpha = 3, alpha_b = 0.25" in text and "blending ramp (46), same commands" in text

@@ -167,6 +167,13 @@ P_MAX = 1.0  # |p| <= 1 m
 PSI_MAX = np.pi / 6  # |psi| <= pi/6, psi measured from the upright frame (model coordinates)
 V_MAX = 3.0  # |v| <= 3 m/s: sampling domain only (not a constraint)
 W_MAX = 5.0  # |psi_dot| <= 5 rad/s: sampling domain only
+#: Class-K gains of (21b) and (21a) (1/s), Segway.filter's defaults (docs/segway.md, "Fallbacks"): with
+#: alpha = alpha_b = 1 the t_1 position rows (input coefficient ~ g2 dt) act as the state condition
+#: v <= alpha (1 - |p|) and conflict with the terminal row on the approach (310 of 2600 steps of Fig. 13
+#: fell back); alpha = 3 loosens that cap, alpha_b = 0.25 lets the terminal row (the row with the most
+#: input authority) brake the approach first. Any class-K functions keep Theorem 1's guarantee.
+ALPHA = 3.0
+ALPHA_B = 0.25
 
 
 def safety_set(p_max: float = P_MAX, psi_max: float = PSI_MAX) -> Box:
@@ -222,7 +229,10 @@ class Segway:
         return float(self.x_eq[2])
 
     def filter(self, horizon: float = 1.0, dt: float = 0.01, **kw) -> ImplicitFilter:
+        """The implicit filter (21) with the sampling domain and the class-K gains ALPHA, ALPHA_B (kw override)."""
         kw.setdefault("domain", self.domain)
+        kw.setdefault("alpha", ALPHA)
+        kw.setdefault("alpha_b", ALPHA_B)
         return ImplicitFilter(self.system, self.safety, self.backup, self.backup_set, horizon, dt, **kw)
 
 

@@ -138,13 +138,18 @@ def blending_filter(seg: Segway, horizon: float = 1.0, dt: float = 0.01, switchi
 #: Filter formulations compared on Fig. 13's run (docs/segway.md, "Fallbacks at the boundary"): name ->
 #: (kind, keyword arguments of Segway.filter / blending_filter). "default" is Segway.filter's default.
 FORMULATIONS = {
-    "default": ("qp", {}),
+    "default (alpha = 3, alpha_b = 0.25)": ("qp", {}),
+    "default, T = 0.5 s": ("qp", {"horizon": 0.5}),
+    "default, verified fallback": ("qp", {"fallback": "verified"}),
     "paper rows, alpha = 1": ("qp", {"initial_rows": "paper", "alpha": 1.0, "alpha_b": 1.0}),
     "shifted rows, alpha = 1": ("qp", {"alpha": 1.0, "alpha_b": 1.0}),
     "shifted rows, alpha = 1, verified fallback": ("qp", {"alpha": 1.0, "alpha_b": 1.0, "fallback": "verified"}),
     "shifted rows, alpha = 1, T = 0.5 s": ("qp", {"alpha": 1.0, "alpha_b": 1.0, "horizon": 0.5}),
     "shifted rows, alpha = 10, alpha_b = 1": ("qp", {"alpha": 10.0, "alpha_b": 1.0}),
-    "shifted rows, alpha = 1, alpha_b = 0.1": ("qp", {"alpha": 1.0, "alpha_b": 0.1}),
+    "shifted rows, alpha = 1, alpha_b = 0.3": ("qp", {"alpha": 1.0, "alpha_b": 0.3}),
+    "shifted rows, alpha = 3, alpha_b = 1": ("qp", {"alpha": 3.0, "alpha_b": 1.0}),
+    "shifted rows, alpha = 3, alpha_b = 0.3": ("qp", {"alpha": 3.0, "alpha_b": 0.3}),
+    "shifted rows, alpha = 3, alpha_b = 0.1": ("qp", {"alpha": 3.0, "alpha_b": 0.1}),
     "shifted rows, alpha = 1, relaxed (M = 1e4)": ("qp", {"alpha": 1.0, "alpha_b": 1.0, "relax": 1e4}),
     "blending ramp (46)": ("blend", {}),
 }
@@ -198,11 +203,14 @@ def figure13(out_dir, seg: Segway | None = None, schedule=SCHEDULE, duration: fl
     t0 = time.perf_counter()
     r1, _ = run(seg, filt, schedule, duration, dt, substeps)
     wall = time.perf_counter() - t0
-    d = {"without_filter": summarize_run(seg, r0, tr), "with_filter": summarize_run(seg, r1, tr)}
+    rb, _ = run(seg, blending_filter(seg, horizon, dt), schedule, duration, dt, substeps)
+    d = {"without_filter": summarize_run(seg, r0, tr), "with_filter": summarize_run(seg, r1, tr),
+         "input_with_filter": input_metrics(seg, r1, tr), "input_blending": input_metrics(seg, rb, tr)}
     d["setup"] = {
         "psi_eq": seg.psi_eq, "backup_K": (-seg.K[0]).tolist(), "nominal_K": (-tr.K[0]).tolist(),
         "backup_set_level": float(seg.backup_set.level), "backup_set_verified": bool(seg.report.verified),
-        "epsilon": np.asarray(filt.epsilon).tolist(), "horizon": horizon, "dt": dt, "substeps": substeps,
+        "epsilon": np.asarray(filt.epsilon).tolist(), "alpha": float(filt.alpha(1.0)),
+        "alpha_b": float(filt.alpha_b(1.0)), "horizon": horizon, "dt": dt, "substeps": substeps,
         "schedule": [list(s) for s in schedule], "duration": duration,
         "filtered_run_wall_s": wall, "filtered_run_us_per_step": 1e6 * wall / (len(r1.t) - 1),
     }
@@ -257,7 +265,8 @@ def summary_text(d: dict) -> str:
         f"  psi_eq = {s['psi_eq']:.6f} rad; backup u_b = sat(K_b (x - x_eq)), K_b = "
         f"{np.round(s['backup_K'], 4).tolist()}; nominal gain {np.round(s['nominal_K'], 4).tolist()}",
         f"  backup set level {s['backup_set_level']:.5g} (verified={s['backup_set_verified']}); "
-        f"Theorem 1 eps = {np.round(s['epsilon'], 4).tolist()}; T = {s['horizon']:g} s, dt = {s['dt']:g} s",
+        f"Theorem 1 eps = {np.round(s['epsilon'], 4).tolist()}; T = {s['horizon']:g} s, dt = {s['dt']:g} s"
+        + (f"; class-K gains alpha = {s['alpha']:g}, alpha_b = {s['alpha_b']:g} 1/s" if "alpha" in s else ""),
         f"  command schedule (t, p_ref): {s['schedule']} over {s['duration']:g} s",
     ]
     for key in ("without_filter", "with_filter"):
@@ -271,5 +280,8 @@ def summary_text(d: dict) -> str:
             + f", tracking error (command inside, settled) rms {r['tracking_err_inside_rms']:.3g} m "
             f"max {r['tracking_err_inside_max']:.3g} m"
             + (f", status {r['status_counts']}" if "status_counts" in r else ""))
+    if "input_with_filter" in d:
+        lines.append(comparison_text({"implicit filter (this run)": d["input_with_filter"],
+                                      "blending ramp (46), same commands": d["input_blending"]}))
     lines.append(f"  filtered run: {s['filtered_run_us_per_step']:.0f} us per control step (filter + plant)")
     return "\n".join(lines)
