@@ -156,18 +156,20 @@ FORMULATIONS = {
 
 
 def compare_formulations(seg: Segway | None = None, names=None, horizon: float = 1.0, dt: float = 0.01,
-                         progress: bool = False) -> dict:
-    """input_metrics of Fig. 13's run for each of ``FORMULATIONS`` (``names``: a subset), same run."""
+                         progress: bool = False, formulations: dict | None = None) -> dict:
+    """input_metrics of Fig. 13's run for each of ``formulations`` (default FORMULATIONS; same format:
+    name -> (kind, keyword arguments)), or the subset ``names``; same commands for all."""
     seg = make() if seg is None else seg
+    forms = FORMULATIONS if formulations is None else formulations
     out = {}
-    names = list(FORMULATIONS) if names is None else list(names)
+    names = list(forms) if names is None else list(names)
     it = names
     if progress:
         from tqdm import tqdm
 
         it = tqdm(names, desc="Fig. 13 formulations", unit="run")
     for name in it:
-        kind, kw = FORMULATIONS[name]
+        kind, kw = forms[name]
         kw = dict(kw)
         T = kw.pop("horizon", horizon)
         filt = blending_filter(seg, T, dt, **kw) if kind == "blend" else seg.filter(T, dt, **kw)
