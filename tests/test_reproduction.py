@@ -63,3 +63,14 @@ def test_fig3_higher_gain_larger_sbi_only_with_a_common_backup_set(pend):
     a_low, a_own, a_common = area(low), area(pend), area(c_high)
     assert a_common > a_low + 0.06
     assert a_common > a_own + 0.03
+
+
+def test_fig6_reports_the_reachable_share_left_of_the_hard_stop(tmp_path):
+    """docs/reproduction.md quotes the reachable set's share of the states left of the hard stop
+    (200^2: 92.22 % at T = 11 vs 94.50 % at T = 20); figure6 returns it next to the whole-grid share."""
+    from safefilter.apps.pendulum.finite_time import figure6, make_finite_time
+
+    d = figure6(make_finite_time(), tmp_path / "fig6.png", 11.0, 0.01, num=24, progress=False)
+    assert 0.5 < d["sbrs_fraction_left_of_stop"] <= 1.0
+    assert d["sbrs_fraction_left_of_stop"] > d["sbrs_fraction"]  # right of the stop is mostly not reachable
+    assert (tmp_path / "fig6.png").stat().st_size > 0

@@ -180,7 +180,8 @@ def cmd_finite_time(args) -> int:
     d = figure6(p, out / "fig6_sbi_vs_sbrs.png", args.horizon, args.dt, args.grid)
     runs = figure7(p, out / "fig7_finite_time_trajectories.png", args.horizon, args.dt, args.duration)
     lines = [f"Fig. 6 (T = {args.horizon:g}, grid {d['grid']} over {d['domain']}): {out / 'fig6_sbi_vs_sbrs.png'}",
-             f"  safe backward reachable set: {100 * d['sbrs_fraction']:.1f}% of the grid; "
+             f"  safe backward reachable set: {100 * d['sbrs_fraction']:.1f}% of the grid "
+             f"({100 * d['sbrs_fraction_left_of_stop']:.2f}% of the states left of the hard stop); "
              f"SBI of Sec. III: {100 * d['sbi_fraction']:.2f}%",
              f"Fig. 7: {out / 'fig7_finite_time_trajectories.png'}"]
     for r in runs:

@@ -79,7 +79,9 @@ def figure6(p: FiniteTimePendulum, out_path, horizon: float = 11.0, dt: float = 
     ax.set_ylabel(r"$\dot\theta$ [rad/s]")
     plot.legend_below(ax)
     plot.save(fig, out_path)
+    left = X < p.backup_set.bounds()[0][0]  # the states left of the hard stop (theta < pi/2 - band)
     return {"sbrs_fraction": float(in_r.mean()), "sbi_fraction": float(in_i.mean()), "grid": f"{num}x{num}",
+            "sbrs_fraction_left_of_stop": float(in_r[left].mean()),
             "domain": [p.domain[0].tolist(), p.domain[1].tolist()]}
 
 
