@@ -5,7 +5,9 @@
    the optimal set S_T^{u*} of (40). Terminal set: the backup set of the
    linear law K = [3, 3] (``pendulum.make((3, 3)).backup_set``).
 2. Fit the 2 x 35 tanh MLP to u*(x0) on the feasible states; saturate it
-   smoothly into |u| <= 1.5 (a valid backup law).
+   smoothly into |u| <= 1.5 (a valid backup law). Training data and loss
+   weights: ``training_data`` (``TRAINING``: the loss weighted on the optimal
+   set's boundary states, the best measured variant, docs/reproduction.md).
 3. Backup set of the MLP: ``lyapunov_backup_set`` with the linear law's P.
    If that shows the K = [3, 3] backup set itself is invariant under the MLP
    (V decreases under the MLP up to a level >= the linear set's level, and
@@ -141,7 +143,7 @@ def trajectory_tails(ds, intervals: int) -> tuple[np.ndarray, np.ndarray]:
 
 #: Training-data choices of the Fig. 8 MLP (see ``training_data``); the default is the best measured
 #: variant of docs/reproduction.md ("Fig. 8").
-TRAINING = {"mirror": True, "boundary_weight": 1.0, "tails": 0}
+TRAINING = {"mirror": False, "boundary_weight": 5.0, "tails": 0}
 
 
 def training_data(ds, grid_shape=None, *, mirror: bool = False, boundary_weight: float = 1.0, tails: int = 0):
@@ -168,12 +170,16 @@ def training_data(ds, grid_shape=None, *, mirror: bool = False, boundary_weight:
 
 def fit_backup(ds, p, *, steps: int = 10000, seed: int = 0, grid_shape=None, training: dict | None = None, **kw):
     """MLP backup law fitted to the feasible OCP states of dataset ``ds`` (``training``: training_data's
-    options, default TRAINING; kw: fit_mlp_backup's, e.g. width, depth)."""
+    options, default TRAINING; ``grid_shape``: the OCP grid's (ny, nx), default the square grid when the
+    states form one; kw: fit_mlp_backup's, e.g. width, depth)."""
     from ...optimal import fit_mlp_backup
 
     F = ds.feasible
     if F.sum() < 10:
         raise ValueError(f"only {int(F.sum())} feasible OCP states: too few to fit a backup law")
+    if grid_shape is None:  # the square grid of grid_states / solve_grid, when the states form one
+        num = int(round(np.sqrt(len(ds.states))))
+        grid_shape = (num, num) if num * num == len(ds.states) else None
     X, U, w = training_data(ds, grid_shape, **(TRAINING if training is None else training))
     return fit_mlp_backup(X, U, p.system.u_min, p.system.u_max, steps=steps, seed=seed,
                           in_scale=p.safety.upper, weights=w, **kw)
@@ -274,8 +280,11 @@ def demo(out_dir="out/optimal", grid: int = 30, full: bool = False, *, backend: 
          cache_dir=None, train_steps: int = 10000, progress: bool = True) -> dict:
     """Sec. V end to end: OCP grid -> MLP fit -> backup set -> Fig. 8. Returns (and writes) a summary.
 
-    ``full``: the paper's 200 x 200 OCP grid (about 40000 solves, ~0.15 s each on one core;
-    an hour on 2 cores, minutes on a cluster with ``backend="ray"``).
+    ``full``: the paper's 200 x 200 OCP grid: 40000 solves at 0.9 to 2.5 s of solver time each
+    (measured on a loaded 2-core machine; infeasible states take longest), so about 10 to 20 hours
+    on 2 cores; with ``backend="ray"`` on a cluster it scales with the cores. One chunk per grid
+    row, in ``row_priority`` order, cached per row: an interrupted run resumes, and
+    ``grid_progress`` estimates the area from the rows done so far.
     """
     from ...optimal import save_mlp_backup
 
