@@ -223,3 +223,11 @@ def test_figure13_writes_png_and_summary(seg, tmp_path):
     text = segway.summary_text(d)
     assert "with filter" in text and "without filter" in text and "psi_eq = 0.1383" in text
     assert "alpha = 3, alpha_b = 0.25" in text and "blending ramp (46), same commands" in text
+
+
+def test_demo_segway_takes_the_compare_option():
+    from safefilter.cli import build_parser
+
+    args = build_parser().parse_args(["demo", "segway", "--compare", "--out", "x"])
+    assert args.compare is True and args.out == "x"
+    assert build_parser().parse_args(["segway"]).compare is False
