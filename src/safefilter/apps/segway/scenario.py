@@ -106,6 +106,91 @@ def summarize_run(seg: Segway, res, tr: Tracker, settle: float = 4.0) -> dict:
     return d
 
 
+def input_metrics(seg: Segway, res, tr: Tracker, step=(2.0, 7.0)) -> dict:
+    """What a reader sees in Fig. 13's input panel: fallbacks, total variation of u (A), the closest
+    approach to the box per coordinate, and the mean |u - u_des| during the step to p_ref = 0.5 m
+    (``step``: that command's interval, a target inside the set)."""
+    d = summarize_run(seg, res, tr)
+    u, t = res.u[:, 0], res.t[:-1]
+    st = np.zeros(len(t), int) if res.info is None else np.asarray(res.info.status).reshape(-1)
+    sel = (t >= step[0]) & (t < step[1])
+    counts = res.status_counts()
+    return {
+        "steps": int(len(t)), "ok": int(np.sum(st == 0)),
+        "fallbacks": int(np.sum(st >= 2)),  # FALLBACK_* (u_b or a verified input): the QP was empty
+        "fallback_rate": float(np.mean(st >= 2)), "relaxed": int(np.sum(st == 1)), "status_counts": counts,
+        "total_variation_A": float(np.sum(np.abs(np.diff(u)))),
+        "min_distance_p_m": -d["max_violation_p_m"], "min_distance_psi_rad": -d["max_violation_psi_rad"],
+        "mean_change_in_step_A": float(np.mean(np.abs(res.u[sel, 0] - res.u_des[sel, 0]))),
+        "tracking_err_inside_rms": d["tracking_err_inside_rms"], "fell": d["fell"],
+    }
+
+
+def blending_filter(seg: Segway, horizon: float = 1.0, dt: float = 0.01, switching="ramp6", **kw):
+    """The blending filter (Sec. VI) on the Segway, the smooth comparison of Fig. 13: h in m / rad
+    (scale 1), the terminal term on half the backup level (scale_b), as the pendulum's Fig. 9."""
+    from ...filters.blending import BlendingFilter
+
+    kw = {"scale": 1.0, "scale_b": 0.5 * seg.backup_set.level, "domain": seg.domain} | kw
+    return BlendingFilter(seg.system, seg.safety, seg.backup, seg.backup_set, horizon, dt, switching=switching, **kw)
+
+
+#: Filter formulations compared on Fig. 13's run (docs/segway.md, "Fallbacks at the boundary"): name ->
+#: (kind, keyword arguments of Segway.filter / blending_filter). "default" is Segway.filter's default.
+FORMULATIONS = {
+    "default (alpha = 3, alpha_b = 0.25)": ("qp", {}),
+    "default, T = 0.5 s": ("qp", {"horizon": 0.5}),
+    "default, verified fallback": ("qp", {"fallback": "verified"}),
+    "paper rows, alpha = 1": ("qp", {"initial_rows": "paper", "alpha": 1.0, "alpha_b": 1.0}),
+    "shifted rows, alpha = 1": ("qp", {"alpha": 1.0, "alpha_b": 1.0}),
+    "shifted rows, alpha = 1, verified fallback": ("qp", {"alpha": 1.0, "alpha_b": 1.0, "fallback": "verified"}),
+    "shifted rows, alpha = 1, T = 0.5 s": ("qp", {"alpha": 1.0, "alpha_b": 1.0, "horizon": 0.5}),
+    "shifted rows, alpha = 10, alpha_b = 1": ("qp", {"alpha": 10.0, "alpha_b": 1.0}),
+    "shifted rows, alpha = 1, alpha_b = 0.3": ("qp", {"alpha": 1.0, "alpha_b": 0.3}),
+    "shifted rows, alpha = 3, alpha_b = 1": ("qp", {"alpha": 3.0, "alpha_b": 1.0}),
+    "shifted rows, alpha = 3, alpha_b = 0.3": ("qp", {"alpha": 3.0, "alpha_b": 0.3}),
+    "shifted rows, alpha = 3, alpha_b = 0.1": ("qp", {"alpha": 3.0, "alpha_b": 0.1}),
+    "shifted rows, alpha = 1, relaxed (M = 1e4)": ("qp", {"alpha": 1.0, "alpha_b": 1.0, "relax": 1e4}),
+    "blending ramp (46)": ("blend", {}),
+}
+
+
+def compare_formulations(seg: Segway | None = None, names=None, horizon: float = 1.0, dt: float = 0.01,
+                         progress: bool = False, formulations: dict | None = None) -> dict:
+    """input_metrics of Fig. 13's run for each of ``formulations`` (default FORMULATIONS; same format:
+    name -> (kind, keyword arguments)), or the subset ``names``; same commands for all."""
+    seg = make() if seg is None else seg
+    forms = FORMULATIONS if formulations is None else formulations
+    out = {}
+    names = list(forms) if names is None else list(names)
+    it = names
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(names, desc="Fig. 13 formulations", unit="run")
+    for name in it:
+        kind, kw = forms[name]
+        kw = dict(kw)
+        T = kw.pop("horizon", horizon)
+        filt = blending_filter(seg, T, dt, **kw) if kind == "blend" else seg.filter(T, dt, **kw)
+        res, tr = run(seg, filt)
+        out[name] = input_metrics(seg, res, tr) | {"horizon": T}
+    return out
+
+
+def comparison_text(table: dict) -> str:
+    """One line per formulation of compare_formulations()."""
+    lines = ["  formulation: fallbacks of steps, total variation of u, closest approach p / psi, "
+             "mean |u - u_des| in the step to 0.5 m"]
+    for name, m in table.items():
+        lines.append(f"  {name}: {m['fallbacks']} of {m['steps']} ({100 * m['fallback_rate']:.1f} %"
+                     + (f"; {m['relaxed']} relaxed" if m["relaxed"] else "") + "), "
+                     f"TV {m['total_variation_A']:.0f} A, {m['min_distance_p_m']:.3f} m / "
+                     f"{m['min_distance_psi_rad']:.3f} rad, {m['mean_change_in_step_A']:.2f} A"
+                     + (" (fell)" if m["fell"] else ""))
+    return "\n".join(lines)
+
+
 def figure13(out_dir, seg: Segway | None = None, schedule=SCHEDULE, duration: float = DURATION,
              horizon: float = 1.0, dt: float = 0.01, substeps: int = 4) -> dict:
     """Fig. 13: position, pitch and input vs time with and without the filter; writes fig13_segway.png."""
@@ -120,11 +205,14 @@ def figure13(out_dir, seg: Segway | None = None, schedule=SCHEDULE, duration: fl
     t0 = time.perf_counter()
     r1, _ = run(seg, filt, schedule, duration, dt, substeps)
     wall = time.perf_counter() - t0
-    d = {"without_filter": summarize_run(seg, r0, tr), "with_filter": summarize_run(seg, r1, tr)}
+    rb, _ = run(seg, blending_filter(seg, horizon, dt), schedule, duration, dt, substeps)
+    d = {"without_filter": summarize_run(seg, r0, tr), "with_filter": summarize_run(seg, r1, tr),
+         "input_with_filter": input_metrics(seg, r1, tr), "input_blending": input_metrics(seg, rb, tr)}
     d["setup"] = {
         "psi_eq": seg.psi_eq, "backup_K": (-seg.K[0]).tolist(), "nominal_K": (-tr.K[0]).tolist(),
         "backup_set_level": float(seg.backup_set.level), "backup_set_verified": bool(seg.report.verified),
-        "epsilon": np.asarray(filt.epsilon).tolist(), "horizon": horizon, "dt": dt, "substeps": substeps,
+        "epsilon": np.asarray(filt.epsilon).tolist(), "alpha": float(filt.alpha(1.0)),
+        "alpha_b": float(filt.alpha_b(1.0)), "horizon": horizon, "dt": dt, "substeps": substeps,
         "schedule": [list(s) for s in schedule], "duration": duration,
         "filtered_run_wall_s": wall, "filtered_run_us_per_step": 1e6 * wall / (len(r1.t) - 1),
     }
@@ -179,7 +267,8 @@ def summary_text(d: dict) -> str:
         f"  psi_eq = {s['psi_eq']:.6f} rad; backup u_b = sat(K_b (x - x_eq)), K_b = "
         f"{np.round(s['backup_K'], 4).tolist()}; nominal gain {np.round(s['nominal_K'], 4).tolist()}",
         f"  backup set level {s['backup_set_level']:.5g} (verified={s['backup_set_verified']}); "
-        f"Theorem 1 eps = {np.round(s['epsilon'], 4).tolist()}; T = {s['horizon']:g} s, dt = {s['dt']:g} s",
+        f"Theorem 1 eps = {np.round(s['epsilon'], 4).tolist()}; T = {s['horizon']:g} s, dt = {s['dt']:g} s"
+        + (f"; class-K gains alpha = {s['alpha']:g}, alpha_b = {s['alpha_b']:g} 1/s" if "alpha" in s else ""),
         f"  command schedule (t, p_ref): {s['schedule']} over {s['duration']:g} s",
     ]
     for key in ("without_filter", "with_filter"):
@@ -193,5 +282,8 @@ def summary_text(d: dict) -> str:
             + f", tracking error (command inside, settled) rms {r['tracking_err_inside_rms']:.3g} m "
             f"max {r['tracking_err_inside_max']:.3g} m"
             + (f", status {r['status_counts']}" if "status_counts" in r else ""))
+    if "input_with_filter" in d:
+        lines.append(comparison_text({"implicit filter (this run)": d["input_with_filter"],
+                                      "blending ramp (46), same commands": d["input_blending"]}))
     lines.append(f"  filtered run: {s['filtered_run_us_per_step']:.0f} us per control step (filter + plant)")
     return "\n".join(lines)
