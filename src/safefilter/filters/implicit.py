@@ -153,13 +153,13 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
     constraint time (interpolate > 1, or Euler/Heun), where it is not
     negligible.
 
-    Infeasible QP, ``fallback='verified'`` (default; one input, folded rows):
+    Infeasible QP, ``fallback='verified'`` (an option; one input, folded rows):
     the first of u_b + lam (u_mid - u_b), lam = 1, 1/2, 1/4, with u_mid the
     rows' compromise (the middle of the empty interval), whose own rollout
     (held one step of dt, then u_b) verifies the guarantee (status
     FALLBACK_VERIFIED, see ``_verified_fallback``; it assumes the input is
     held for at most one rollout step dt, the control period of the apps);
-    none verified, or ``fallback='backup'``: the backup law u_b(x0) (``info.status`` FALLBACK_INFEASIBLE),
+    none verified, or ``fallback='backup'`` (default): the backup law u_b(x0) (``info.status`` FALLBACK_INFEASIBLE),
     or with ``relax=M`` the slack-relaxed QP min |u - u_des|^2 + M s^2 with s
     added to every (21) row (rows scaled to unit norm, so s is in input
     units), used when s <= ``max_slack`` (status RELAXED). Relaxation gives up
@@ -230,8 +230,8 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
             QP and no relax/working_set.
         initial_rows: ``'shifted'`` (default: t_0 untightened without input-free rows, t_1 with 2 eps)
             or ``'paper'`` ((21b) as printed, eps at every time).
-        fallback: ``'verified'`` (default: a verified input between the rows' compromise and u_b, see above)
-            or ``'backup'`` (u_b). Only the one-input folded QP has the verified fallback.
+        fallback: ``'backup'`` (default: u_b) or ``'verified'`` (a verified input between the rows'
+            compromise and u_b, see above). Only the one-input folded QP has the verified fallback.
         tightening_profile (array_like | None): Extra tightening of (21b) per constraint time, shape
             ``(N_b + 1, N_s)``, finite and >= 0, added to eps at t_k (robust.py builds it from a declared
             disturbance bound). Default None: none. Not combined with ``rows_per_step``.
