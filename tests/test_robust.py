@@ -188,3 +188,49 @@ def test_deviation_tightened_filter_for_a_small_bound(pend):
     with pytest.raises(ValueError, match="robustly invariant|robust SBI is empty"):  # too large a bound
         robust.robust_tightening(pend.system, pend.safety, pend.backup, pend.backup_set,
                                  robust.DisturbanceBound([0.0, 1.0]), 1.0, 0.05, samples=200)
+
+
+def test_robust_blending_filter_uses_u_b_outside_the_robust_sbi_and_keeps_corner_plants_safe(pend):
+    """The robust BlendingFilter: h is the least vertex SBI value (= RobustSBI), u = u_b where it is <= 0,
+    and from robust-SBI states every corner plant's filtered loop under u_des = +-u_max stays safe."""
+    lo, hi = [0.9, 0.9], [1.1, 1.1]
+    bound = robust.parameter_bound(pendulum.plant, pend.system, lo, hi, backup=pend.backup, interior=2)
+    ro = robust.parameter_vertices(pendulum.plant, pend.system, pend.backup, lo, hi)
+    filt = robust.robust_blending_filter(pend.system, pend.safety, pend.backup, pend.backup_set, bound, 2.0, 0.05,
+                                         rollout=ro, scale=1.0, scale_b=0.05)
+    assert filt.robust.level < filt.robust.nominal_level and filt.backup_set.level == filt.robust.level
+    sbi = robust.RobustSBI(pend.system, pend.safety, pend.backup, filt.backup_set, ro, 2.0, 0.05)
+    X = np.random.default_rng(5).uniform(-np.pi, np.pi, (300, 2))
+    v = sbi(X)
+    step = jax.jit(jax.vmap(filt.step))
+    ud = np.full((len(X), 1), 1.5)
+    u, info = step(jnp.asarray(X), jnp.asarray(ud))
+    hs, hb = np.asarray(info.h_min), np.asarray(info.h_backup_end)
+    np.testing.assert_allclose(np.minimum(hs, hb), v, atol=1e-10)  # the least over the vertices' rollouts
+    ub = np.clip(np.asarray(jax.vmap(pend.backup)(jnp.asarray(X))), -1.5, 1.5)
+    out = v <= 0
+    assert 0 < out.sum() < len(X)
+    np.testing.assert_allclose(np.asarray(u)[out], ub[out], atol=1e-12)  # (45): u_b outside the robust SBI
+    assert np.all(np.asarray(info.extra.weight)[out] == 1.0)
+    nominal = robust.RobustSBI(pend.system, pend.safety, pend.backup, pend.backup_set,
+                               robust.additive_vertices([0.0, 1e-12]), 2.0, 0.05)(X)
+    assert np.sum(v > 0) < np.sum(nominal > 0)  # it gives up part of the nominal SBI
+    starts = X[v > 0.05][:3]
+    assert len(starts) == 3
+
+    @jax.jit
+    def min_h(x0, th, ud):  # 3 s of the filtered loop at the filter's 0.05 s, the plant at corner th
+        def body(x, _):
+            u, _ = filt.step(x, ud)
+            x = integrate(lambda y: pendulum.plant(y, u, th), x, 0.0125, 4, "rk4")[-1]
+            return x, jnp.min(pend.safety.h(x))
+
+        return jnp.min(jax.lax.scan(body, x0, None, length=60)[1])
+
+    for x0 in starts:
+        for th in ([0.9, 0.9], [1.1, 0.9], [0.9, 1.1], [1.1, 1.1]):
+            for ud in (1.5, -1.5):
+                assert float(min_h(jnp.asarray(x0), jnp.asarray(th), jnp.array([ud]))) >= -1e-9
+    with pytest.raises(TypeError, match="DisturbanceVertices"):
+        robust.robust_blending_filter(pend.system, pend.safety, pend.backup, pend.backup_set, bound, 2.0, 0.05,
+                                      rollout=None)

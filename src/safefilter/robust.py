@@ -679,6 +679,15 @@ class RobustReport(NamedTuple):
                 f"(robustly invariant for {self.bound})")
 
 
+def _robust_backup(system: ControlAffine, backup: Callable, backup_set: Ellipsoid, rollout) -> Ellipsoid:
+    """The backup set at the largest level robustly invariant for every vertex field of ``rollout``."""
+    from .rollouts import DisturbanceVertices
+
+    if not isinstance(rollout, DisturbanceVertices):
+        raise TypeError("a robust filter needs rollout=DisturbanceVertices (parameter_vertices or additive_vertices)")
+    return robust_backup_set(system, backup, None, backup_set, rollout=rollout)
+
+
 def robust_filter(system: ControlAffine, safety: Set, backup: Callable, backup_set: Ellipsoid,
                   bound: DisturbanceBound, horizon: float, dt: float, *, rollout, **filter_kw):
     """ImplicitFilter robust to a declared bound: vertex rollouts plus a robustly invariant backup set.
@@ -704,12 +713,42 @@ def robust_filter(system: ControlAffine, safety: Set, backup: Callable, backup_s
         (ImplicitFilter): The filter, with ``.robust`` a RobustReport.
     """
     from .filters import ImplicitFilter
-    from .rollouts import DisturbanceVertices
 
-    if not isinstance(rollout, DisturbanceVertices):
-        raise TypeError("robust_filter needs rollout=DisturbanceVertices (parameter_vertices or additive_vertices)")
-    bset = robust_backup_set(system, backup, None, backup_set, rollout=rollout)
+    bset = _robust_backup(system, backup, backup_set, rollout)
     filt = ImplicitFilter(system, safety, backup, bset, horizon, dt, rollout=rollout, **filter_kw)
+    filt.robust = RobustReport(bound.how, repr(rollout), backup_set.level, bset.level)
+    return filt
+
+
+def robust_blending_filter(system: ControlAffine, safety: Set, backup: Callable, backup_set: Ellipsoid,
+                           bound: DisturbanceBound, horizon: float, dt: float, *, rollout, **filter_kw):
+    """BlendingFilter (Sec. VI) robust to a declared bound, from the same vertices as ``robust_filter``.
+
+    h(x) is the least over the vertex fields of ``rollout`` of the normalised SBI value (14), (17), each
+    along its own backup flow and ending in the backup set at the largest level every vertex field
+    points into (as robust_filter); u = u_b(x) wherever that h <= 0 (Prop. 8). Guarantee for a plant
+    equal to one vertex field j: inside the robust SBI (every vertex's value > 0) the state is in
+    vertex j's own SBI, and outside it the output is u_b, under which j's SBI is forward invariant, so
+    the state never leaves j's SBI, which lies in S (docs/robust.md). Nothing is tuned.
+
+    Args:
+        system: The nominal model.
+        safety: Safety set S.
+        backup: Backup law u_b.
+        backup_set: Ellipsoid backup set.
+        bound: The declared disturbance bound (reported; the vertices come from the same declaration).
+        horizon: Horizon T, in seconds.
+        dt: Rollout step, in seconds.
+        rollout (DisturbanceVertices): Vertex rollout from the same declared bound.
+        **filter_kw (Any): Further BlendingFilter arguments (switching, scale, scale_b, ...).
+
+    Returns:
+        (BlendingFilter): The filter, with ``.robust`` a RobustReport.
+    """
+    from .filters import BlendingFilter
+
+    bset = _robust_backup(system, backup, backup_set, rollout)
+    filt = BlendingFilter(system, safety, backup, bset, horizon, dt, rollout=rollout, **filter_kw)
     filt.robust = RobustReport(bound.how, repr(rollout), backup_set.level, bset.level)
     return filt
 

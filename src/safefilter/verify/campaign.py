@@ -70,8 +70,9 @@ class CampaignSetup:
 
 
 def sbi_sampler(system, safety, backup, backup_set, horizon: float, dt: float, lower, upper,
-                margin: float = 1e-3, chunk: int = 1024):
-    """Uniform states in the box [lower, upper] accepted when both SBI values (17), (14) exceed ``margin``.
+                margin: float = 1e-3, chunk: int = 1024, backup_margin: float | None = None):
+    """Uniform states in the box [lower, upper] accepted when both SBI values (17), (14) exceed ``margin``
+    (h_b(phi_T), (14), ``backup_margin`` instead where given).
 
     The SBI evaluator is built (and compiled, on the first draw) once per sampler and reused by every draw."""
     from ..analysis import SafeBackwardImage
@@ -84,7 +85,8 @@ def sbi_sampler(system, safety, backup, backup_set, horizon: float, dt: float, l
         while got < count:
             X = lower + (upper - lower) * rng.random((chunk, lower.shape[0]))
             v = sbi(X)
-            ok = (np.asarray(v.h_trajectory) > margin) & (np.asarray(v.h_backup_end) > margin)
+            ok = (np.asarray(v.h_trajectory) > margin) & (
+                np.asarray(v.h_backup_end) > (margin if backup_margin is None else backup_margin))
             out.append(X[ok])
             got += int(ok.sum())
             tries += 1
@@ -114,12 +116,12 @@ def with_disturbance(setup: CampaignSetup) -> CampaignSetup:
 
 def robust_sampler(filt, lower, upper, margin: float = 1e-3, chunk: int = 1024):
     """Uniform states in [lower, upper] inside a robust filter's SBI (robust.RobustSBI over its vertex rollouts,
-    h tightened by the filter's largest eps) by more than ``margin``."""
+    h tightened by the filter's largest eps, none for a blending filter) by more than ``margin``."""
     from ..robust import RobustSBI
 
     lower, upper = np.asarray(lower, float), np.asarray(upper, float)
     sbi = RobustSBI(filt.system, filt.safety, filt.backup, filt.backup_set, filt.problem.rollout, filt.horizon,
-                    filt.dt, eps=float(np.max(filt.epsilon)))
+                    filt.dt, eps=float(np.max(getattr(filt, "epsilon", 0.0))))
 
     def sample(rng: np.random.Generator, count: int) -> np.ndarray:
         out, got, tries = [], 0, 0
