@@ -5,8 +5,10 @@
 Pendulum (Sec. III-C), T = 5 s, dt = 0.01, RK4 steps of 0.1 s with Hermite dense output (interpolate = 10,
 the campaigns' configuration): the nominal ImplicitFilter; the robust filter for +-10 % mismatch on
 (gravity, input gain) (4 parameter-corner rollouts, safefilter.robust.robust_filter); the robust filter
-for |d| <= 0.05 on theta'' (2 additive vertices). Medians over ``--calls`` calls on random states of the
-safety set after warm-up, the jitted ``filt.step`` and the NumPy call. Prints a Markdown table.
+for |d| <= 0.05 on theta'' (2 additive vertices); the same three for the BlendingFilter (ramp6, the pendulum app's normalisation;
+safefilter.robust.robust_blending_filter). Medians over ``--calls`` calls on random states of the
+safety set after warm-up, the jitted ``filt.step`` and the NumPy call; ratios against the nominal filter of
+the same kind. Prints a Markdown table.
 """
 
 from __future__ import annotations
@@ -22,7 +24,8 @@ import numpy as np  # noqa: E402
 
 from safefilter.apps import pendulum  # noqa: E402
 from safefilter.apps.pendulum.campaign import robust_parts  # noqa: E402
-from safefilter.robust import robust_filter  # noqa: E402
+from safefilter.apps.pendulum.blending import SCALE, SCALE_B_FRACTION, blending_filter  # noqa: E402
+from safefilter.robust import robust_blending_filter, robust_filter  # noqa: E402
 
 
 def median_us(fn, X, U, warmup: int = 100) -> float:
@@ -42,10 +45,14 @@ def main() -> None:
     args = ap.parse_args()
     p = pendulum.make()
     kw = {"interpolate": 10}
-    filters = {"nominal": p.filter(5.0, 0.01, **kw)}
-    for name, decl in (("robust, mismatch 0.1", {"mismatch": 0.1}), ("robust, |d| <= 0.05", {"disturbance": 0.05})):
+    filters = {"nominal": p.filter(5.0, 0.01, **kw), "blending nominal": blending_filter(p, 5.0, 0.01, **kw)}
+    bkw = {"scale": SCALE, "scale_b": SCALE_B_FRACTION * p.backup_set.level, **kw}
+    for name, decl in (("mismatch 0.1", {"mismatch": 0.1}), ("|d| <= 0.05", {"disturbance": 0.05})):
         bound, ro = robust_parts(p, **decl)
-        filters[name] = robust_filter(p.system, p.safety, p.backup, p.backup_set, bound, 5.0, 0.01, rollout=ro, **kw)
+        filters[f"robust, {name}"] = robust_filter(p.system, p.safety, p.backup, p.backup_set, bound, 5.0, 0.01,
+                                                   rollout=ro, **kw)
+        filters[f"blending robust, {name}"] = robust_blending_filter(p.system, p.safety, p.backup, p.backup_set,
+                                                                     bound, 5.0, 0.01, rollout=ro, **bkw)
     rng = np.random.default_rng(0)
     X = rng.uniform(-np.pi, np.pi, (args.calls, 2))
     U = rng.uniform(-1.5, 1.5, (args.calls, 1))
@@ -55,11 +62,12 @@ def main() -> None:
         us_step = median_us(lambda x, u: step(jnp.asarray(x), jnp.asarray(u))[0], X, U)
         us_call = median_us(lambda x, u: f(x, u)[0], X, U)
         rows.append((name, us_step, us_call))
-    base = rows[0]
+    base = {kind: next(r for r in rows if r[0] == f"{kind}nominal") for kind in ("", "blending ")}
     print("| filter | jitted step [us] | ratio | NumPy call [us] | ratio |")
     print("|---|---|---|---|---|")
     for name, a, b in rows:
-        print(f"| {name} | {a:.0f} | {a / base[1]:.2f} | {b:.0f} | {b / base[2]:.2f} |")
+        ref = base["blending " if name.startswith("blending") else ""]
+        print(f"| {name} | {a:.0f} | {a / ref[1]:.2f} | {b:.0f} | {b / ref[2]:.2f} |")
     print(f"\njax {jax.__version__}, numpy {np.__version__}, {args.calls} calls each")
 
 

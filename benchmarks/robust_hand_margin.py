@@ -1,43 +1,109 @@
-"""Campaign helper for docs/robust.md (not a timing benchmark): the nominal pendulum filter with a uniform
-hand margin eps under +-10 % mismatch, initial states in its own tightened SBI (both SBI values > eps + 1e-3).
+"""Campaign helper for docs/robust.md (not a timing benchmark): the smallest uniform hand margin eps on the nominal
+pendulum filter that gives 0 violations under +-10 % mismatch, by bisection on small campaigns.
 
-    PYTHONPATH=src taskset -c 1 .venv/bin/python benchmarks/robust_hand_margin.py --bisect      # 3 steps, 1024 trials
-    PYTHONPATH=src taskset -c 1 .venv/bin/python benchmarks/robust_hand_margin.py 0.125 --trials 3072
+    PYTHONPATH=src nice -n 10 .venv/bin/python benchmarks/robust_hand_margin.py --lo 0.125 --hi 0.5 --steps 4 \\
+        --trials 1024 --log out/robust/hand.jsonl
 
-Prints one JSON line per campaign (violations, min h, mean |u - u_des|, statuses).
+eps replaces the Theorem 1 eps of (21b) (ImplicitFilter(epsilon=eps)); the initial states are drawn in that
+filter's own tightened SBI: h_S_T > eps + 1e-3 (17) and h_b(phi_T) > 1e-3 (14) (the margin does not tighten
+(21a)). Every campaign is the one of benchmarks/robust_campaigns.py (2 s, chunk 16, interpolate 10,
+max/min/bangbang, seed 1); each prints and appends one JSON line (violations, min h, mean |u - u_des|, the
+tightened SBI area on the 81 x 81 grid of docs/robust.md).
 """
+
+from __future__ import annotations
+
 import argparse
 import json
+from pathlib import Path
 
-import jax
+import numpy as np
 
-from safefilter.verify import run_campaign
+import safefilter  # noqa: F401  (float64, XLA CPU options)
 
-jax.config.update("jax_enable_x64", True)
+from safefilter.verify.campaign import run_campaign  # noqa: E402
+
+from robust_campaigns import build  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
 
 
-def run(eps: float, trials: int):
-    r = run_campaign("pendulum", trials=trials, duration=2.0, adversaries=("max", "min", "bangbang"), mismatch=0.1,
-                     chunk=16, setup_kw={"epsilon": eps, "interpolate": 10, "margin": eps + 1e-3}, progress=False)
-    print(json.dumps({"eps": eps, "trials": trials, "violations": r.violations, "min_h": r.min_h,
-                      "mean_abs_du": r.mean_abs_du, "intervention": r.intervention_fraction,
-                      "status": r.status_counts}), flush=True)
-    return r
+def sbi_area(eps: float, num: int = 81) -> float:
+    """Area [rad^2/s] of {h_S_T >= eps, h_b(phi_T) >= 0} (the nominal SBI tightened by eps) on the num x num
+    grid of apps.pendulum.robust.areas (T = 5 s, dt = 0.01, cells counted the same way: eps = 0 is its
+    nominal area)."""
+    from safefilter.analysis import SafeBackwardImage, grid_2d
+    from safefilter.apps import pendulum
+    from safefilter.apps.pendulum.campaign import DT, HORIZON
+
+    p = pendulum.make()
+    X, Y, G = grid_2d(p.safety.lower, p.safety.upper, num)
+    cell = (X[0, 1] - X[0, 0]) * (Y[1, 0] - Y[0, 0])
+    v = SafeBackwardImage(p.system, p.safety, p.backup, p.backup_set, HORIZON, DT)(G)
+    inside = (np.asarray(v.h_trajectory) >= eps) & (np.asarray(v.h_backup_end) >= 0)
+    return float(inside.sum() * cell)
+
+
+def robust_area(mismatch: float = 0.1, num: int = 81) -> dict:
+    """Robust SBI area on the same grid, without and with the robust filter's largest Theorem 1 eps (the set its
+    campaign draws from)."""
+    from safefilter.analysis import grid_2d
+    from safefilter.apps.pendulum.campaign import setup
+    from safefilter.robust import RobustSBI
+
+    f = setup(interpolate=10, robust={"mismatch": mismatch}).filt
+    X, Y, G = grid_2d(f.safety.lower, f.safety.upper, num)
+    cell = (X[0, 1] - X[0, 0]) * (Y[1, 0] - Y[0, 0])
+    eps = float(np.max(f.epsilon))
+    out = {"mismatch": mismatch, "eps": eps}
+    for name, e in (("area", 0.0), ("area_with_eps", eps)):
+        v = RobustSBI(f.system, f.safety, f.backup, f.backup_set, f.problem.rollout, f.horizon, f.dt, eps=e)(G)
+        out[name] = float((v >= 0).sum() * cell)
+    return out
+
+
+def run(eps: float, trials: int, log: Path | None) -> dict:
+    args = argparse.Namespace(app="pendulum", mismatch=0.1, disturbance=0.0, nominal=True, epsilon=eps,
+                              blending=False, interpolate=10)
+    r = run_campaign(build(args), trials=trials, duration=2.0, adversaries=("max", "min", "bangbang"),
+                     mismatch=0.1, chunk=16, seed=1, progress=False)
+    row = {"eps": eps, "trials": trials, "violations": r.violations, "min_h": r.min_h,
+           "mean_abs_du": r.mean_abs_du, "intervention": r.intervention_fraction, "status": r.status_counts,
+           "bad_outputs": r.bad_outputs, "wall_s": r.wall_s, "sbi_area": sbi_area(eps)}
+    print(json.dumps(row), flush=True)
+    if log is not None:
+        with log.open("a") as fh:
+            fh.write(json.dumps(row) + "\n")
+    return row
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("eps", nargs="?", type=float, default=0.125)
-    ap.add_argument("--trials", type=int, default=3072)
-    ap.add_argument("--bisect", action="store_true", help="bisection in [0, 0.25], 3 steps of 1024 trials")
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("eps", nargs="*", type=float, help="margins to run (no bisection)")
+    ap.add_argument("--trials", type=int, default=1024)
+    ap.add_argument("--lo", type=float, default=0.125, help="bisection: a margin known to fail")
+    ap.add_argument("--hi", type=float, default=0.5, help="bisection: upper end (tried first)")
+    ap.add_argument("--steps", type=int, default=4)
+    ap.add_argument("--log", default=None)
+    ap.add_argument("--areas", action="store_true", help="only the tightened SBI area of each given eps")
     args = ap.parse_args()
-    if not args.bisect:
-        run(args.eps, args.trials)
+    log = None if args.log is None else Path(args.log)
+    if args.areas:
+        for e in args.eps:
+            print(json.dumps({"eps": e, "sbi_area": sbi_area(e)}), flush=True)
+        print(json.dumps({"robust": robust_area()}), flush=True)
         return
-    lo, hi = 0.0, 0.25
-    for _ in range(3):
+    if args.eps:
+        for e in args.eps:
+            run(e, args.trials, log)
+        return
+    lo, hi = args.lo, args.hi
+    if run(hi, args.trials, log)["violations"]:
+        print(f"upper end {hi} fails too: no bisection", flush=True)
+        return
+    for _ in range(args.steps):
         mid = 0.5 * (lo + hi)
-        lo, hi = (lo, mid) if run(mid, 1024).violations == 0 else (mid, hi)
+        lo, hi = (lo, mid) if run(mid, args.trials, log)["violations"] == 0 else (mid, hi)
+    print(json.dumps({"smallest_margin_with_0_violations": hi, "largest_failing": lo, "trials": args.trials}),
+          flush=True)
 
 
 if __name__ == "__main__":
