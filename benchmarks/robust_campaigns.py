@@ -119,6 +119,7 @@ def main(argv=None) -> int:
         return 0
     if args.app is None or args.log is None:
         ap.error("give APP and --log (or --total LOG)")
+    safefilter.enable_compilation_cache()  # as the CLI: every block recompiles the same programs
     t0 = time.perf_counter()
     setup = build(args)
     print(f"setup built in {time.perf_counter() - t0:.1f} s ({setup.meta.get('robust', 'nominal')})", flush=True)

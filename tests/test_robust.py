@@ -234,3 +234,17 @@ def test_robust_blending_filter_uses_u_b_outside_the_robust_sbi_and_keeps_corner
     with pytest.raises(TypeError, match="DisturbanceVertices"):
         robust.robust_blending_filter(pend.system, pend.safety, pend.backup, pend.backup_set, bound, 2.0, 0.05,
                                       rollout=None)
+
+
+def test_sbi_sampler_backup_margin_is_separate(pend):
+    """The hand-margin campaigns draw from {h_S_T > eps + 1e-3, h_b(phi_T) > 1e-3}: the two margins apart."""
+    from safefilter.analysis import SafeBackwardImage
+    from safefilter.verify.campaign import sbi_sampler
+
+    sample = sbi_sampler(pend.system, pend.safety, pend.backup, pend.backup_set, 1.0, 0.05, pend.safety.lower,
+                         pend.safety.upper, margin=0.3, backup_margin=1e-3, chunk=256)
+    X = sample(np.random.default_rng(0), 64)
+    v = SafeBackwardImage(pend.system, pend.safety, pend.backup, pend.backup_set, 1.0, 0.05)(X)
+    hs, hb = np.asarray(v.h_trajectory), np.asarray(v.h_backup_end)
+    assert X.shape == (64, 2) and np.all(hs > 0.3) and np.all(hb > 1e-3)
+    assert np.any(hb < 0.3)  # h_b <= level ~ 0.18: one margin for both would leave no state at all
