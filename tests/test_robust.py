@@ -141,14 +141,7 @@ def test_robust_filter_keeps_every_corner_plant_safe(pend):
     v = sbi(X)
     starts = X[v > 0.05][:3]
     assert len(starts) == 3
-    @jax.jit
-    def min_h(x0, th, ud):  # 3 s of the filtered loop at the filter's 0.05 s, the plant at corner th
-        def body(x, _):
-            u, _ = filt.step(x, ud)
-            x = integrate(lambda y: pendulum.plant(y, u, th), x, 0.0125, 4, "rk4")[-1]
-            return x, jnp.min(pend.safety.h(x))
-
-        return jnp.min(jax.lax.scan(body, x0, None, length=60)[1])
+    min_h = _corner_loop_min_h(filt, pend)
 
     for x0 in starts:
         for th in ([0.9, 0.9], [1.1, 0.9], [0.9, 1.1]):
@@ -218,14 +211,7 @@ def test_robust_blending_filter_uses_u_b_outside_the_robust_sbi_and_keeps_corner
     starts = X[v > 0.05][:3]
     assert len(starts) == 3
 
-    @jax.jit
-    def min_h(x0, th, ud):  # 3 s of the filtered loop at the filter's 0.05 s, the plant at corner th
-        def body(x, _):
-            u, _ = filt.step(x, ud)
-            x = integrate(lambda y: pendulum.plant(y, u, th), x, 0.0125, 4, "rk4")[-1]
-            return x, jnp.min(pend.safety.h(x))
-
-        return jnp.min(jax.lax.scan(body, x0, None, length=60)[1])
+    min_h = _corner_loop_min_h(filt, pend)
 
     for x0 in starts:
         for th in ([0.9, 0.9], [1.1, 0.9], [0.9, 1.1], [1.1, 1.1]):
@@ -248,3 +234,18 @@ def test_sbi_sampler_backup_margin_is_separate(pend):
     hs, hb = np.asarray(v.h_trajectory), np.asarray(v.h_backup_end)
     assert X.shape == (64, 2) and np.all(hs > 0.3) and np.all(hb > 1e-3)
     assert np.any(hb < 0.3)  # h_b <= level ~ 0.18: one margin for both would leave no state at all
+
+
+def _corner_loop_min_h(filt, pend):
+    """min h over 3 s of the filtered loop at the filter's 0.05 s, the plant at parameter corner th (jitted)."""
+
+    @jax.jit
+    def min_h(x0, th, ud):
+        def body(x, _):
+            u, _ = filt.step(x, ud)
+            x = integrate(lambda y: pendulum.plant(y, u, th), x, 0.0125, 4, "rk4")[-1]
+            return x, jnp.min(pend.safety.h(x))
+
+        return jnp.min(jax.lax.scan(body, x0, None, length=60)[1])
+
+    return min_h

@@ -714,8 +714,14 @@ def robust_filter(system: ControlAffine, safety: Set, backup: Callable, backup_s
     """
     from .filters import ImplicitFilter
 
+    return _with_robust_backup(ImplicitFilter, system, safety, backup, backup_set, bound, horizon, dt, rollout,
+                               filter_kw)
+
+
+def _with_robust_backup(cls, system, safety, backup, backup_set, bound, horizon, dt, rollout, filter_kw):
+    """``cls`` (a filter) on the robustly invariant backup set of ``rollout``'s vertices, with ``.robust``."""
     bset = _robust_backup(system, backup, backup_set, rollout)
-    filt = ImplicitFilter(system, safety, backup, bset, horizon, dt, rollout=rollout, **filter_kw)
+    filt = cls(system, safety, backup, bset, horizon, dt, rollout=rollout, **filter_kw)
     filt.robust = RobustReport(bound.how, repr(rollout), backup_set.level, bset.level)
     return filt
 
@@ -747,10 +753,8 @@ def robust_blending_filter(system: ControlAffine, safety: Set, backup: Callable,
     """
     from .filters import BlendingFilter
 
-    bset = _robust_backup(system, backup, backup_set, rollout)
-    filt = BlendingFilter(system, safety, backup, bset, horizon, dt, rollout=rollout, **filter_kw)
-    filt.robust = RobustReport(bound.how, repr(rollout), backup_set.level, bset.level)
-    return filt
+    return _with_robust_backup(BlendingFilter, system, safety, backup, backup_set, bound, horizon, dt, rollout,
+                               filter_kw)
 
 
 # ----------------------------------------------------------------------------- vertex rollouts
