@@ -337,3 +337,19 @@ def test_max_wall_ends_the_flight_with_metrics():
     r = run(RunConfig(small=True, max_time=30.0, max_wall=1e-9, filter_rate=100.0), progress=False)
     assert r.metrics["stopped at the wall-time limit"] and r.metrics["flight time s"] < 1.0
     assert r.metrics["min distance to cave surface m"] > 0
+
+
+def test_runs_option_selects_runs_and_rejects_unknown_names():
+    """`--runs` picks runs by name (e.g. only the no-performance-filter run) and refuses unknown names."""
+    import pytest
+
+    from safefilter.apps.quadrotor.cli import run_labels
+    from safefilter.cli import build_parser
+
+    parse = build_parser().parse_args
+    assert run_labels(parse(["quadrotor", "--runs", "lidar_noperf"])) == {"lidar_noperf"}
+    assert run_labels(parse(["quadrotor", "--runs", "fov, lidar"])) == {"fov", "lidar"}
+    assert run_labels(parse(["quadrotor", "--only-main"])) == {"lidar"}
+    assert run_labels(parse(["quadrotor", "--fov"])) == {"lidar", "lidar_noperf", "fov"}
+    with pytest.raises(SystemExit, match="expected a comma list"):
+        run_labels(parse(["quadrotor", "--runs", "lidar,nope"]))

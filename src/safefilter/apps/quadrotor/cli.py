@@ -8,6 +8,21 @@ import json
 from ...cli_args import out_dir, positive_float, report
 
 
+RUNS = ("lidar", "lidar_noperf", "fov")
+
+
+def run_labels(args) -> set[str]:
+    """Which runs to fly: ``--runs`` (comma list of RUNS) if given, else from --only-main / --only-fov / --fov."""
+    if args.runs:
+        keep = {s.strip() for s in args.runs.split(",") if s.strip()}
+        if not keep or not keep <= set(RUNS):
+            raise SystemExit(f"--runs {args.runs!r}: expected a comma list of {', '.join(RUNS)}")
+        return keep
+    if args.only_fov:
+        return {"fov"}
+    return ({"lidar"} if args.only_main else {"lidar", "lidar_noperf"}) | ({"fov"} if args.fov else set())
+
+
 def cmd_quadrotor(args) -> int:
     """Cave exploration runs: with and without the performance filter (lidar), and restricted FOV."""
     from dataclasses import replace
@@ -20,8 +35,7 @@ def cmd_quadrotor(args) -> int:
                      map_every=1 if args.small else 5, checkpoint=str(out / "progress.json"),
                      coverage_every=5.0 if args.small else 30.0, max_wall=args.max_wall)
     runs = [("lidar", base), ("lidar_noperf", replace(base, performance=False)), ("fov", replace(base, fov=True))]
-    keep = {"fov"} if args.only_fov else ({"lidar"} if args.only_main else {"lidar", "lidar_noperf"}) | (
-        {"fov"} if args.fov else set())
+    keep = run_labels(args)
     labels = [label for label, _ in runs if label in keep]
     configs = [cfg for label, cfg in runs if label in keep]
     fig_dir = out_dir(args.figures_dir) if args.figures_dir else out
@@ -47,6 +61,8 @@ def _configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fov", action="store_true", help="also fly with the restricted-FOV depth camera")
     p.add_argument("--only-main", action="store_true", help="skip the run without the performance filter")
     p.add_argument("--only-fov", action="store_true", help="only the restricted-FOV run")
+    p.add_argument("--runs", default=None,
+                   help=f"comma list of runs to fly, of {','.join(RUNS)} (overrides --only-main/--only-fov/--fov)")
     p.add_argument("--max-time", type=positive_float, default=None, help="flight time limit, s")
     p.add_argument("--max-wall", type=positive_float, default=None,
                    help="wall-time limit per run, s: the flight ends there and reports as usual")
