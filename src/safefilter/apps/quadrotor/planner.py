@@ -139,14 +139,16 @@ class Planner:
         g = self.grid
         w0 = np.maximum(self.cell(p[:2] - c.window), 0)
         w1 = np.minimum(self.cell(p[:2] + c.window) + 1, g.shape)
-        for attempt in range(2):
+        # the window, then the whole map; last, clusters whose best cell is at the vehicle, through their cells
+        # >= reached / 2 away (a depth camera's cone edges start at the vehicle: that frontier does not vanish)
+        for w0, w1, near_ok in ((w0, w1, False), (np.zeros(2, int), np.array(g.shape), False),
+                                (np.zeros(2, int), np.array(g.shape), True)):
             sub = g[w0[0]:w1[0], w0[1]:w1[1]]
-            res = self._plan_window(p, sub, w0)
+            res = self._plan_window(p, sub, w0, near_ok)
             if res is not None:
                 self.path, self.goal = res
                 self.fails = 0
                 return True
-            w0, w1 = np.zeros(2, int), np.array(g.shape)  # nothing near: search the whole map
         self.path, self.goal = None, None
         # abandoned goals may be reachable now (map grown, vehicle elsewhere): try each of them once more
         again = [q for q in self.given_up if not any(np.linalg.norm(q - r) < 3.0 for r in self.retried)]
@@ -181,7 +183,7 @@ class Planner:
         if cl[k] < c.clearance:
             self.blocked.append(near[ok][k].copy())
 
-    def _plan_window(self, p, sub, w0):
+    def _plan_window(self, p, sub, w0, near_ok: bool = False):
         c = self.cfg
         clear = ndimage.distance_transform_edt(sub != OCCUPIED) * c.res
         self.clear = (clear, w0)
@@ -250,6 +252,8 @@ class Planner:
                     near_visited |= np.min(np.linalg.norm(self.centre(cells + w0)[:, None] -
                                                           np.array(self.given_up)[None], axis=2), axis=1) < 3.0
                 cells = cells[~near_visited]
+            if near_ok and len(cells):
+                cells = cells[np.linalg.norm(self.centre(cells + w0) - p[:2], axis=1) >= 0.5 * c.reached]
             if len(cells) == 0:
                 continue
             cl = clear[cells[:, 0], cells[:, 1]]
