@@ -38,6 +38,8 @@ class RunConfig:
     map_every: int = 1
     plan_period: float = 1.0
     envelope_points: int = 4000
+    envelope_reach: float = 6.0  # m: horizontal half-size of the map box the FOV envelope is read from (its free
+    # faces count as points, so it must exceed a backup rollout's reach, ~1.3 m from 5 m/s, plus Delta_h)
     bubble: float = 1.2
     log_every: int = 3
     coverage_every: float | None = None  # s between explored-fraction evaluations; default 5 (small) / 60 (full)
@@ -155,7 +157,8 @@ def run(cfg: RunConfig = RunConfig(), progress: bool = True, snapshot_times=()) 
                 seen = hit | (np.linalg.norm(pts - s.p, axis=1) >= sensor.max_range - 1e-6)
                 mapper.insert(pts[seen], s.p, sensor.max_range)  # rays that stopped short are left out
             if cfg.fov:
-                half = np.array([sensor.max_range, sensor.max_range, 3.0])
+                reach = min(cfg.envelope_reach, sensor.max_range)
+                half = np.array([reach, reach, 3.0])
                 cloud = envelope_points(mapper, s.p.copy(), half, n_cloud, z_range=(-0.5, cave.height + 0.5))
                 # the envelope keeps the n_cloud points nearest the vehicle: it must reach past the rollout
                 counts["envelope_radius_min"] = min(counts.get("envelope_radius_min", np.inf),
