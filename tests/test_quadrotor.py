@@ -378,3 +378,28 @@ def test_planner_leaves_the_start_of_a_full_cave_with_the_depth_camera():
     assert pl.plan(full.start) and not pl.done
     assert np.linalg.norm(pl.goal - full.start[:2]) >= 0.5 * pl.cfg.reached
     assert np.linalg.norm(pl.velocity(full.start)[:2]) > 0.3
+
+
+def test_envelope_keeps_the_scan_points_of_occupied_voxels(cave, scan):
+    """Figs. 34-35: the envelope's obstacle points are the scans' own points, one per occupied voxel (on the
+    surface), not voxel centres; every kept point lies in its voxel; the rest are voxel centres (frontier)."""
+    p, pts, hit = scan
+    m = OctoMapper(0.25)
+    m.insert(pts, p, 15.0)
+    assert 0 < len(m.surface) <= int(hit.sum())
+    kept = np.array(list(m.surface.values()))
+    assert np.array_equal(m.keys(kept), np.array(list(m.surface.keys())))  # each kept point lies in its voxel
+    assert np.all(cave.sdf(kept) < 0.05)  # on the surface (the sdf is a lower bound: ~0 there)
+    half = np.array([4.0, 4.0, 2.0])
+    env = envelope_points(m, p.copy(), half, 100000)
+    g, origin = m.grid(p - half, p + half)
+    kk = np.floor((kept - origin) / 0.25).astype(int)
+    inside = np.all((kk >= 0) & (kk < g.shape), axis=1)
+    occ = inside.copy()
+    occ[inside] = g[kk[inside, 0], kk[inside, 1], kk[inside, 2]] == OCCUPIED
+    assert occ.sum() > 50
+    d = np.min(np.linalg.norm(kept[occ][:, None] - env[None], axis=2), axis=1)
+    assert np.all(d < 1e-12)  # every kept point of an occupied voxel in the box is an envelope point
+    is_kept = np.min(np.linalg.norm(env[:, None] - kept[None], axis=2), axis=1) < 1e-12
+    frac = (env[~is_kept] - origin) / 0.25 - 0.5
+    assert np.allclose(frac, np.round(frac))  # the others are voxel centres

@@ -4,9 +4,12 @@
 beam, occupied at a hit; beams at max range only clear space) and rasterises
 the leaves in a box into a (nx, ny, nz) int8 grid (UNKNOWN / FREE / OCCUPIED)
 for the planner (a 2-D slice at flight height) and for the restricted-FOV
-safety envelope (Figs. 33-35): occupied voxel centres plus the centres of
-frontier voxels (free with an unknown 6-neighbour), voxel-downsampled by
-construction, with a free bubble assumed around the start.
+safety envelope (Figs. 33-35). As in the paper, the scans' points are kept,
+down-sampled by the map to one point per voxel (the latest hit in it), and
+the envelope is those points of the occupied voxels (the surface itself, not
+a voxel centre up to 0.22 m behind it) plus the centres of the frontier
+voxels (free with an unknown 6-neighbour), with a free bubble assumed
+around the start.
 """
 
 from __future__ import annotations
@@ -31,12 +34,22 @@ class OctoMapper:
     def __init__(self, res: float = 0.25):
         self.res = float(res)
         self.tree = _octomap().OcTree(self.res)
+        self.surface: dict[int, tuple] = {}  # voxel key -> the latest scan point in it (one point per voxel)
+
+    def keys(self, points: np.ndarray) -> np.ndarray:
+        """One int64 per voxel (floor(x / res), the voxels of OctoMap's keys), for the surface-point table."""
+        k = np.floor(np.asarray(points, float) / self.res).astype(np.int64) + (1 << 20)
+        return (k[:, 0] << 42) | (k[:, 1] << 21) | k[:, 2]
 
     def insert(self, points: np.ndarray, origin: np.ndarray, max_range: float) -> None:
         """Insert a scan with OctoMap's ray casting: free along every beam, occupied at its end unless the
-        beam reached ``max_range`` (OctoMap's maxrange truncation: those ends stay unknown)."""
-        self.tree.insertPointCloud(np.ascontiguousarray(points, float), np.asarray(origin, float),
-                                   maxrange=float(max_range) - 1e-3)
+        beam reached ``max_range`` (OctoMap's maxrange truncation: those ends stay unknown). The hits are
+        kept, one per voxel (the latest)."""
+        points = np.ascontiguousarray(points, float)
+        origin = np.asarray(origin, float)
+        self.tree.insertPointCloud(points, origin, maxrange=float(max_range) - 1e-3)
+        hits = points[np.linalg.norm(points - origin, axis=1) < float(max_range) - 1e-3]
+        self.surface.update(zip(self.keys(hits).tolist(), map(tuple, hits.tolist())))
 
     def free_bubble(self, centre: np.ndarray, radius: float) -> None:
         """Assume the ball around ``centre`` free (Fig. 33: the start of restricted-FOV mapping)."""
@@ -94,19 +107,24 @@ def frontier_mask(grid: np.ndarray) -> np.ndarray:
 
 def envelope_points(mapper: OctoMapper, centre: np.ndarray, half: np.ndarray, count: int,
                     z_range: tuple[float, float] | None = None) -> np.ndarray:
-    """The restricted-FOV safety envelope (Figs. 33-35): centres of occupied and frontier voxels in the box
-    centre +- half, the ``count`` nearest to ``centre`` (padded by repetition). ``z_range`` clips the box."""
+    """The restricted-FOV safety envelope (Figs. 33-35) in the box centre +- half: the kept scan point of each
+    occupied voxel (its centre if none was kept) and the centres of the frontier voxels and of the free voxels
+    on the box's faces; the ``count`` nearest to ``centre`` (padded by repetition). ``z_range`` clips the box."""
     lo, hi = centre - half, centre + half
     if z_range is not None:
         lo[2], hi[2] = max(lo[2], z_range[0]), min(hi[2], z_range[1])
     g, origin = mapper.grid(lo, hi)
-    mask = (g == OCCUPIED) | frontier_mask(g)
+    occ = g == OCCUPIED
+    mask = frontier_mask(g)
     # the box's faces bound what was looked at: unknown beyond them, so free voxels on the faces count too
     face = np.zeros_like(mask)
     face[[0, -1], :, :] = True
     face[:, [0, -1], :] = True
     mask |= face & (g == FREE)
-    pts = (np.argwhere(mask) + 0.5) * mapper.res + origin
+    surf = (np.argwhere(occ) + 0.5) * mapper.res + origin  # occupied voxels: their kept scan point if any
+    kept = [mapper.surface.get(k) for k in mapper.keys(surf).tolist()]
+    surf = np.array([c if q is None else q for c, q in zip(surf.tolist(), kept)]).reshape(-1, 3)
+    pts = np.r_[surf, (np.argwhere(mask) + 0.5) * mapper.res + origin]
     if len(pts) == 0:
         pts = centre[None] + np.array([[half[0], 0, 0]])
     d = np.linalg.norm(pts - centre, axis=1)
