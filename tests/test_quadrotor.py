@@ -323,13 +323,18 @@ def test_verify_quadrotor_flies_resumes_and_rejects_generic_options(tmp_path, ca
 
 def test_planner_blocks_the_bottleneck_where_the_vehicle_got_stuck():
     """Giving a goal up blocks the narrowest path cell ahead (a passage too narrow for the filter's margins, the
-    full cave's stall at two pocket tips): the only route to room B is then closed and the plan fails."""
+    full cave's stall at two pocket tips). When that block cuts off every frontier (the full run that declared
+    67 % "explored"), it is lifted once; stuck there again, the block stays and the plan fails."""
     pl = _narrowing_map()
     p = np.array([5.0, 3.0, 1.5])
     assert pl.plan(p) and pl.goal[0] > 12.0
     pl.give_up(p)
     assert len(pl.blocked) == 1 and 5.5 < pl.blocked[0][0] < 11.0  # in the corridor
-    assert not pl.plan(p)
+    assert pl._plan_window(p, pl.grid, np.zeros(2, int)) is None  # the only route to room B is closed
+    assert pl.plan(p) and pl.goal[0] > 12.0 and not pl.blocked and len(pl.lifted) == 1  # lifted once
+    pl.give_up(p)
+    assert len(pl.blocked) == 1
+    assert not pl.plan(p) and len(pl.blocked) == 1  # the second block at the same place stays
 
 
 def test_max_wall_ends_the_flight_with_metrics():

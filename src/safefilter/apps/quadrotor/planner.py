@@ -18,8 +18,8 @@
   grid, wall voxels inflated) stays open; a goal cell needs
   ``goal_clearance``. A start cell inside the inflated walls is replaced by
   the nearest walkable cell. A failed plan first retries the abandoned goals
-  (each once); the cave counts as explored only after ``patience`` failed
-  plans in a row.
+  (each once), then lifts the blocked bottlenecks (each once); the cave
+  counts as explored only after ``patience`` failed plans in a row.
 * Local plan: a smoothing spline through the path; the look-ahead point
   ``lookahead`` m ahead of the vehicle's closest point on it gives
   V_des = (target - p) / t_lookahead, capped at V_MAX (5 m/s, the paper's cap),
@@ -93,6 +93,7 @@ class Planner:
         self.retried: list = []  # abandoned goals tried once more (abandoned again: for good)
         self.clear = None  # (clearance grid (m), its first cell) of the last plan's window: the speed cap
         self.blocked: list = []  # bottlenecks where the vehicle got stuck: not walkable any more
+        self.lifted: list = []  # blocks lifted once because nothing else could be planned
 
     # ------------------------------------------------------------------ map
 
@@ -155,6 +156,13 @@ class Planner:
         if again:
             self.retried += again
             self.given_up = [q for q in self.given_up if not any(q is a for a in again)]
+            return self.plan(p)
+        # a blocked bottleneck may cut off the rest of the cave (the full run declared 67 % "explored" so): lift
+        # each block once before a failure counts; one set again at the same place stays for good
+        lift = [q for q in self.blocked if not any(np.linalg.norm(q - r) < 1.5 for r in self.lifted)]
+        if lift:
+            self.lifted += lift
+            self.blocked = [q for q in self.blocked if not any(q is a for a in lift)]
             return self.plan(p)
         self.fails += 1
         self.done = self.fails >= c.patience  # nothing reachable, repeatedly: explored
