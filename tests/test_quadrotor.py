@@ -363,11 +363,12 @@ def test_runs_option_selects_runs_and_rejects_unknown_names():
 def test_planner_leaves_the_start_of_a_full_cave_with_the_depth_camera():
     """The full cave's first depth-camera scan: every frontier cluster touches the vehicle (the cone's edges start
     there), so skipping clusters whose best cell is at the vehicle planned nothing and 5 failed plans ended the
-    restricted-FOV run after 1 s; the planner now goes through such a cluster's cells >= reached / 2 away."""
+    restricted-FOV run after 1 s; with ``frontier_at_vehicle`` (the FOV runs' setting) the planner goes through
+    such a cluster's cells >= reached away (not already "reached")."""
     from safefilter.apps.quadrotor.cave import generate as gen
     from safefilter.apps.quadrotor.lidar import Scanner, depth_camera
     from safefilter.apps.quadrotor.mapping import OctoMapper
-    from safefilter.apps.quadrotor.planner import Planner
+    from safefilter.apps.quadrotor.planner import Planner, PlannerConfig
 
     full = gen(0, small=False)
     cam = depth_camera()
@@ -376,12 +377,13 @@ def test_planner_leaves_the_start_of_a_full_cave_with_the_depth_camera():
     m.free_bubble(full.start, 1.2)
     seen = hit | (np.linalg.norm(pts - full.start, axis=1) >= cam.max_range - 1e-6)
     m.insert(pts[seen], full.start, cam.max_range)
-    pl = Planner(m, full.size)
+    lidar_rule = Planner(m, full.size)
+    lidar_rule.refresh(full.start)
+    assert not lidar_rule.plan(full.start)  # the 360-degree lidar's rule: nothing to plan
+    pl = Planner(m, full.size, PlannerConfig(frontier_at_vehicle=True))
     pl.refresh(full.start)
-    whole = np.zeros(2, int)
-    assert pl._plan_window(full.start, pl.grid, whole) is None  # the old rule: nothing to plan
     assert pl.plan(full.start) and not pl.done
-    assert np.linalg.norm(pl.goal - full.start[:2]) >= 0.5 * pl.cfg.reached
+    assert np.linalg.norm(pl.goal - full.start[:2]) >= pl.cfg.reached
     assert np.linalg.norm(pl.velocity(full.start)[:2]) > 0.3
 
 

@@ -72,6 +72,7 @@ class PlannerConfig:
     k_z: float = 1.5
     reached: float = 1.5
     hysteresis: float = 8.0
+    frontier_at_vehicle: bool = False  # depth camera: a cluster touching the vehicle is a goal through its far cells
 
 
 class Planner:
@@ -140,10 +141,13 @@ class Planner:
         g = self.grid
         w0 = np.maximum(self.cell(p[:2] - c.window), 0)
         w1 = np.minimum(self.cell(p[:2] + c.window) + 1, g.shape)
-        # the window, then the whole map; last, clusters whose best cell is at the vehicle, through their cells
-        # >= reached / 2 away (a depth camera's cone edges start at the vehicle: that frontier does not vanish)
-        for w0, w1, near_ok in ((w0, w1, False), (np.zeros(2, int), np.array(g.shape), False),
-                                (np.zeros(2, int), np.array(g.shape), True)):
+        # the window, then the whole map; with a depth camera last clusters whose best cell is at the vehicle,
+        # through their cells >= reached away (the camera cone's edges start at the vehicle: that frontier does
+        # not vanish by itself; with a 360-degree lidar such a frontier is one the sensor cannot see: skipped)
+        tries = [(w0, w1, False), (np.zeros(2, int), np.array(g.shape), False)]
+        if c.frontier_at_vehicle:
+            tries.append((np.zeros(2, int), np.array(g.shape), True))
+        for w0, w1, near_ok in tries:
             sub = g[w0[0]:w1[0], w0[1]:w1[1]]
             res = self._plan_window(p, sub, w0, near_ok)
             if res is not None:
@@ -261,7 +265,7 @@ class Planner:
                                                           np.array(self.given_up)[None], axis=2), axis=1) < 3.0
                 cells = cells[~near_visited]
             if near_ok and len(cells):
-                cells = cells[np.linalg.norm(self.centre(cells + w0) - p[:2], axis=1) >= 0.5 * c.reached]
+                cells = cells[np.linalg.norm(self.centre(cells + w0) - p[:2], axis=1) >= c.reached]
             if len(cells) == 0:
                 continue
             cl = clear[cells[:, 0], cells[:, 1]]

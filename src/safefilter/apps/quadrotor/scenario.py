@@ -11,7 +11,7 @@ the goal is reached. Perfect state estimation (as in the paper).
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
@@ -109,7 +109,7 @@ def run(cfg: RunConfig = RunConfig(), progress: bool = True, snapshot_times=()) 
     mapper = OctoMapper(0.25)
     if cfg.fov:
         mapper.free_bubble(cave.start, cfg.bubble)
-    planner = Planner(mapper, cave.size, cfg.planner)
+    planner = Planner(mapper, cave.size, replace(cfg.planner, frontier_at_vehicle=True) if cfg.fov else cfg.planner)
     q = cfg.quad
     s = hover(cave.start)
     dt = 1.0 / cfg.control_rate
