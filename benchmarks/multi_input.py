@@ -56,6 +56,24 @@ def di_filter(qp: str, **kw) -> sf.ImplicitFilter:
                              check_backup_set=False, **kw)
 
 
+SPHERES = ((0.6, 0.3, 0.0), (-0.5, -0.6, 0.4))
+
+
+def pm3_filter(qp: str, **kw) -> sf.ImplicitFilter:
+    """3-input double integrator (6 states) in the box |p_i| <= 1.5, |v_i| <= 1 with two spheres (r = 0.3)."""
+    s = double_integrator(3)
+    lo, hi = np.r_[-1.5 * np.ones(3), -np.ones(3)], np.r_[1.5 * np.ones(3), np.ones(3)]
+
+    def h(x):
+        obs = [jnp.sum((x[:3] - jnp.array(c)) ** 2) - 0.09 for c in SPHERES]
+        return jnp.concatenate([x - lo, hi - x, jnp.stack(obs)])
+
+    backup = sf.saturate(lambda x: -3.0 * x[3:], s)
+    bset = sf.FunctionSet(lambda x: jnp.array([0.02 - jnp.sum(x[3:] ** 2)]), 6, bounds=(lo, hi))
+    return sf.ImplicitFilter(s, sf.FunctionSet(h, 6, bounds=(lo, hi)), backup, bset, 1.0, 0.01, qp=qp,
+                             check_backup_set=False, **kw)
+
+
 def chain_filter(qp: str, **kw) -> sf.ImplicitFilter:
     k = 6
     s = double_integrator(k, with_time=True)
@@ -106,6 +124,7 @@ def main() -> None:
     ap.add_argument("--qp", nargs="+", default=["daqp", "qpax", "active_set"])
     ap.add_argument("--no-batch", action="store_true")
     ap.add_argument("--batch-trials", type=int, default=256)
+    ap.add_argument("--systems", nargs="+", default=["di", "pm3", "chain"], help="di, pm3, chain")
     a = ap.parse_args()
     qps = [q for q in a.qp if q in sf.qp.BACKENDS]
     rng = np.random.default_rng(0)
@@ -118,16 +137,21 @@ def main() -> None:
     X6 = np.c_[rng.uniform(-0.8, 0.8, (2000, 12)), rng.uniform(0, 5, 2000)]
     U6 = rng.uniform(-1, 1, (2000, 6))
     batch = {}
-    for qp in qps:
-        f2 = di_filter(qp)
-        rows.append(("2-input integrator", qp + ("" if f2.working_set is None else f" (working set {f2.working_set})"),
-                     measure(f2, X2, U2, a.calls)))
-        if f2.step is not None and not a.no_batch:
-            batch[qp] = batch_rate(f2, X2, trials=a.batch_trials)
-        f6 = chain_filter(qp)
-        rows.append((f"13-state chain ({f6.num_constraint_rows} rows)",
-                     qp + ("" if f6.working_set is None else f" (working set {f6.working_set})"),
-                     measure(f6, X6, U6, a.calls)))
+    X3 = np.c_[rng.uniform(-1.3, 1.3, (2000, 3)), rng.uniform(-0.8, 0.8, (2000, 3))]
+    U3 = rng.uniform(-1, 1, (2000, 3))
+    systems = {"di": ("2-input integrator", di_filter, X2, U2), "pm3": ("3-input integrator", pm3_filter, X3, U3),
+               "chain": ("13-state chain", chain_filter, X6, U6)}
+    for key in a.systems:
+        name, make, X, U = systems[key]
+        for qp in qps:
+            if key == "chain" and qp == "enumerate":
+                continue  # 6 inputs: enumeration would be the active-set solve
+            f = make(qp)
+            label = name + (f" ({f.num_constraint_rows} rows)" if key == "chain" else "")
+            rows.append((label, qp + ("" if f.working_set is None else f" (working set {f.working_set})"),
+                         measure(f, X, U, a.calls)))
+            if key in ("di", "pm3") and f.step is not None and not a.no_batch:
+                batch[(name, qp)] = (batch_rate(f, X, trials=a.batch_trials), sf.sim.batch_mode(f))
     print(f"Multi-input implicit filters, one core; {platform.machine()}, JAX {jax.__version__}; median of "
           f"{a.calls} calls; command: `taskset -c 0 .venv/bin/python benchmarks/multi_input.py`\n")
     print("| system | QP | median us | kHz | fallback % | mean abs(u - u_des) | max working set | mean QP rounds "
@@ -142,8 +166,8 @@ def main() -> None:
     print(f"\nRatio to the pendulum call of this run ({base:.1f} us): "
           + "; ".join(f"{s} {q}: {r['us'] / base:.1f}x" for s, q, r in rows[1:]))
     if batch:
-        print(f"\nBatched (simulate_batch, vmap over {a.batch_trials} closed loops x 50 steps), 2-input integrator: "
-              + "; ".join(f"{q}: {v:,.0f} steps/s" for q, v in batch.items()))
+        print(f"\nBatched (simulate_batch over {a.batch_trials} closed loops x 50 steps; sim.batch_mode): "
+              + "; ".join(f"{n} {q} ({mode}): {v:,.0f} steps/s" for (n, q), (v, mode) in batch.items()))
 
 
 if __name__ == "__main__":

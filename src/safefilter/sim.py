@@ -318,7 +318,8 @@ def batch_mode(filt) -> str:
     the 2-input integrator with the in-JAX active-set QP, 64 trials ran 2.5k
     steps/s vmapped and 19k steps/s mapped (benchmarks/multi_input.py). So on
     the CPU, filters with an iterative in-JAX QP are mapped; everything else
-    (one-input folds, blending, other devices) is vmapped.
+    (one-input folds, the fixed-cost KKT enumeration of m = 2, 3, blending,
+    other devices) is vmapped.
 
     Args:
         filt (Any): A safefilter filter.
@@ -326,7 +327,8 @@ def batch_mode(filt) -> str:
     Returns:
         ``'map'`` or ``'vmap'``.
     """
-    iterative = getattr(filt, "qp", None) is not None and not getattr(filt, "_fold", False)
+    qp = getattr(filt, "qp", None)
+    iterative = qp is not None and not getattr(filt, "_fold", False) and not getattr(qp, "fixed_cost", False)
     return "map" if iterative and jax.default_backend() == "cpu" else "vmap"
 
 

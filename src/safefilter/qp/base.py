@@ -7,6 +7,7 @@ import numpy as np
 
 from .active_set import active_set_solve
 from .core import QPBackend, QPResult, QPStatus
+from .enumerate import MAX_DIM, enumeration_solve
 from .interval import interval_solve
 
 _INF = 1e30  # stands for +inf in host solver bounds
@@ -134,6 +135,7 @@ class IntervalBackend(QPBackend):
 
     name = "interval"
     in_jax = True
+    fixed_cost = True
 
     def solve(self, H, c, A, l, lb, ub) -> QPResult:
         if H.shape != (1, 1):
@@ -161,16 +163,47 @@ class ActiveSetBackend(QPBackend):
         return QPResult(*self.solve_full(H, c, A, l, lb, ub, warm)[:3])
 
 
-BACKENDS = {"interval": IntervalBackend, "active_set": ActiveSetBackend, "daqp": DaqpBackend, "qpax": QpaxBackend,
+class EnumerationBackend(QPBackend):
+    """Exact KKT enumeration in JAX for d <= 3 variables at a fixed cost (vmaps well); see enumerate.py.
+
+    ``k`` rows join each round's row set (the most violated at the last answer), at most ``rounds``
+    rounds; every row is checked at the answer (SOLVED only if all are met). QPs of more than 3
+    variables (the relaxed QP of a 3-input filter) go to the active-set solver.
+    """
+
+    name = "enumerate"
+    in_jax = True
+    fixed_cost = True
+
+    def __init__(self, k: int | None = None, rounds: int = 4, max_iter: int | None = None):
+        if k is not None and (isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1):
+            raise ValueError(f"k must be a positive number of rows or None, got {k!r}")
+        if isinstance(rounds, bool) or not isinstance(rounds, (int, np.integer)) or rounds < 1:
+            raise ValueError(f"rounds must be a positive integer, got {rounds!r}")
+        self.k, self.rounds, self.max_iter = k, int(rounds), max_iter
+
+    def rows_per_round(self, d: int) -> int:
+        """k, by default 16 rows for d <= 2 and 10 for d = 3 (C(r, 3) candidates grow fast)."""
+        return self.k if self.k is not None else (16 if d <= 2 else 10)
+
+    def solve(self, H, c, A, l, lb, ub) -> QPResult:
+        d = H.shape[0]
+        if d > MAX_DIM:
+            return QPResult(*active_set_solve(H, c, A, l, lb, ub, max_iter=self.max_iter)[:3])
+        return enumeration_solve(H, c, A, l, lb, ub, k=self.rows_per_round(d), rounds=self.rounds)[0]
+
+
+BACKENDS = {"interval": IntervalBackend, "active_set": ActiveSetBackend, "enumerate": EnumerationBackend, "daqp": DaqpBackend, "qpax": QpaxBackend,
             "quadprog": QuadprogBackend}
 
 
 def get_backend(qp, m: int) -> QPBackend:
-    """Resolve a backend name ('auto' picks interval for m == 1, active_set otherwise) or instance.
+    """Resolve a backend name or instance: 'auto' picks interval for m == 1, enumerate for m = 2, 3
+    (exact, fixed cost), active_set otherwise.
 
     Args:
-        qp (str | QPBackend): 'auto', a name in ``BACKENDS`` ('interval', 'active_set', 'daqp', 'qpax',
-            'quadprog') or a QPBackend instance (used as is).
+        qp (str | QPBackend): 'auto', a name in ``BACKENDS`` ('interval', 'active_set', 'enumerate', 'daqp',
+            'qpax', 'quadprog') or a QPBackend instance (used as is).
         m: The QP's number of decision variables.
 
     Returns:
@@ -182,7 +215,7 @@ def get_backend(qp, m: int) -> QPBackend:
     if isinstance(qp, QPBackend):
         backend = qp
     else:
-        name = ("interval" if m == 1 else "active_set") if qp == "auto" else qp
+        name = ("interval" if m == 1 else "enumerate" if m <= MAX_DIM else "active_set") if qp == "auto" else qp
         if name not in BACKENDS:
             raise ValueError(f"unknown QP backend {qp!r}; choose 'auto' or one of {sorted(BACKENDS)}")
         backend = BACKENDS[name]()
