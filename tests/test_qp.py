@@ -222,7 +222,8 @@ def test_interval_matches_quadprog(oracle_solutions, m, p):
 
 def test_auto_backend_choice():
     assert get_backend("auto", 1).name == "interval"
-    assert get_backend("auto", 3).name == "active_set"
+    assert get_backend("auto", 3).name == "enumerate"
+    assert get_backend("auto", 6).name == "active_set"
     with pytest.raises(ValueError, match="one decision variable"):
         get_backend("interval", 2)
     with pytest.raises(ValueError, match="unknown QP backend"):

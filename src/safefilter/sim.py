@@ -316,10 +316,12 @@ def batch_mode(filt) -> str:
     Under vmap a QP's data-dependent loop runs for every trial until the
     slowest is done, and on XLA CPU the batched loop does not vectorise: for
     the 2-input integrator with the in-JAX active-set QP, 64 trials ran 2.5k
-    steps/s vmapped and 19k steps/s mapped (benchmarks/multi_input.py). So on
-    the CPU, filters with an iterative in-JAX QP are mapped; everything else
-    (one-input folds, the fixed-cost KKT enumeration of m = 2, 3, blending,
-    other devices) is vmapped.
+    steps/s vmapped and 19k steps/s mapped (benchmarks/multi_input.py). The
+    fixed-cost KKT enumeration (qp/enumerate.py, m = 2, 3) has no such loop,
+    yet on XLA CPU it too ran far slower vmapped: its enumeration of 22 rows
+    took 47 us per problem vmapped over 256 and 2.7 us mapped (loaded core).
+    So on the CPU every multi-input QP filter is mapped; everything else
+    (one-input folds, blending, other devices) is vmapped.
 
     Args:
         filt (Any): A safefilter filter.
@@ -328,7 +330,7 @@ def batch_mode(filt) -> str:
         ``'map'`` or ``'vmap'``.
     """
     qp = getattr(filt, "qp", None)
-    iterative = qp is not None and not getattr(filt, "_fold", False) and not getattr(qp, "fixed_cost", False)
+    iterative = qp is not None and not getattr(filt, "_fold", False)
     return "map" if iterative and jax.default_backend() == "cpu" else "vmap"
 
 

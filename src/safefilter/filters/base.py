@@ -420,8 +420,7 @@ class QPFilter(CompiledFilter):
         # the box-clipped target is the exact answer whenever it meets every row: no solve then (for one
         # state; under vmap lax.cond runs both branches and selects)
         if self.working_set is None:
-            sol = jax.lax.cond(prep.z_box_ok, lambda: box,
-                               lambda: _as_result(self.qp.solve(asm.H, asm.c, asm.A, asm.l, asm.lb, asm.ub)))
+            sol = jax.lax.cond(prep.z_box_ok, lambda: box, lambda: _as_result(_solve(self.qp, prep)))
             rows = prep
         else:
             grow = lambda: solve_on_working_set(self.qp, prep, self.working_set, self.working_set_rounds,  # noqa
@@ -480,6 +479,15 @@ class QPFilter(CompiledFilter):
             return QPResult(np.asarray(sol.u, dtype=np.float64).reshape(c.shape), sol.status, sol.iterations)
         except Exception:
             return QPResult(np.zeros(c.shape), QPStatus.FAILED, 0)
+
+
+def _solve(qp, prep: Prepared) -> QPResult:
+    """The full QP by an in-JAX backend: on the unit rows of ``prep`` when the backend takes them (``solve_unit``:
+    no second scaling pass or data check), else on the assembled rows."""
+    asm = prep.asm
+    if hasattr(qp, "solve_unit"):
+        return qp.solve_unit(asm.H, asm.c, prep.A_unit, prep.l_unit, asm.lb, asm.ub, prep.finite)
+    return qp.solve(asm.H, asm.c, asm.A, asm.l, asm.lb, asm.ub)
 
 
 def _as_result(sol: QPResult) -> QPResult:

@@ -175,7 +175,7 @@ class EnumerationBackend(QPBackend):
     in_jax = True
     fixed_cost = True
 
-    def __init__(self, k: int | None = None, rounds: int = 4, max_iter: int | None = None):
+    def __init__(self, k: int | None = None, rounds: int = 8, max_iter: int | None = None):
         if k is not None and (isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1):
             raise ValueError(f"k must be a positive number of rows or None, got {k!r}")
         if isinstance(rounds, bool) or not isinstance(rounds, (int, np.integer)) or rounds < 1:
@@ -185,6 +185,17 @@ class EnumerationBackend(QPBackend):
     def rows_per_round(self, d: int) -> int:
         """k, by default 16 rows for d <= 2 and 10 for d = 3 (C(r, 3) candidates grow fast)."""
         return self.k if self.k is not None else (16 if d <= 2 else 10)
+
+    def solve_unit(self, H, c, A_unit, l_unit, lb, ub, checked) -> QPResult:
+        """``solve`` on rows already scaled to unit norm, with the data checked by the caller (``checked``:
+        everything finite; filters/base.prepare computes both): saves passes over the rows."""
+        d = H.shape[0]
+        if d > MAX_DIM:
+            return self.solve(H, c, A_unit, l_unit, lb, ub)
+        hd = jnp.diagonal(H)
+        ok = checked & jnp.all(jnp.isfinite(c)) & jnp.all(hd > 0) & jnp.all(jnp.isfinite(hd))
+        return enumeration_solve(H, c, A_unit, l_unit, lb, ub, k=self.rows_per_round(d), rounds=self.rounds,
+                                 checked=ok)[0]
 
     def solve(self, H, c, A, l, lb, ub) -> QPResult:
         d = H.shape[0]

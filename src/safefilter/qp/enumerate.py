@@ -158,7 +158,7 @@ def _block_argmax(v: Array, k: int) -> Array:
 
 
 def enumeration_solve(H: Array, c: Array, A: Array, l: Array, lb: Array, ub: Array, *, k: int = 16,
-                      rounds: int = 4) -> tuple[QPResult, Array]:
+                      rounds: int = 8, checked: Array | None = None) -> tuple[QPResult, Array]:
     """Solve the QP exactly for d <= 3 by KKT enumeration on rounds of the most violated rows (module docstring).
 
     Args:
@@ -168,8 +168,10 @@ def enumeration_solve(H: Array, c: Array, A: Array, l: Array, lb: Array, ub: Arr
         l (Array): (p,); -inf: no bound.
         lb (Array): (d,) lower bounds (may be -inf).
         ub (Array): (d,) upper bounds (may be +inf).
-        k: Rows added per round (the most violated at the last answer).
+        k: Rows added per round (the most violated at the last answer, see _block_argmax).
         rounds: Most solves (each on the last answer's support and the k rows it violates most).
+        checked (Array | None): True when the caller has checked the data (H diagonal > 0, everything
+            finite; filters/base.prepare does): the check here is then skipped. Default None: checked here.
 
     Returns:
         tuple: QPResult (z, status, solves done) and the rows in the last solve's support ((d,) indices
@@ -179,19 +181,20 @@ def enumeration_solve(H: Array, c: Array, A: Array, l: Array, lb: Array, ub: Arr
     if d > MAX_DIM:
         raise ValueError(f"KKT enumeration solves QPs of at most {MAX_DIM} variables, this one has {d}")
     k = max(1, min(int(k), p))
-    ok = _data_ok(H, c, A, l, lb, ub)
+    ok = _data_ok(H, c, A, l, lb, ub) if checked is None else checked
     h = jnp.where(ok, jnp.diagonal(H), 1.0)
     c, A = jnp.where(ok, c, 0.0), jnp.where(ok, A, 0.0)
     l = jnp.where(ok, l, -1.0)
     lb, ub = jnp.where(ok, lb, -1.0), jnp.where(ok, ub, 1.0)
     t, hs = -c / h, jnp.sqrt(h)
-    # rows in y-space, unit norm (rows ~ 0 unscaled); beta = (l - a t) / |a / sqrt h|
-    My = A / hs[None, :]
-    nrm = jnp.sqrt(jnp.sum(My * My, axis=1))
+    # rows in y-space, unit norm (rows ~ 0 unscaled), as columns (d of (p,): row-wise sums over a tiny last
+    # axis are slow on XLA CPU); beta = (l - a t) / |a / sqrt h|
+    cols = [A[:, j] / hs[j] for j in range(d)]
+    nrm = jnp.sqrt(sum(cj * cj for cj in cols))
     sc = jnp.where(nrm > 1e-12, nrm, 1.0)
     live_row = jnp.isfinite(l)  # l = -inf: no bound, a zero row with beta = -1 (always met)
-    My = jnp.where(live_row[:, None], My / sc[:, None], 0.0)
-    beta = jnp.where(live_row, (l - jnp.sum(A * t, axis=1)) / sc, -1.0)
+    cols = [jnp.where(live_row, cj / sc, 0.0) for cj in cols]
+    beta = jnp.where(live_row, (l - sum(A[:, j] * t[j] for j in range(d))) / sc, -1.0)
     blo, bhi = hs * (lb - t), hs * (ub - t)  # bounds in y: blo <= y <= bhi
     eye = jnp.eye(d)
     M_box = jnp.concatenate([eye, -eye])
@@ -201,17 +204,15 @@ def enumeration_solve(H: Array, c: Array, A: Array, l: Array, lb: Array, ub: Arr
     b_box = jnp.where(box_live, b_box, -1.0)
     tol = ROW_TOL * (1.0 + jnp.abs(beta))
 
-    def viol(y):
-        return beta - jnp.sum(My * y, axis=1)
+    def viol(y):  # beta - M y over every row, less the tolerance (> 0: violated)
+        return beta - sum(cj * y[j] for j, cj in enumerate(cols)) - tol
 
-    def solve(support, y):
-        """One round: the support's rows, the k most violated at y, every bound."""
-        v = viol(y)
-        top = _block_argmax(v, k)
-        idx = jnp.concatenate([support, top])
+    def solve(support, v):
+        """One round: the support's rows, the k most violated (residuals v at the last answer), every bound."""
+        idx = jnp.concatenate([support, _block_argmax(v, k)])
         live = idx >= 0
         safe = jnp.where(live, idx, 0)
-        Mw = jnp.concatenate([jnp.where(live[:, None], My[safe], 0.0), M_box])
+        Mw = jnp.concatenate([jnp.stack([jnp.where(live, cj[safe], 0.0) for cj in cols], -1), M_box])
         bw = jnp.concatenate([jnp.where(live, beta[safe], -1.0), b_box])
         y_new, found, feasible, sup = enumerate_kkt(Mw, bw)
         in_rows = (sup >= 0) & (sup < idx.shape[0])
@@ -219,22 +220,24 @@ def enumeration_solve(H: Array, c: Array, A: Array, l: Array, lb: Array, ub: Arr
         return new_support, y_new, found, feasible
 
     y0 = jnp.clip(jnp.zeros(d), blo, bhi)
-    support0 = jnp.full((d,), -1, jnp.int32)
-    # state: support, y, done (met every row), status (-1 running), solves
-    init = (support0, y0, jnp.all(viol(y0) <= tol), jnp.int32(-1), jnp.int32(0))
+    v0 = viol(y0)
+    # state: support, y, residuals at y, done (y meets every row), status (-1 running), solves
+    init = (jnp.full((d,), -1, jnp.int32), y0, v0, jnp.max(v0) <= 0.0, jnp.int32(-1), jnp.int32(0))
 
     def body(_, st):
-        support, y, done, status, n = st
+        support, y, v, done, status, n = st
 
         def run():
-            sup, y_new, found, feasible = solve(support, y)
-            met = found & jnp.all(viol(y_new) <= tol)
+            sup, y_new, found, feasible = solve(support, v)
+            v_new = viol(y_new)
+            met = found & (jnp.max(v_new) <= 0.0)
             st_new = jnp.where(~feasible, QPStatus.INFEASIBLE, jnp.where(found, -1, QPStatus.FAILED))
-            return sup, jnp.where(found, y_new, y), met, st_new.astype(jnp.int32), n + 1
+            return (sup, jnp.where(found, y_new, y), jnp.where(found, v_new, v), met, st_new.astype(jnp.int32),
+                    n + 1)
 
         return jax.lax.cond(done | (status >= 0), lambda: st, run)
 
-    support, y, done, status, n = jax.lax.fori_loop(0, int(rounds), body, init)
+    support, y, v, done, status, n = jax.lax.fori_loop(0, int(rounds), body, init)
     status = jnp.where(~ok, QPStatus.FAILED,
                        jnp.where(done, QPStatus.SOLVED, jnp.where(status >= 0, status, QPStatus.FAILED)))
     z = jnp.clip(t + y / hs, lb, ub)

@@ -1,0 +1,224 @@
+"""The fixed-cost KKT-enumeration QP for m = 2, 3 (qp/enumerate.py, issue #12): against quadprog and DAQP
+on random, degenerate and filter-sized problems, KKT residuals, infeasibility, the row a first round misses,
+non-convergence and faults, and inside the implicit filter (closed loops against DAQP on the full rows,
+``filt.step``, ``simulate_batch``)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from test_active_set import KINDS, diag_qp, kkt
+from test_qp import infeasible_qp
+
+import safefilter as sf
+from safefilter.qp import QPResult, QPStatus, get_backend
+from safefilter.qp.base import EnumerationBackend
+from safefilter.qp.enumerate import enumeration_solve
+
+AGREE_TOL = 1e-7  # |z - z_oracle|_inf (issue #12 asks 1e-6)
+KKT_TOL = 1e-8
+
+
+def _solver(k=None, rounds=8):
+    be = EnumerationBackend(k=k, rounds=rounds)
+    return jax.jit(be.solve)
+
+
+def _jnp(prob):
+    return tuple(jnp.asarray(a, jnp.float64) for a in prob)
+
+
+@pytest.mark.parametrize("d", (2, 3))
+def test_agrees_with_quadprog_and_daqp_and_meets_kkt(d):
+    """Random, far, duplicate, parallel-to-bounds and overfull (> d active) problems, 5..1000 rows."""
+    qp, dq = get_backend("quadprog", d), get_backend("daqp", d)
+    solve = _solver()
+    n = 0
+    for p in (5, 60, 1000):
+        rng = np.random.default_rng(10 * d + p)
+        for kind in KINDS:
+            for _ in range(4 if p < 1000 else 2):
+                prob, known = diag_qp(rng, d, p, kind)
+                a, b = qp.solve(*prob), dq.solve(*prob)
+                res = solve(*_jnp(prob))
+                who = (d, p, kind)
+                assert a.status == QPStatus.SOLVED and int(res.status) == QPStatus.SOLVED, who
+                z = np.asarray(res.u)
+                np.testing.assert_allclose(z, a.u, atol=AGREE_TOL, rtol=0, err_msg=str(who))
+                if b.status == QPStatus.SOLVED:
+                    np.testing.assert_allclose(z, b.u, atol=AGREE_TOL, rtol=0, err_msg=str(who))
+                if known is not None:
+                    np.testing.assert_allclose(z, known, atol=AGREE_TOL, rtol=0, err_msg=str(who))
+                assert max(kkt(prob, z).values()) <= KKT_TOL, who
+                n += 1
+    assert n == 2 * len(KINDS) * 4 + len(KINDS) * 2
+
+
+def test_infeasible_is_certified_never_solved():
+    rng = np.random.default_rng(77)
+    solve = _solver()
+    n_inf = 0
+    for d in (2, 3):
+        for p in (20,):
+            for kind in ("farkas", "box", "farkas"):
+                H, c, A, l, lb, ub = infeasible_qp(rng, d, p, kind)
+                res = solve(*_jnp((np.diag(np.diag(H)), c, A, l, lb, ub)))
+                assert int(res.status) in (QPStatus.INFEASIBLE, QPStatus.FAILED), (d, p, kind)
+                assert np.all(np.isfinite(np.asarray(res.u)))
+                n_inf += int(res.status) == QPStatus.INFEASIBLE
+    e = np.eye(2)  # contradictory rows, a zero row with l > 0, an empty box
+    for A, l, lb, ub in [(np.array([[1.0, 1.0], [-1.0, -1.0]]), np.array([1.0, 0.0]), -2 * np.ones(2), 2 * np.ones(2)),
+                         (np.zeros((1, 2)), np.ones(1), -np.ones(2), np.ones(2)),
+                         (np.ones((1, 2)), np.zeros(1), np.ones(2), -np.ones(2))]:
+        assert int(solve(*_jnp((e, np.zeros(2), A, l, lb, ub))).status) == QPStatus.INFEASIBLE
+        n_inf += 1
+    assert n_inf >= 7
+
+
+def test_growth_finds_the_row_the_first_round_misses():
+    """Target 0; the first round (k = 1) sees only the most violated row z1 >= 2, whose answer (2, 0) violates
+    z1 + z2 >= 2.5: the next round adds it and the answer (2, 0.5) meets every row, both rows active; with
+    one round the answer is FAILED (never SOLVED while a row is violated)."""
+    prob = (np.eye(2), np.zeros(2), np.array([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0], [1.0, -1.0]]),
+            np.array([2.0, -1.0, 2.5, -5.0]), -3 * np.ones(2), 3 * np.ones(2))
+    ref = get_backend("quadprog", 2).solve(*prob).u
+    np.testing.assert_allclose(ref, [2.0, 0.5], atol=1e-12)
+    sol, support = jax.jit(lambda *a: enumeration_solve(*a, k=1, rounds=4))(*_jnp(prob))
+    assert int(sol.status) == QPStatus.SOLVED and int(sol.iterations) == 2
+    np.testing.assert_allclose(np.asarray(sol.u), ref, atol=1e-12)
+    assert sorted(int(i) for i in support if i >= 0) == [0, 2]
+    short = jax.jit(lambda *a: enumeration_solve(*a, k=1, rounds=1)[0])(*_jnp(prob))
+    assert int(short.status) == QPStatus.FAILED and np.all(np.isfinite(np.asarray(short.u)))
+
+
+def test_bad_data_fail_without_nan_and_neighbours_unaffected():
+    rng = np.random.default_rng(3)
+    prob, _ = diag_qp(rng, 3, 10, "active")
+    H, c, A, l, lb, ub = prob
+    batch = jax.jit(jax.vmap(EnumerationBackend().solve))
+    for where in ("row", "l", "c", "H"):
+        H2, c2, A2, l2 = H.copy(), c.copy(), A.copy(), l.copy()
+        {"row": lambda: A2.__setitem__((4, 1), np.nan), "l": lambda: l2.__setitem__(2, np.nan),
+         "c": lambda: c2.__setitem__(0, np.inf), "H": lambda: H2.__setitem__((0, 1), 0.5)}[where]()
+        res = batch(*(jnp.stack([jnp.asarray(u), jnp.asarray(v)]) for u, v in zip((H2, c2, A2, l2, lb, ub), prob)))
+        assert int(res.status[0]) == QPStatus.FAILED and int(res.status[1]) == QPStatus.SOLVED, where
+        assert np.all(np.isfinite(np.asarray(res.u)))
+
+
+def test_backend_choice_and_options():
+    assert get_backend("auto", 2).name == get_backend("auto", 3).name == "enumerate"
+    assert get_backend("auto", 4).name == "active_set"
+    be = get_backend("enumerate", 3)
+    assert be.in_jax and be.fixed_cost and be.rows_per_round(2) == 16 and be.rows_per_round(3) == 10
+    for bad in (dict(k=0), dict(k=2.5), dict(rounds=0), dict(rounds=True)):
+        with pytest.raises(ValueError):
+            EnumerationBackend(**bad)
+    with pytest.raises(ValueError, match="at most 3"):
+        enumeration_solve(*_jnp(diag_qp(np.random.default_rng(0), 4, 5, "active")[0]))
+    rng = np.random.default_rng(8)  # more than 3 variables (a 3-input filter's relaxed QP): the active-set solve
+    prob, _ = diag_qp(rng, 4, 20, "far")
+    np.testing.assert_allclose(np.asarray(jax.jit(be.solve)(*_jnp(prob)).u),
+                               get_backend("quadprog", 4).solve(*prob).u, atol=AGREE_TOL)
+
+
+# ---------------------------------------------------------------------------
+# inside the implicit filter
+# ---------------------------------------------------------------------------
+def _integrator(k):
+    return sf.ControlAffine(lambda x: jnp.concatenate([x[k:], jnp.zeros(k)]),
+                            lambda x: jnp.concatenate([jnp.zeros((k, k)), jnp.eye(k)]), -np.ones(k), np.ones(k),
+                            n=2 * k)
+
+
+CENTRES = {2: ((0.8, 0.2), (-0.5, -0.9)), 3: ((0.6, 0.3, 0.0), (-0.5, -0.6, 0.4))}
+
+
+def _h(k, fault: bool = False):
+    """Box |p_i| <= 1.5, |v_i| <= 1 and two round obstacles; with ``fault``, NaN beyond p_1 = 1.4 (injection)."""
+    lo = np.r_[-1.5 * np.ones(k), -np.ones(k)]
+
+    def h(x):
+        obs = [jnp.sum((x[:k] - jnp.array(c)) ** 2) - 0.09 for c in CENTRES[k]]
+        out = jnp.concatenate([x - lo, -lo - x, jnp.stack(obs)])
+        return jnp.where(x[0] > 1.4, jnp.nan, out) if fault else out
+
+    return h
+
+
+def _filter(k, qp, **kw):
+    """k-input double integrator in a box with two round obstacles (the NaN faults come from the tests)."""
+    s = _integrator(k)
+    lo = np.r_[-1.5 * np.ones(k), -np.ones(k)]
+    backup = sf.saturate(lambda x: -3.0 * x[k:], s)
+    bset = sf.FunctionSet(lambda x: jnp.array([0.02 - jnp.sum(x[k:] ** 2)]), 2 * k, bounds=(lo, -lo))
+    safety = sf.FunctionSet(_h(k, fault=k == 2), 2 * k, bounds=(lo, -lo))
+    return sf.ImplicitFilter(s, safety, backup, bset, 1.0, 0.02, qp=qp, epsilon=1e-3, check_backup_set=False, **kw)
+
+
+@pytest.fixture(scope="module")
+def pairs():
+    """{k: (enumeration filter (the default), DAQP filter on the full rows)} for k = 2, 3 inputs (k = 2 with
+    the NaN region of _h)."""
+    return {k: (_filter(k, "auto"), _filter(k, "daqp")) for k in (2, 3)}
+
+
+@pytest.mark.parametrize("k", (2, 3))
+def test_filter_agrees_with_daqp_on_random_states_and_along_closed_loops(pairs, k):
+    """The default (enumeration) filter returns DAQP's answer on every row of (21), to 1e-6, with its status:
+    at random states and at every step of closed loops under adversarial commands."""
+    fe, fd = pairs[k]
+    assert fe.qp.name == "enumerate" and fe.step is not None and fd.step is None
+    rng = np.random.default_rng(k)
+    solved = [0, 0]
+
+    def compare(x, ud):
+        u1, i1 = fe(x, ud)
+        u2, i2 = fd(x, ud)
+        assert int(i1.status) == int(i2.status), (x, ud, i1.status_name, i2.status_name)
+        np.testing.assert_allclose(u1, u2, atol=1e-6)
+        solved[0] += int(i1.status) == 0 and int(i1.qp_iterations) > 0
+        return u1
+
+    for _ in range(60):
+        compare(np.r_[rng.uniform(-1.2, 1.2, k), rng.uniform(-0.7, 0.7, k)], rng.uniform(-1, 1, k))
+    for sign in (1.0, -1.0):  # closed loops: hold +-max on every input, the filter's u applied (Euler, dt = 0.02)
+        x = np.r_[np.full(k, -0.4 * sign), np.zeros(k)]
+        for _ in range(40):
+            u = compare(x, np.full(k, sign))
+            x = x + 0.02 * np.r_[x[k:], u]
+            solved[1] += 1
+    assert solved[0] >= 15  # the QP really ran, with an active row
+
+
+def test_nan_rows_and_lying_or_stuck_solvers_fall_back_with_status(pairs):
+    """NaN in the rows -> FALLBACK_NONFINITE; a solver that lies (SOLVED, wrong answer) or does not converge
+    (too few rounds) -> FALLBACK_SOLVER with the backup input; never an unchecked answer."""
+    fe, _ = pairs[2]
+    u, info = fe(np.array([1.45, 0.0, 0.1, 0.0]), np.array([1.0, 1.0]))
+    assert info.status == sf.FilterStatus.FALLBACK_NONFINITE and np.all(np.isfinite(u))
+    u, info = fe(np.array([1.2, 0.0, 0.6, 0.0]), np.array([1.0, 0.0]))  # the rollout enters the NaN region
+    assert info.status == sf.FilterStatus.FALLBACK_NONFINITE and np.all(np.isfinite(u))
+
+    class Liar(EnumerationBackend):  # "SOLVED" with the box-clipped target, which the QP runs only when it violates a row
+        def solve_unit(self, H, c, A, l, lb, ub, checked):
+            return QPResult(jnp.clip(-c, lb, ub), jnp.int32(QPStatus.SOLVED), jnp.int32(1))
+
+    liar, stuck = _filter(2, Liar()), _filter(2, EnumerationBackend(k=1, rounds=1))
+    rng = np.random.default_rng(5)
+    caught = {"liar": 0, "stuck": 0}
+    for _ in range(40):
+        x, ud = np.r_[rng.uniform(-1.1, 1.1, 2), rng.uniform(-0.7, 0.7, 2)], rng.uniform(-1, 1, 2)
+        u_ref, i_ref = fe(x, ud)
+        if int(i_ref.qp_iterations) == 0:  # u_des meets every row: no solve, nothing to inject
+            continue
+        for name, f in (("liar", liar), ("stuck", stuck)):
+            u, info = f(x, ud)
+            if info.status == sf.FilterStatus.OK:  # only a verified answer: the exact one
+                np.testing.assert_allclose(u, u_ref, atol=1e-6)
+                assert name == "stuck" and i_ref.status == sf.FilterStatus.OK
+            else:
+                np.testing.assert_allclose(u, info.u_backup, atol=1e-12)
+                if i_ref.status == sf.FilterStatus.OK:
+                    assert info.status == sf.FilterStatus.FALLBACK_SOLVER, name
+                    caught[name] += 1
+    assert caught["liar"] >= 3 and caught["stuck"] >= 1, caught
