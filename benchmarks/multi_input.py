@@ -1,19 +1,22 @@
-"""Multi-input implicit filters (issue #12): host DAQP on all rows vs the in-JAX working-set path.
+"""Multi-input implicit filters (issue #12): host DAQP on all rows vs the in-JAX QPs.
 
-    taskset -c 0 .venv/bin/python benchmarks/multi_input.py [--calls 1000] [--qp daqp qpax active_set]
+    taskset -c 0 .venv/bin/python benchmarks/multi_input.py [--calls 1000] [--qp daqp active_set enumerate]
+        [--systems di pm3 chain] [--batch-trials 256]
 
 Systems (T, dt as issue #12 states them):
 
 * pendulum, m = 1 (the one-input fold), T = 1 s, dt = 0.01: the baseline of the same run;
 * 2-input double integrator (4 states), a box and three round obstacles, T = 1 s, dt = 0.01;
+* 3-input double integrator (6 states), a box and two spheres, T = 1 s, dt = 0.01;
 * 13-state, 6-input chain of double integrators with time as a state, box on q and q_dot,
-  T = 1.5 s, dt = 0.01 (the manipulator's shape without its dynamics).
+  T = 1.5 s, dt = 0.01 (the manipulator's shape without its dynamics; no enumeration for 6 inputs).
 
 For each: the median single-call latency at random states (after warm-up), the
 fallback rate and mean intervention |u - u_des| over the same calls (a faster
 path that falls back more is a trade-off), the first-call compile time, the
-working-set size and QP rounds; for the 2-input system also closed-loop steps
-per second of ``simulate_batch`` (vmap over --batch-trials trials). Prints markdown.
+working-set size and QP rounds; for the 2- and 3-input systems also closed-loop
+steps per second of ``simulate_batch`` (--batch-trials trials x 50 steps, mapped or
+vmapped as sim.batch_mode says). Prints markdown.
 """
 
 from __future__ import annotations

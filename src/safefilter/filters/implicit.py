@@ -165,8 +165,9 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
     units), used when s <= ``max_slack`` (status RELAXED). Relaxation gives up
     the guarantee by s: it is reported, never hidden.
 
-    With m > 1 the default QP is the in-JAX active-set method (``step`` then
-    exists for jit/vmap); ``qp='daqp'`` solves on the host. With
+    With m = 2, 3 the default QP is the in-JAX KKT enumeration (qp/enumerate.py:
+    exact, no iterative loop), with m > 3 the in-JAX active-set method (``step``
+    exists for jit/vmap either way); ``qp='daqp'`` solves on the host. With
     ``working_set=k`` (default: 4 (m + 1) for qpax with over 200 rows) the QP is solved on a
     verified working set of k rows per round, grown by the most violated rows
     at most ``working_set_rounds`` times; every row is checked against the
@@ -206,8 +207,8 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
             of the number of steps. Default 1.
         interpolate: Dense-output factor c: RK steps of c dt with Hermite-interpolated constraint times;
             a positive divisor of the steps, not combined with ``stride > 1``. Default 1 (off).
-        qp (str | QPBackend): QP backend name (``'auto'``: interval for m == 1, active set otherwise; or
-            ``'active_set'``,
+        qp (str | QPBackend): QP backend name (``'auto'``: interval for m == 1, enumerate for m = 2, 3, active
+            set otherwise; or ``'enumerate'``, ``'active_set'``,
             ``'qpax'``, ``'daqp'``, ``'interval'``, ...) or a QPBackend instance.
         relax: Slack weight M > 0 of the relaxed QP; default None: no relaxation (infeasible QP falls back).
         max_slack: Largest slack s (input units) accepted from the relaxed QP; default inf.

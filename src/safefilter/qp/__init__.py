@@ -14,8 +14,15 @@ tiny and dense (m = 1..12 variables, 10..1000 rows). Backends:
 * ``active_set`` - exact dual active-set (Goldfarb-Idnani) solver in JAX for
   diagonal H (every filter QP): jit/vmap/scan, certifies infeasibility,
   returns the active set for warm starts (qp/active_set.py). The default for
-  m > 1: inside the compiled filter call it beat the host round trip to
+  m > 3: inside the compiled filter call it beat the host round trip to
   DAQP (benchmarks/multi_input.py), and ``filt.step`` exists.
+* ``enumerate`` - exact for m <= 3 by KKT enumeration (qp/enumerate.py): on a
+  few rows per round (those most violated, plus the last answer's active
+  ones) every candidate active set of at most m rows is solved in closed form
+  at once; the dearest dual-feasible one is the optimum; every row is checked
+  and rounds repeat a bounded number of times. No iterative solver loop, so
+  it vmaps. The default for m = 2, 3 (agrees with quadprog/DAQP to 1e-7,
+  tests/test_enumerate.py).
 * ``qpax`` - qpax primal-dual interior point in JAX: jit/vmap/GPU for batches.
 * ``quadprog`` - Goldfarb-Idnani, host; the independent test oracle.
 
