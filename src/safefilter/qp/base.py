@@ -183,8 +183,13 @@ class EnumerationBackend(QPBackend):
         self.k, self.rounds, self.max_iter = k, int(rounds), max_iter
 
     def rows_per_round(self, d: int) -> int:
-        """k, by default 16 rows for d <= 2 and 10 for d = 3 (C(r, 3) candidates grow fast)."""
-        return self.k if self.k is not None else (16 if d <= 2 else 10)
+        """k, by default 16 rows for d <= 2 and 6 for d = 3.
+
+        With the d + k + 2 d rows of a round, the enumeration took (mapped, loaded core) 2.9 us for d = 2 and
+        22 rows, 5.9 us for 30; for d = 3 13 us for 15 rows (k = 6) but 62-100 us for 16-19 (C(r, 3) triples;
+        a cliff in XLA CPU's code between 455 and 560 of them).
+        """
+        return self.k if self.k is not None else (16 if d <= 2 else 6)
 
     def solve_unit(self, H, c, A_unit, l_unit, lb, ub, checked) -> QPResult:
         """``solve`` on rows already scaled to unit norm, with the data checked by the caller (``checked``:
