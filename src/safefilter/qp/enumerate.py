@@ -102,7 +102,7 @@ def _candidates(rows: list, beta: list):
     return jnp.stack([l0, l1, l2], -1), y, ok
 
 
-def enumerate_kkt(M: Array, beta: Array):
+def enumerate_kkt(M: Array, beta: Array) -> tuple[Array, Array, Array, Array]:
     """The least-distance QP min |y|^2 s.t. M y >= beta on a small row set, by KKT enumeration.
 
     Args:
@@ -110,9 +110,9 @@ def enumerate_kkt(M: Array, beta: Array):
         beta (Array): (r,) right-hand sides, finite (use a zero row with beta = -1 for an empty slot).
 
     Returns:
-        tuple: y (d,), found (a KKT candidate was found: y is the optimum on these rows), feasible (some
-        candidate meets every row: False certifies infeasibility), and the optimum's support: (d,) row
-        indices into M, -1 for unused entries.
+        tuple: (y, found, feasible, support): y (d,) the answer; found True when a KKT candidate met
+            every row (y is then the optimum on these rows); feasible False certifies that no point
+            meets them; support (d,) the row indices into M of the optimum's active set, -1 for none.
     """
     r, d = M.shape
     ys, lams, oks, supports = [jnp.zeros((1, d))], [jnp.zeros((1, d))], [jnp.ones((1,), bool)], []
@@ -174,8 +174,8 @@ def enumeration_solve(H: Array, c: Array, A: Array, l: Array, lb: Array, ub: Arr
             finite; filters/base.prepare does): the check here is then skipped. Default None: checked here.
 
     Returns:
-        tuple: QPResult (z, status, solves done) and the rows in the last solve's support ((d,) indices
-        into A, -1 for none or a bound).
+        tuple: QPResult (z, status, solves done) and the rows in the last solve's support, (d,)
+            indices into A, -1 for none or a bound.
     """
     p, d = A.shape
     if d > MAX_DIM:
