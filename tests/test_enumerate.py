@@ -222,3 +222,21 @@ def test_nan_rows_and_lying_or_stuck_solvers_fall_back_with_status(pairs):
                     assert info.status == sf.FilterStatus.FALLBACK_SOLVER, name
                     caught[name] += 1
     assert caught["liar"] >= 3 and caught["stuck"] >= 1, caught
+
+
+def test_relaxed_two_input_filter_matches_daqp():
+    """relax=M with 2 inputs: the relaxed QP (3 variables) is enumerated too; RELAXED answers and slacks equal
+    DAQP's on the same rows, at states where the hard QP is infeasible."""
+    fe, fd = _filter(2, "auto", relax=100.0), _filter(2, "daqp", relax=100.0)
+    rng = np.random.default_rng(9)
+    relaxed = 0
+    for _ in range(30):
+        x, ud = np.r_[rng.uniform(-1.35, 1.35, 2), rng.uniform(-1, 1, 2)], rng.uniform(-1, 1, 2)
+        u1, i1 = fe(x, ud)
+        u2, i2 = fd(x, ud)
+        assert int(i1.status) == int(i2.status), (x, i1.status_name, i2.status_name)
+        if i1.status in (sf.FilterStatus.OK, sf.FilterStatus.RELAXED):
+            np.testing.assert_allclose(u1, u2, atol=1e-5)
+            np.testing.assert_allclose(i1.slack, i2.slack, atol=1e-6)
+        relaxed += i1.status == sf.FilterStatus.RELAXED
+    assert relaxed >= 5
