@@ -240,3 +240,25 @@ def test_relaxed_two_input_filter_matches_daqp():
             np.testing.assert_allclose(i1.slack, i2.slack, atol=1e-6)
         relaxed += i1.status == sf.FilterStatus.RELAXED
     assert relaxed >= 5
+
+
+def test_step_and_simulate_batch_adversarial_loops_stay_safe(pairs):
+    """filt.step for m = 2, 3: simulate_batch runs adversarial closed loops (max, min, bang-bang of each input,
+    4 s) from states inside the SBI: no violation; the mapped batch (sim.batch_mode) equals a vmapped step."""
+    from safefilter import sim
+
+    for k in (2, 3):
+        fe, _ = pairs[k]
+        steps = 200
+        x0 = np.array([np.r_[np.full(k, s), np.zeros(k)] for s in (-0.3, 0.3, 0.0, 0.5)])
+        bang = np.where((np.arange(steps) // 25) % 2 == 0, 1.0, -1.0)[:, None] * np.ones(k)
+        u_des = np.stack([np.ones((steps, k)), -np.ones((steps, k)), bang, -bang])
+        res = sf.simulate_batch(fe.system, fe, x0, u_des, 0.02)
+        h = jax.vmap(jax.vmap(lambda x: jnp.min(_h(k)(x))))(jnp.asarray(res.x))
+        assert float(jnp.min(h)) >= -1e-6, k
+        assert np.all(np.abs(res.u) <= 1 + 1e-12) and np.all(np.isfinite(res.u))
+        assert np.any(np.asarray(res.info.qp_iterations) > 0)  # the QP ran along the loops
+        if k == 2:
+            assert sim.batch_mode(fe) == "map"  # measured faster on the CPU (sim.batch_mode)
+            vm = jax.jit(jax.vmap(lambda x, u: fe.step(x, u)[0]))(jnp.asarray(res.x[:, 10]), jnp.asarray(u_des[:, 10]))
+            np.testing.assert_allclose(np.asarray(vm), res.u[:, 10], atol=1e-10)
