@@ -12,7 +12,9 @@ points change every call (per-call parameters, no recompile). Also timed: the
 performance filter (Fig. 30), one lidar scan (sphere tracing), the k-d tree
 build, one OctoMap insertion, the read-back of the planner's window (90 m x 90 m
 x 1 m) from a map of 60 scans, against the former per-leaf loop as the baseline
-in the same run (``grid_per_leaf``), one cascade + rigid-body step; and the
+in the same run (``grid_per_leaf``), the restricted-FOV envelope from a +-6 m
+map box against the former +-10 m box (``envelope_rows``), one cascade +
+rigid-body step; and the
 simulated-to-wall-clock ratio of ``--sim`` seconds of the small scenario.
 Prints markdown.
 """
@@ -58,6 +60,37 @@ def median_us(fn, calls: int) -> float:
         fn(i)
         ts[i] = time.perf_counter() - t0
     return float(np.median(ts)) * 1e6
+
+
+def envelope_rows(scans: int = 40) -> list:
+    """The restricted-FOV envelope (Figs. 33-35) after ``scans`` depth-camera scans along the full cave's first
+    corridor: read from the former +-10 m map box (the camera's range, baseline) and from the +-6 m box of
+    ``RunConfig.envelope_reach``, the 4000 points nearest the vehicle each; the radius they reach."""
+    from safefilter.apps.quadrotor.lidar import depth_camera
+    from safefilter.apps.quadrotor.mapping import envelope_points
+
+    full = generate(0, small=False)
+    cam = depth_camera()
+    sc = Scanner(full, cam)
+    m = OctoMapper(0.25)
+    m.free_bubble(full.start, 1.2)
+    p = full.start.copy()
+    for k in range(scans):
+        pts, hit = sc(p, 0.3 * np.sin(k / 3))
+        m.insert(pts[hit | (np.linalg.norm(pts - p, axis=1) >= cam.max_range - 1e-6)], p, cam.max_range)
+        p = p + np.r_[0.15, 0.0, 0.0]
+    rows = []
+    for reach, label in ((cam.max_range, "former +-10 m box (baseline)"), (RunConfig().envelope_reach, "+-6 m box")):
+        half = np.array([reach, reach, 3.0])
+        env = []
+
+        def call(i):
+            env.append(envelope_points(m, p.copy(), half, 4000, z_range=(-0.5, full.height + 0.5)))
+
+        us = median_us(call, 21)
+        radius = float(np.max(np.linalg.norm(env[-1] - p, axis=1)))
+        rows.append((f"FOV envelope, {label}", us, f"{scans} scans mapped; 4000 points reach {radius:.2f} m"))
+    return rows
 
 
 def main() -> None:
@@ -119,6 +152,7 @@ def main() -> None:
     for name, fn in (("OctoMap read-back, planner window, per-leaf loop (baseline)", grid_per_leaf),
                      ("OctoMap read-back, planner window, gathered leaves", lambda m, a, b: m.grid(a, b))):
         rows.append((name, median_us(lambda i: fn(big, lo, hi), 5), f"{big.tree.getNumLeafNodes()} leaves in the map"))
+    rows += envelope_rows()
     q, s = QuadParams(), hover(p0)
 
     def ctrl(i):
