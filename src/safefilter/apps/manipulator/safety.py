@@ -25,14 +25,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ...filters import ImplicitFilter
 from ...robots import forward_dynamics, mass_matrix_inverse, points, rnea
 from ...rollouts import ExactClosedLoop
-from ...sets import Box, FunctionSet, Union
+from ...sets import Box, FunctionSet, Set, Union
 from ...systems import ControlAffine
+from . import soa
 from .model import Arm
 
 N_Q = 6
@@ -63,15 +65,64 @@ class Human:
         >= 0 iff the sphere does not meet the set (capsule: exactly; ellipsoid: for the inflated
         ellipsoid with semi-axes r + rho, r + rho, H/2 + rho, which contains the sphere-swept set).
         """
-        d_xy = P[:, :2] - center[None, :]
+        return self.clearance_xyz(P[:, 0], P[:, 1], P[:, 2], rho, center, t)
+
+    def clearance_xyz(self, px, py, pz, rho, center, t):
+        """``clearance`` with the centres' coordinates given separately (any shapes broadcasting with rho and t:
+        (K, B) over B states in the structure-of-arrays rows)."""
+        dx, dy = px - center[0], py - center[1]
         r = self.radius(t) + rho
         if self.shape == "capsule":
-            dz = P[:, 2] - jnp.clip(P[:, 2], 0.0, self.height)
-            return jnp.sqrt(jnp.sum(d_xy * d_xy, axis=1) + dz * dz + 1e-12) - r
+            dz = pz - jnp.clip(pz, 0.0, self.height)
+            return jnp.sqrt(dx * dx + dy * dy + dz * dz + 1e-12) - r
         c = self.height / 2.0 + rho
         # (a - a0)^2 + (b - b0)^2 + (z - H/2)^2 r^2 / (H/2)^2 - r^2 >= 0, in units of length via r:
-        scaled = jnp.sum(d_xy * d_xy, axis=1) + (P[:, 2] - self.height / 2.0) ** 2 * (r / c) ** 2
+        scaled = dx * dx + dy * dy + (pz - self.height / 2.0) ** 2 * (r / c) ** 2
         return jnp.sqrt(scaled + 1e-12) - r
+
+
+class BatchedRows(Set):
+    """A set of few components whose h at many states (``h_batch``, ``rates``) is one structure-of-arrays pass.
+
+    ``h(x)`` (one state: construction checks, Jacobians of kept rows) uses ``safefilter.robots``;
+    ``h_batch`` and ``rates`` (every component at every constraint time, along the reduced path's m + 1
+    directions) use ``soa.py``, and ``rates`` is the JVP of that elementwise pass: one fused loop over
+    the states instead of one JVP of a ``lax.scan`` per state (BENCHMARKS.md, "Filter call: IRB 6640").
+    The two paths compute the same function (tests/test_manipulator.py checks them against each other).
+
+    Args:
+        h_one: ``h(x, p) -> (N,)`` for one state (x (n,)).
+        h_soa: ``h(X, p) -> (N, B)`` for states X (B, n), elementwise over them.
+        n: State dimension.
+        bounds (tuple): Box (lo, hi) containing the set (sampling domain).
+        parametric: Whether h takes the per-call parameters p (``bind(p)`` first).
+        p (Any): Bound parameters (internal).
+    """
+
+    def __init__(self, h_one, h_soa, n: int, bounds: tuple, parametric: bool, p=None):
+        self._one, self._soa, self.n, self._bounds = h_one, h_soa, int(n), bounds
+        self.parametric, self._p = parametric and p is None, p
+
+    def _params(self):
+        if self.parametric:
+            raise TypeError("this set takes per-call parameters: evaluate set.bind(p), or give the filter params=...")
+        return self._p
+
+    def h(self, x):
+        return self._one(x, self._params())
+
+    def h_batch(self, X):
+        return self._soa(X, self._params())
+
+    def rates(self, X, W):
+        p = self._params()
+        return jax.jvp(lambda X: self._soa(X, p), (X,), (W,))
+
+    def bind(self, p) -> "BatchedRows":
+        return BatchedRows(self._one, self._soa, self.n, self._bounds, True, p) if self.parametric else self
+
+    def bounds(self):
+        return self._bounds[0].copy(), self._bounds[1].copy()
 
 
 @dataclass(frozen=True)
@@ -109,9 +160,9 @@ class ManipulatorFilter:
 
     # -- backup law (57) --------------------------------------------------------------------------
     def a_des(self, x):
-        """Desired accelerations of (57), shape (6,)."""
+        """Desired accelerations of (57), shape (6,) (or (6, B) for states x (13, B), columns)."""
         gn, q, qd = self.gains, x[:N_Q], x[N_Q:2 * N_Q]
-        e = q[self.pd] - jnp.asarray(self.arm.backup_q)
+        e = q[self.pd] - jnp.asarray(self.arm.backup_q).reshape((2,) + (1,) * (jnp.ndim(x) - 1))
         a = -gn.kr * qd
         return a.at[self.pd].set(-gn.kp * gn.c * jnp.tanh(e / gn.c) - gn.kd * qd[self.pd])
 
@@ -161,21 +212,38 @@ class ManipulatorFilter:
         """Centres of the collision spheres, (K, 3) (forward kinematics (55))."""
         return points(self.chain, q, self.arm.sphere_link, self.arm.sphere_offset)
 
-    def human_set(self) -> FunctionSet:
+    def sphere_centres_soa(self, X):
+        """Sphere centres at states X (B, n) as three (K, B) coordinate arrays (soa.py, structure of arrays)."""
+        XT = soa.columns(X)
+        P = soa.points(self.chain, list(XT[:N_Q]), self.arm.sphere_link, self.arm.sphere_offset)
+        return tuple(soa.stack([p[i] for p in P]) for i in range(3))
+
+    def human_set(self) -> BatchedRows:
         """Complement of the human's reachable set (54): one component per collision sphere; params ``p['human']``."""
         rho = jnp.asarray(self.arm.sphere_radius)
-        lo, hi = self.domain()
 
         def h(x, p):
             return self.human.clearance(self.sphere_centres(x[:N_Q]), rho, p["human"], x[2 * N_Q])
 
-        return FunctionSet(h, N_X, bounds=(lo, hi))
+        def h_soa(X, p):  # (K, B)
+            return self.human.clearance_xyz(*self.sphere_centres_soa(X), rho[:, None], p["human"], X[:, 2 * N_Q])
 
-    def torque_set(self) -> FunctionSet:
+        return BatchedRows(h, h_soa, N_X, self.domain(), parametric=True)
+
+    def torque_set(self) -> BatchedRows:
         """u_b inside U: 1 - (tau_b,i / tau_max,i)^2 >= 0, 6 components."""
         tau = jnp.asarray(self.arm.tau_max)
-        lo, hi = self.domain()
-        return FunctionSet(lambda x: 1.0 - (self.backup(x) / tau) ** 2, N_X, bounds=(lo, hi))
+
+        def h(x, p):
+            return 1.0 - (self.backup(x) / tau) ** 2
+
+        def h_soa(X, p):  # (6, B): RNEA of (57) structure-of-arrays
+            XT = soa.columns(X)  # (n, B), materialised: rows of it feed the unrolled pass
+            A = self.a_des(XT)
+            t = soa.stack(soa.rnea(self.chain, list(XT[:N_Q]), list(XT[N_Q:2 * N_Q]), list(A)))
+            return 1.0 - (t / tau[:, None]) ** 2
+
+        return BatchedRows(h, h_soa, N_X, self.domain(), parametric=False)
 
     def safety_set(self):
         """Union(backup box (53), human complement) intersected with the torque rows."""
