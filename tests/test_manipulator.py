@@ -7,7 +7,9 @@ import numpy as np
 import pytest
 
 from safefilter.apps.manipulator.model import irb6640, ur10
-from safefilter.apps.manipulator.safety import N_Q, Human, ManipulatorFilter
+from safefilter.apps.manipulator.safety import N_Q, BatchedRows, Human, ManipulatorFilter
+from safefilter.filters import FilterStatus
+from safefilter.sets import Set
 
 
 @pytest.fixture(scope="module")
@@ -84,6 +86,47 @@ def test_backup_set_invariant_and_inside_the_safety_set(mf):
 
     hb, h = worst(jnp.asarray(X))
     assert float(jnp.min(hb)) >= -1e-9 and float(jnp.min(h)) >= -1e-9
+
+
+@pytest.mark.parametrize("arm, shape", [(irb6640, "capsule"), (ur10, "capsule"), (irb6640, "ellipsoid")])
+def test_structure_of_arrays_rows_equal_the_per_state_jvp(arm, shape):
+    """The rows' fast path (soa.py: h_batch and rates in one elementwise pass over all states) computes the same
+    values and directional derivatives as h of one state through safefilter.robots and its JVP (Set's default)."""
+    mf = ManipulatorFilter(arm(), Human(shape=shape))
+    X = jnp.asarray(_states(mf, 64, seed=5))
+    W = jnp.asarray(np.random.default_rng(6).normal(size=X.shape))
+    c = jnp.asarray([1.3, -0.4])
+    for part in (mf.human_set().bind({"human": c}), mf.torque_set()):
+        h, dh = jax.jit(part.rates)(X, W)
+        h0, dh0 = jax.jit(lambda X, W, part=part: Set.rates(part, X, W))(X, W)
+        np.testing.assert_allclose(h, h0, rtol=0, atol=1e-12 * (1 + float(jnp.max(jnp.abs(h0)))))
+        np.testing.assert_allclose(dh, dh0, rtol=0, atol=1e-10 * (1 + float(jnp.max(jnp.abs(dh0)))))
+        np.testing.assert_allclose(jax.jit(part.h_batch)(X), h0, rtol=0, atol=1e-12 * (1 + float(jnp.max(jnp.abs(h0)))))
+    with pytest.raises(TypeError):
+        mf.human_set().h(X[0])  # parametric: bind the human's position first
+
+
+@pytest.mark.parametrize("where", ["h", "dh"])
+def test_fast_rows_fault_injection_falls_back(mf, monkeypatch, where):
+    """A NaN from the fast rows (one component at one constraint time, in h or in its directional derivatives):
+    the filter never returns NaN and never answers OK; it applies the backup law and says so, whether the
+    command would pass (human far) or the QP acts (human close)."""
+    rates = BatchedRows.rates
+
+    def nan_rates(self, X, W):
+        h, dh = rates(self, X, W)
+        k = X.shape[0] // 2
+        return (h.at[0, k].set(jnp.nan), dh) if where == "h" else (h, dh.at[0, k].set(jnp.nan))
+
+    monkeypatch.setattr(BatchedRows, "rates", nan_rates)
+    filt = mf.make(horizon=0.3, dt=0.01, epsilon=0.01, check_backup_set=False, stride=3, working_set_rounds=1)
+    x = np.concatenate([mf.arm.home, np.zeros(N_Q), [0.0]])
+    x[1], x[2], x[7] = 0.5, -0.9, 0.3
+    push = np.array([0.0, 4000.0, 2000.0, 0.0, 0.0, 0.0])
+    for c in ((2.6, 0.0), (8.0, 8.0)):
+        u, info = filt(x, push, params={"human": np.array(c)})
+        assert np.all(np.isfinite(u)) and int(info.status) == FilterStatus.FALLBACK_NONFINITE  # fell back, said why
+        np.testing.assert_allclose(u, np.clip(info.u_backup, -mf.arm.tau_max, mf.arm.tau_max))
 
 
 def test_filter_keeps_the_arm_away_and_verifies_every_row(mf):

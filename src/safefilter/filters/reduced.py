@@ -20,11 +20,14 @@ for each part of an ``Intersection`` separately:
 
 A part of at most DENSE_COMPONENTS components (a box, the manipulator's
 human and torque sets) instead gets every row of (21) once, after the
-rollout, from its m + 1 directional derivatives per state (along f_cl(x_k)
-and the m sensitivities, ``Set.rates`` vmapped over them): the checks of
+rollout, from its m directional derivatives per state along the
+sensitivities (``Set.rates`` vmapped over them) and the values at z0 of
+step 1 (the derivative along f_cl(x_k) follows from them): the checks of
 steps 1 and 3 are then products with those rows and the kept rows gathers of
 them, with no further evaluation of h (for the manipulator the Jacobians per
 kept row cost 2.8 ms per part and round, the m + 1 directions 1.4 ms once).
+A set gets cheap ``rates`` by overriding it (the manipulator's sets evaluate
+all states in one elementwise pass, apps/manipulator/soa.py).
 
 Kept rows are a subset of (21): an answer meeting every component is the
 exact answer of the full QP, and infeasible on them is infeasible on all. An
@@ -48,7 +51,7 @@ from ..systems import matvec
 from .base import FEASIBILITY_TOL, Assembly, _as_result, _finish, box_target, cap_target, prepare
 from .working_set import WorkingSetExtra
 
-# Parts of at most this many components get every row of (21) from m + 1 directional derivatives per
+# Parts of at most this many components get every row of (21) from m directional derivatives per
 # state, once; larger ones (point clouds) are evaluated along one direction per check (module docstring).
 DENSE_COMPONENTS = 64
 # Each growth round adds, per part, the worst violated row in each of GROW_BLOCKS (m + 1) blocks of
@@ -131,19 +134,21 @@ def reduced_step(filt, pb, x0, u_des):
     def margin(h, eps):  # alpha(h - eps_i) for (N_p, B) values of a part
         return alpha(h - (eps if isinstance(eps, float) else eps[:, None]))
 
-    # parts of few components: every row of (21) once, from m + 1 directional derivatives per state
-    # (f_cl and the m sensitivities; Set.rates vmapped over the directions); then the checks and the
-    # rows below are products and gathers. Gradients per kept row (Set.components) cost a full
-    # Jacobian per state: measured 2.8 ms per part and round for the manipulator's 151 states, vs
-    # 1.4 ms once for the m + 1 directions (benchmarks/manipulator.py).
-    def dense_rows():  # {part index: (h, a, l) of every row}, for the parts of at most DENSE_COMPONENTS
-        dirs = jnp.concatenate([DX[None], jnp.moveaxis(Vs, -1, 0)])  # (m + 1, B, n)
+    # parts of few components: every row of (21) once, from the m sensitivity directions per state
+    # (Set.rates vmapped over them) and the values at z0 (already computed for the shortcut below: its
+    # residual r0 = a z0 - l gives l = a z0 - r0, so the direction f_cl(x_k) is not evaluated again);
+    # then the checks and the rows below are products and gathers. Gradients per kept row
+    # (Set.components) cost a full Jacobian per state: measured 2.8 ms per part and round for the
+    # manipulator's 151 states, vs 1.4 ms once for m + 1 directions (benchmarks/manipulator.py).
+    def dense_rows(values):  # {part index: (h, a, l) of every row}, for the parts of at most DENSE_COMPONENTS
+        dirs = jnp.moveaxis(Vs, -1, 0)  # (m, B, n): Q(t_k) g(x0)
         out = {}
         for j, (part, eps) in enumerate(split):
             if part.num_constraints <= DENSE_COMPONENTS:
-                h, D = jax.vmap(lambda W, part=part: part.rates(X, W), out_axes=(None, 0))(dirs)
-                a = jnp.moveaxis(D[1:], 0, -1)  # (N_p, B, m): grad h_i Q(t_k) g(x0)
-                out[j] = (h, a, -(D[0] - matvec(a, ub0) + margin(h, eps)))  # (h, a, l) of (21b)
+                h, r0 = values[j]
+                _, D = jax.vmap(lambda W, part=part: part.rates(X, W), out_axes=(None, 0))(dirs)
+                a = jnp.moveaxis(D, 0, -1)  # (N_p, B, m): grad h_i Q(t_k) g(x0)
+                out[j] = (h, a, matvec(a, z0) - r0)  # (h, a, l) of (21b): a z0 - l = r0
         return out
 
     def every(z, dense):  # per part: h and a_i z - l_i of its components at every constraint time, (N_p, B) each
@@ -221,7 +226,7 @@ def reduced_step(filt, pb, x0, u_des):
                                      lambda: unverified)
 
     def working_set():  # keep the k components least satisfied at z0 per part and time, solve, verify, grow
-        dense = dense_rows()  # only here: not needed when z0 passes
+        dense = dense_rows(values)  # only here: not needed when z0 passes
         A, l = with_rows(*rows_of([smallest_rows(r, min(k, r.shape[0]))[0] for _, r in values], dense))
         state, r = (A, l, solve(A, l, dense)), jnp.int32(1)
         # growth rounds unrolled under lax.cond, not a while loop: XLA CPU compiles a loop with a small

@@ -81,6 +81,26 @@ class Human:
         return jnp.sqrt(scaled + 1e-12) - r
 
 
+CHUNKS = 2  # the states are evaluated in this many chunks, a loop (why: _in_chunks)
+
+
+def _in_chunks(fn, X, *more):
+    """fn(X, *more) -> arrays (N, B), evaluated as a loop over CHUNKS chunks of the B states.
+
+    Why a loop: XLA CPU fuses an elementwise pass into each of its consumers (a transpose, a
+    concatenation, every check of the reduced path) and recomputes it there, element by element
+    (measured 3-10x slower); the outputs of a loop are materialised once. With 2 iterations the loop
+    is not simplified away, and each still vectorises over half the states.
+    """
+    B = X.shape[0]
+    size = -(-B // CHUNKS)
+    pad = lambda A: jnp.concatenate([A, jnp.repeat(A[-1:], CHUNKS * size - B, axis=0)])  # noqa: E731
+    parts = tuple(pad(A).reshape((CHUNKS, size) + A.shape[1:]) for A in (X,) + more)
+    out = jax.lax.map(lambda a: fn(*a), parts)
+    return jax.tree_util.tree_map(lambda Y: jnp.moveaxis(Y, 0, -2).reshape(Y.shape[1:-1] + (CHUNKS * size,))[..., :B],
+                                  out)
+
+
 class BatchedRows(Set):
     """A set of few components whose h at many states (``h_batch``, ``rates``) is one structure-of-arrays pass.
 
@@ -112,11 +132,12 @@ class BatchedRows(Set):
         return self._one(x, self._params())
 
     def h_batch(self, X):
-        return self._soa(X, self._params())
+        p = self._params()
+        return _in_chunks(lambda X: self._soa(X, p), X)
 
     def rates(self, X, W):
         p = self._params()
-        return jax.jvp(lambda X: self._soa(X, p), (X,), (W,))
+        return _in_chunks(lambda X, W: jax.jvp(lambda X: self._soa(X, p), (X,), (W,)), X, W)
 
     def bind(self, p) -> "BatchedRows":
         return BatchedRows(self._one, self._soa, self.n, self._bounds, True, p) if self.parametric else self
