@@ -181,11 +181,18 @@ class ManipulatorFilter:
 
     # -- backup law (57) --------------------------------------------------------------------------
     def a_des(self, x):
-        """Desired accelerations of (57), shape (6,) (or (6, B) for states x (13, B), columns)."""
+        """Desired accelerations of (57), shape (6,) (or (6, B) for states x (13, B), columns).
+
+        Written with a mask, not a scatter into the PD joints: it runs in every RK stage of the rollout.
+        """
         gn, q, qd = self.gains, x[:N_Q], x[N_Q:2 * N_Q]
-        e = q[self.pd] - jnp.asarray(self.arm.backup_q).reshape((2,) + (1,) * (jnp.ndim(x) - 1))
-        a = -gn.kr * qd
-        return a.at[self.pd].set(-gn.kp * gn.c * jnp.tanh(e / gn.c) - gn.kd * qd[self.pd])
+        shape = (N_Q,) + (1,) * (jnp.ndim(x) - 1)
+        is_pd = np.zeros(N_Q, bool)
+        is_pd[self.pd] = True
+        centre = np.zeros(N_Q)
+        centre[self.pd] = self.arm.backup_q
+        pd = -gn.kp * gn.c * jnp.tanh((q - centre.reshape(shape)) / gn.c) - gn.kd * qd
+        return jnp.where(is_pd.reshape(shape), pd, -gn.kr * qd)
 
     def backup(self, x):
         """u_b = RNEA(q, qd, a_des(q, qd)) (57), N m."""
