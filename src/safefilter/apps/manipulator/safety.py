@@ -85,20 +85,28 @@ CHUNKS = 2  # the states are evaluated in this many chunks, a loop (why: _in_chu
 
 
 def _in_chunks(fn, X, *more):
-    """fn(X, *more) -> arrays (N, B), evaluated as a loop over CHUNKS chunks of the B states.
+    """fn(X, *more) -> pytree of N arrays (B,), evaluated as a loop over CHUNKS chunks of the B states, each
+    leaf list stacked to (N, B) after it.
 
-    Why a loop: XLA CPU fuses an elementwise pass into each of its consumers (a transpose, a
-    concatenation, every check of the reduced path) and recomputes it there, element by element
-    (measured 3-10x slower); the outputs of a loop are materialised once. With 2 iterations the loop
-    is not simplified away, and each still vectorises over half the states.
+    Why a loop: XLA CPU fuses an elementwise pass into each of its consumers (a transpose, a stack,
+    every check of the reduced path) and recomputes it there, element by element (measured 3-10x
+    slower); the outputs of a loop are materialised once. With 2 iterations the loop is not simplified
+    away, and each still vectorises over half the states. The rows are stacked after the loop, not
+    inside it: a stack of one unrolled pass's outputs recomputes the pass for every output.
     """
     B = X.shape[0]
     size = -(-B // CHUNKS)
     pad = lambda A: jnp.concatenate([A, jnp.repeat(A[-1:], CHUNKS * size - B, axis=0)])  # noqa: E731
     parts = tuple(pad(A).reshape((CHUNKS, size) + A.shape[1:]) for A in (X,) + more)
     out = jax.lax.map(lambda a: fn(*a), parts)
-    return jax.tree_util.tree_map(lambda Y: jnp.moveaxis(Y, 0, -2).reshape(Y.shape[1:-1] + (CHUNKS * size,))[..., :B],
-                                  out)
+    return _stack_rows(out, B)
+
+
+def _stack_rows(out, B):
+    """(lists of N arrays (CHUNKS, size)) -> (N, B) arrays, for a list or a tuple of lists."""
+    if isinstance(out, list):
+        return jnp.stack(out).reshape(len(out), -1)[:, :B]
+    return tuple(_stack_rows(o, B) for o in out)
 
 
 class BatchedRows(Set):
@@ -112,7 +120,7 @@ class BatchedRows(Set):
 
     Args:
         h_one: ``h(x, p) -> (N,)`` for one state (x (n,)).
-        h_soa: ``h(X, p) -> (N, B)`` for states X (B, n), elementwise over them.
+        h_soa: ``h(X, p) -> N arrays (B,)`` for states X (B, n), elementwise over them.
         n: State dimension.
         bounds (tuple): Box (lo, hi) containing the set (sampling domain).
         parametric: Whether h takes the per-call parameters p (``bind(p)`` first).
@@ -133,11 +141,11 @@ class BatchedRows(Set):
 
     def h_batch(self, X):
         p = self._params()
-        return _in_chunks(lambda X: self._soa(X, p), X)
+        return _in_chunks(lambda X: list(self._soa(X, p)), X)
 
     def rates(self, X, W):
         p = self._params()
-        return _in_chunks(lambda X, W: jax.jvp(lambda X: self._soa(X, p), (X,), (W,)), X, W)
+        return _in_chunks(lambda X, W: jax.jvp(lambda X: list(self._soa(X, p)), (X,), (W,)), X, W)
 
     def bind(self, p) -> "BatchedRows":
         return BatchedRows(self._one, self._soa, self.n, self._bounds, True, p) if self.parametric else self
@@ -241,10 +249,9 @@ class ManipulatorFilter:
         return points(self.chain, q, self.arm.sphere_link, self.arm.sphere_offset)
 
     def sphere_centres_soa(self, X):
-        """Sphere centres at states X (B, n) as three (K, B) coordinate arrays (soa.py, structure of arrays)."""
+        """Sphere centres at states X (B, n): K tuples (x, y, z) of arrays (B,) (soa.py, structure of arrays)."""
         XT = soa.columns(X)
-        P = soa.points(self.chain, list(XT[:N_Q]), self.arm.sphere_link, self.arm.sphere_offset)
-        return tuple(soa.stack([p[i] for p in P]) for i in range(3))
+        return soa.points(self.chain, list(XT[:N_Q]), self.arm.sphere_link, self.arm.sphere_offset)
 
     def human_set(self) -> BatchedRows:
         """Complement of the human's reachable set (54): one component per collision sphere; params ``p['human']``."""
@@ -253,8 +260,9 @@ class ManipulatorFilter:
         def h(x, p):
             return self.human.clearance(self.sphere_centres(x[:N_Q]), rho, p["human"], x[2 * N_Q])
 
-        def h_soa(X, p):  # (K, B)
-            return self.human.clearance_xyz(*self.sphere_centres_soa(X), rho[:, None], p["human"], X[:, 2 * N_Q])
+        def h_soa(X, p):  # K arrays (B,)
+            t, c = X[:, 2 * N_Q], p["human"]
+            return [self.human.clearance_xyz(*P, r, c, t) for P, r in zip(self.sphere_centres_soa(X), self.arm.sphere_radius)]
 
         return BatchedRows(h, h_soa, N_X, self.domain(), parametric=True)
 
@@ -265,11 +273,11 @@ class ManipulatorFilter:
         def h(x, p):
             return 1.0 - (self.backup(x) / tau) ** 2
 
-        def h_soa(X, p):  # (6, B): RNEA of (57) structure-of-arrays
+        def h_soa(X, p):  # 6 arrays (B,): RNEA of (57), structure of arrays
             XT = soa.columns(X)  # (n, B), materialised: rows of it feed the unrolled pass
             A = self.a_des(XT)
-            t = soa.stack(soa.rnea(self.chain, list(XT[:N_Q]), list(XT[N_Q:2 * N_Q]), list(A)))
-            return 1.0 - (t / tau[:, None]) ** 2
+            t = soa.rnea(self.chain, list(XT[:N_Q]), list(XT[N_Q:2 * N_Q]), list(A))
+            return [1.0 - (ti / mx) ** 2 for ti, mx in zip(t, self.arm.tau_max)]
 
         return BatchedRows(h, h_soa, N_X, self.domain(), parametric=False)
 

@@ -61,6 +61,11 @@ def _array(e, shape):
     return jnp.full(shape, e) if isinstance(e, float) else e
 
 
+def _array(e, shape):
+    """A folded constant as a full array of the states' shape (outputs are arrays)."""
+    return jnp.full(shape, e) if isinstance(e, float) else e
+
+
 def stack(arrays: Sequence):
     """``jnp.stack(arrays)`` as a sum of one-hot outer products: an elementwise loop, not a concatenation.
 
