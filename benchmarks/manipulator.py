@@ -5,10 +5,13 @@ over the stored rollout, what the reduced path evaluates once), and the rest (ro
 verification), with the row count, at one state with the human far and close; then over --states
 random states and commands (human 1.5-4 m away) the median call, the fallback rate and the mean
 |u - u_des| (sum over joints, N m), so a speed-up that changes the answers shows. Run pinned to one
-core, on two checkouts to compare (the same script):
+core, on two checkouts to compare (the same script; old = a worktree of the baseline commit):
 
-    taskset -c 0 python benchmarks/manipulator.py
-    PYTHONPATH=/tmp/wt-mimo-old/src taskset -c 0 python benchmarks/manipulator.py --label old
+    PYTHONPATH=src taskset -c 0 python benchmarks/manipulator.py --label new
+    PYTHONPATH=/tmp/wt-manip2-old/src taskset -c 0 python benchmarks/manipulator.py --label old
+
+On a machine shared with other jobs the median is inflated; the minimum over the random states is
+printed beside it (a lower bound of the unloaded call).
 """
 
 from __future__ import annotations
@@ -107,7 +110,7 @@ def main() -> None:
         status[int(info.status)] = status.get(int(info.status), 0) + 1
     med = 1e3 * float(np.median(ts))
     print(f"\n{args.label}: {args.states} random states: median call {med:.2f} ms ({1e3 / med:.0f} Hz), "
-          f"max {1e3 * max(ts):.2f} ms; fallback {100 * np.mean(fell):.1f} %, QP acted (OK, u != u_des) "
+          f"min {1e3 * min(ts):.2f} ms, max {1e3 * max(ts):.2f} ms; fallback {100 * np.mean(fell):.1f} %, QP acted (OK, u != u_des) "
           f"{100 * np.mean(acted):.1f} %, mean |u - u_des| {np.mean(dev):.1f} N m; status counts {status}")
 
 

@@ -18,7 +18,9 @@
   (centre p_k(q) by the forward kinematics, radius rho_k) gives h_k = dist(p_k, core) - (r0 + v_max t
   + rho_k), its gradient by autodiff of the kinematics (55)-(56).
 * Safety set: Union(backup box (53), complement of the human set) (the paper's choice), intersected with
-  the torque rows. Many components: the filter uses the verified reduced path (filters/reduced.py).
+  the torque rows. Many components: the filter uses the verified reduced path (filters/reduced.py),
+  which gets every human and torque row at all constraint times from ``BatchedRows.rates``: one
+  elementwise structure-of-arrays pass over the states (soa.py) instead of a JVP per state.
 """
 
 from __future__ import annotations
