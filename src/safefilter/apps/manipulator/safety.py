@@ -26,6 +26,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
@@ -129,7 +130,7 @@ class BatchedRows(Set):
         p (Any): Bound parameters (internal).
     """
 
-    def __init__(self, h_one, h_soa, n: int, bounds: tuple, parametric: bool, p=None):
+    def __init__(self, h_one: Callable, h_soa: Callable, n: int, bounds: tuple, parametric: bool, p=None):
         self._one, self._soa, self.n, self._bounds = h_one, h_soa, int(n), bounds
         self.parametric, self._p = parametric and p is None, p
 

@@ -120,12 +120,12 @@ def _joint_rotation(R0: np.ndarray, axis: np.ndarray, s, c):
                        for j in range(3)) for i in range(3))
 
 
-def columns(X):
+def columns(X: jax.Array) -> jax.Array:
     """States X (B, n) as (n, B): the unrolled passes read its rows."""
     return jnp.transpose(X)
 
 
-def link_frames(chain: Chain, q: Sequence):
+def link_frames(chain: Chain, q: Sequence) -> tuple[list, list]:
     """World rotations and origins of every link frame: lists of n matrices and n vectors (entries over states).
 
     Args:
