@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ...filters import ImplicitFilter
-from ...robots import forward_dynamics, link_frames, mass_matrix_inverse, points, rnea
+from ...robots import forward_dynamics, mass_matrix_inverse, points, rnea
 from ...rollouts import ExactClosedLoop
 from ...sets import Box, FunctionSet, Set, Union
 from ...systems import ControlAffine
@@ -116,7 +116,7 @@ class BatchedRows(Set):
     """A set of few components whose h at many states (``h_batch``, ``rates``) is one structure-of-arrays pass.
 
     ``h(x)`` (one state: construction checks, Jacobians of kept rows) uses ``safefilter.robots``;
-    ``h_batch`` and ``rates`` (every component at every constraint time, along the reduced path's
+    ``h_batch`` and ``rates`` (every component at every constraint time, along the reduced path's m + 1
     directions) use ``soa.py``, and ``rates`` is the JVP of that elementwise pass: one fused loop over
     the states instead of one JVP of a ``lax.scan`` per state (BENCHMARKS.md, "Filter call: IRB 6640").
     The two paths compute the same function (tests/test_manipulator.py checks them against each other).
@@ -128,14 +128,11 @@ class BatchedRows(Set):
         bounds (tuple): Box (lo, hi) containing the set (sampling domain).
         parametric: Whether h takes the per-call parameters p (``bind(p)`` first).
         p (Any): Bound parameters (internal).
-        rates_soa (Callable | None): ``rates(X, W, p) -> (N arrays h, N arrays dh)`` in closed form; default
-            None: the JVP of ``h_soa``.
     """
 
-    def __init__(self, h_one: Callable, h_soa: Callable, n: int, bounds: tuple, parametric: bool, p=None,
-                 rates_soa: Callable | None = None):
+    def __init__(self, h_one: Callable, h_soa: Callable, n: int, bounds: tuple, parametric: bool, p=None):
         self._one, self._soa, self.n, self._bounds = h_one, h_soa, int(n), bounds
-        self.parametric, self._p, self._rates = parametric and p is None, p, rates_soa
+        self.parametric, self._p = parametric and p is None, p
 
     def _params(self):
         if self.parametric:
@@ -151,14 +148,10 @@ class BatchedRows(Set):
 
     def rates(self, X, W):
         p = self._params()
-        if self._rates is not None:
-            return _in_chunks(lambda X, W: tuple(map(list, self._rates(X, W, p))), X, W)
         return _in_chunks(lambda X, W: jax.jvp(lambda X: list(self._soa(X, p)), (X,), (W,)), X, W)
 
     def bind(self, p) -> "BatchedRows":
-        if not self.parametric:
-            return self
-        return BatchedRows(self._one, self._soa, self.n, self._bounds, True, p, self._rates)
+        return BatchedRows(self._one, self._soa, self.n, self._bounds, True, p) if self.parametric else self
 
     def bounds(self):
         return self._bounds[0].copy(), self._bounds[1].copy()
@@ -272,27 +265,9 @@ class ManipulatorFilter:
 
         def h_soa(X, p):  # K arrays (B,)
             t, c = X[:, 2 * N_Q], p["human"]
-            P = self.sphere_centres_soa(X)
-            return [self.human.clearance_xyz(*p_k, r, c, t) for p_k, r in zip(P, self.arm.sphere_radius)]
+            return [self.human.clearance_xyz(*P, r, c, t) for P, r in zip(self.sphere_centres_soa(X), self.arm.sphere_radius)]
 
-        def rates_soa(X, W, p):  # h and grad h . w: the geometric Jacobian (56) in closed form, no JVP of the FK
-            XT, WT, c = soa.columns(X), soa.columns(W), p["human"]
-            frames = soa.frames_from_arrays(*jax.vmap(lambda q: link_frames(self.chain, q))(X[:, :N_Q]))
-            P, J = soa.point_jacobians(self.chain, list(XT[:N_Q]), self.arm.sphere_link, self.arm.sphere_offset,
-                                       frames)
-            h, dh = [], []
-            for p_k, J_k, r in zip(P, J, self.arm.sphere_radius):
-                clear = lambda x, y, z, t, r=r: self.human.clearance_xyz(x, y, z, r, c, t)  # noqa: E731
-                h_k, pull = jax.vjp(clear, *p_k, XT[2 * N_Q])
-                gx, gy, gz, gt = pull(jnp.ones_like(h_k))  # elementwise: the partial derivatives per state
-                d = gt * WT[2 * N_Q]
-                for j, col in enumerate(J_k):
-                    d = d + (gx * col[0] + gy * col[1] + gz * col[2]) * WT[j]
-                h.append(h_k)
-                dh.append(d)
-            return h, dh
-
-        return BatchedRows(h, h_soa, N_X, self.domain(), parametric=True, rates_soa=rates_soa)
+        return BatchedRows(h, h_soa, N_X, self.domain(), parametric=True)
 
     def torque_set(self) -> BatchedRows:
         """u_b inside U: 1 - (tau_b,i / tau_max,i)^2 >= 0, 6 components."""
@@ -302,7 +277,7 @@ class ManipulatorFilter:
             return 1.0 - (self.backup(x) / tau) ** 2
 
         def h_soa(X, p):  # 6 arrays (B,): RNEA of (57), structure of arrays
-            XT = soa.columns(X)  # (n, B): its rows feed the unrolled pass
+            XT = soa.columns(X)  # (n, B), materialised: rows of it feed the unrolled pass
             A = self.a_des(XT)
             t = soa.rnea(self.chain, list(XT[:N_Q]), list(XT[N_Q:2 * N_Q]), list(A))
             return [1.0 - (ti / mx) ** 2 for ti, mx in zip(t, self.arm.tau_max)]

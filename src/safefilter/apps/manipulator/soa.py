@@ -1,15 +1,15 @@
 """Forward kinematics and RNEA over many states at once, written component by component (structure of arrays).
 
 Why: the manipulator filter needs every human-distance and backup-torque row of (21) at all constraint times
-along the m = 6 sensitivity directions (``Set.rates``). ``safefilter.robots`` evaluates one state with 3-vectors and
-3 x 3 matrices inside a ``lax.scan`` over the links; vmapped over 151 states and 6 JVP directions that is
+along m + 1 = 7 directions (``Set.rates``). ``safefilter.robots`` evaluates one state with 3-vectors and
+3 x 3 matrices inside a ``lax.scan`` over the links; vmapped over 151 states and 7 JVP directions that is
 hundreds of small XLA CPU kernels on arrays whose minor axis has length 3 (measured 1.3 ms per set,
 BENCHMARKS.md). Here every scalar of the recursion (each entry of a rotation, each coordinate of a
 velocity) is one array over all states, the six links are unrolled and the chain's constants (R0, joint
 axes, offsets, masses, inertias) are folded in where they are 0 or 1, so the whole pass is elementwise and
 XLA fuses it into a few loops over the states; JVPs of it stay elementwise too. The same equations as
 ``safefilter.robots.chain`` (RNEA in the link frames, link i's frame = joint frame rotated by q_i about
-a_i); tests/test_manipulator.py checks it against that module (itself checked against Pinocchio).
+a_i); the tests check both against each other and against Pinocchio's values through them.
 
 A "vector" is a tuple of 3 and a "matrix" a tuple of 3 tuples of 3 entries, each entry a Python float
 (a constant of the chain, folded) or an array with the states' shape.
@@ -61,6 +61,21 @@ def _array(e, shape):
     return jnp.full(shape, e) if isinstance(e, float) else e
 
 
+def _array(e, shape):
+    """A folded constant as a full array of the states' shape (outputs are arrays)."""
+    return jnp.full(shape, e) if isinstance(e, float) else e
+
+
+def stack(arrays: Sequence):
+    """``jnp.stack(arrays)`` as a sum of one-hot outer products: an elementwise loop, not a concatenation.
+
+    XLA CPU fuses an unrolled pass into the concatenation of its outputs, which it then evaluates
+    element by element with a branch per operand (measured 15x slower than the loop fusions here).
+    """
+    E = np.eye(len(arrays))
+    return sum(jnp.asarray(E[i]).reshape((-1,) + (1,) * jnp.ndim(a)) * a[None] for i, a in enumerate(arrays))
+
+
 def _vec(v) -> tuple:
     return tuple(_c(e) for e in np.asarray(v, dtype=np.float64))
 
@@ -110,16 +125,6 @@ def columns(X: jax.Array) -> jax.Array:
     return jnp.transpose(X)
 
 
-def frames_from_arrays(R: jax.Array, p: jax.Array) -> tuple[list, list]:
-    """Link frames ``(B, n, 3, 3)``, ``(B, n, 3)`` (``safefilter.robots.link_frames`` vmapped) as lists of entries.
-
-    Reading materialised frames keeps every consumer's fused computation small (see ``columns``).
-    """
-    n = R.shape[1]
-    return ([tuple(tuple(R[:, i, a, b] for b in range(3)) for a in range(3)) for i in range(n)],
-            [tuple(p[:, i, a] for a in range(3)) for i in range(n)])
-
-
 def link_frames(chain: Chain, q: Sequence) -> tuple[list, list]:
     """World rotations and origins of every link frame: lists of n matrices and n vectors (entries over states).
 
@@ -157,34 +162,6 @@ def points(chain: Chain, q: Sequence, link: np.ndarray, offset: np.ndarray) -> l
     shape = jnp.shape(q[0])
     return [tuple(_array(e, shape) for e in _vadd(_matvec(Rs[int(l)], _vec(o)), ps[int(l)]))
             for l, o in zip(np.asarray(link), np.asarray(offset))]
-
-
-def point_jacobians(chain: Chain, q: Sequence, link: np.ndarray, offset: np.ndarray, frames=None
-                    ) -> tuple[list, list]:
-    """Points fixed on links and their geometric Jacobians dP_k / dq_j = z_j x (P_k - o_j) (j up to P_k's link).
-
-    z_j is joint j's axis and o_j its origin in the base frame (eq. (56)'s J in closed form: a directional
-    derivative is then a sum over the joints, with no JVP through the kinematics).
-
-    Args:
-        chain: The chain.
-        q: n arrays of joint angles.
-        link: ``(K,)`` link indices.
-        offset: ``(K, 3)`` positions in the links' frames, m.
-
-        frames (tuple | None): The link frames ``(Rs, ps)`` as ``link_frames`` gives them, if computed already.
-
-    Returns:
-        ``(P, J)``: K vectors (as ``points``) and, per point, a list of its columns dP / dq_j, j = 0..link_k.
-    """
-    Rs, ps = link_frames(chain, q) if frames is None else frames
-    z = [_matvec(Rs[j], _vec(chain.axis[j])) for j in range(chain.dof)]
-    shape = jnp.shape(q[0])
-    P = [tuple(_array(e, shape) for e in _vadd(_matvec(Rs[int(l)], _vec(o)), ps[int(l)]))
-         for l, o in zip(np.asarray(link), np.asarray(offset))]
-    J = [[_cross(z[j], _vadd(P_k, _vscale(-1.0, ps[j]))) for j in range(int(l) + 1)]
-         for P_k, l in zip(P, np.asarray(link))]
-    return P, J
 
 
 def rnea(chain: Chain, q: Sequence, qd: Sequence, qdd: Sequence) -> list:
