@@ -116,7 +116,7 @@ class BatchedRows(Set):
     """A set of few components whose h at many states (``h_batch``, ``rates``) is one structure-of-arrays pass.
 
     ``h(x)`` (one state: construction checks, Jacobians of kept rows) uses ``safefilter.robots``;
-    ``h_batch`` and ``rates`` (every component at every constraint time, along the reduced path's m + 1
+    ``h_batch`` and ``rates`` (every component at every constraint time, along the reduced path's
     directions) use ``soa.py``, and ``rates`` is the JVP of that elementwise pass: one fused loop over
     the states instead of one JVP of a ``lax.scan`` per state (BENCHMARKS.md, "Filter call: IRB 6640").
     The two paths compute the same function (tests/test_manipulator.py checks them against each other).
@@ -265,7 +265,8 @@ class ManipulatorFilter:
 
         def h_soa(X, p):  # K arrays (B,)
             t, c = X[:, 2 * N_Q], p["human"]
-            return [self.human.clearance_xyz(*P, r, c, t) for P, r in zip(self.sphere_centres_soa(X), self.arm.sphere_radius)]
+            P = self.sphere_centres_soa(X)
+            return [self.human.clearance_xyz(*p_k, r, c, t) for p_k, r in zip(P, self.arm.sphere_radius)]
 
         return BatchedRows(h, h_soa, N_X, self.domain(), parametric=True)
 
@@ -277,7 +278,7 @@ class ManipulatorFilter:
             return 1.0 - (self.backup(x) / tau) ** 2
 
         def h_soa(X, p):  # 6 arrays (B,): RNEA of (57), structure of arrays
-            XT = soa.columns(X)  # (n, B), materialised: rows of it feed the unrolled pass
+            XT = soa.columns(X)  # (n, B): its rows feed the unrolled pass
             A = self.a_des(XT)
             t = soa.rnea(self.chain, list(XT[:N_Q]), list(XT[N_Q:2 * N_Q]), list(A))
             return [1.0 - (ti / mx) ** 2 for ti, mx in zip(t, self.arm.tau_max)]

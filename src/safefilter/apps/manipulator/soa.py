@@ -1,15 +1,15 @@
 """Forward kinematics and RNEA over many states at once, written component by component (structure of arrays).
 
 Why: the manipulator filter needs every human-distance and backup-torque row of (21) at all constraint times
-along m + 1 = 7 directions (``Set.rates``). ``safefilter.robots`` evaluates one state with 3-vectors and
-3 x 3 matrices inside a ``lax.scan`` over the links; vmapped over 151 states and 7 JVP directions that is
+along the m = 6 sensitivity directions (``Set.rates``). ``safefilter.robots`` evaluates one state with 3-vectors and
+3 x 3 matrices inside a ``lax.scan`` over the links; vmapped over 151 states and 6 JVP directions that is
 hundreds of small XLA CPU kernels on arrays whose minor axis has length 3 (measured 1.3 ms per set,
 BENCHMARKS.md). Here every scalar of the recursion (each entry of a rotation, each coordinate of a
 velocity) is one array over all states, the six links are unrolled and the chain's constants (R0, joint
 axes, offsets, masses, inertias) are folded in where they are 0 or 1, so the whole pass is elementwise and
 XLA fuses it into a few loops over the states; JVPs of it stay elementwise too. The same equations as
 ``safefilter.robots.chain`` (RNEA in the link frames, link i's frame = joint frame rotated by q_i about
-a_i); the tests check both against each other and against Pinocchio's values through them.
+a_i); tests/test_manipulator.py checks it against that module (itself checked against Pinocchio).
 
 A "vector" is a tuple of 3 and a "matrix" a tuple of 3 tuples of 3 entries, each entry a Python float
 (a constant of the chain, folded) or an array with the states' shape.
@@ -59,21 +59,6 @@ def _sum(terms):
 def _array(e, shape):
     """A folded constant as a full array of the states' shape (outputs are arrays)."""
     return jnp.full(shape, e) if isinstance(e, float) else e
-
-
-def _array(e, shape):
-    """A folded constant as a full array of the states' shape (outputs are arrays)."""
-    return jnp.full(shape, e) if isinstance(e, float) else e
-
-
-def stack(arrays: Sequence):
-    """``jnp.stack(arrays)`` as a sum of one-hot outer products: an elementwise loop, not a concatenation.
-
-    XLA CPU fuses an unrolled pass into the concatenation of its outputs, which it then evaluates
-    element by element with a branch per operand (measured 15x slower than the loop fusions here).
-    """
-    E = np.eye(len(arrays))
-    return sum(jnp.asarray(E[i]).reshape((-1,) + (1,) * jnp.ndim(a)) * a[None] for i, a in enumerate(arrays))
 
 
 def _vec(v) -> tuple:
