@@ -18,21 +18,26 @@
   (centre p_k(q) by the forward kinematics, radius rho_k) gives h_k = dist(p_k, core) - (r0 + v_max t
   + rho_k), its gradient by autodiff of the kinematics (55)-(56).
 * Safety set: Union(backup box (53), complement of the human set) (the paper's choice), intersected with
-  the torque rows. Many components: the filter uses the verified reduced path (filters/reduced.py).
+  the torque rows. Many components: the filter uses the verified reduced path (filters/reduced.py),
+  which gets every human and torque row at all constraint times from ``BatchedRows.rates``: one
+  elementwise structure-of-arrays pass over the states (soa.py) instead of a JVP per state.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ...filters import ImplicitFilter
 from ...robots import forward_dynamics, mass_matrix_inverse, points, rnea
 from ...rollouts import ExactClosedLoop
-from ...sets import Box, FunctionSet, Union
+from ...sets import Box, FunctionSet, Set, Union
 from ...systems import ControlAffine
+from . import soa
 from .model import Arm
 
 N_Q = 6
@@ -63,15 +68,93 @@ class Human:
         >= 0 iff the sphere does not meet the set (capsule: exactly; ellipsoid: for the inflated
         ellipsoid with semi-axes r + rho, r + rho, H/2 + rho, which contains the sphere-swept set).
         """
-        d_xy = P[:, :2] - center[None, :]
+        return self.clearance_xyz(P[:, 0], P[:, 1], P[:, 2], rho, center, t)
+
+    def clearance_xyz(self, px, py, pz, rho, center, t):
+        """``clearance`` with the centres' coordinates given separately (any shapes broadcasting with rho and t:
+        (K, B) over B states in the structure-of-arrays rows)."""
+        dx, dy = px - center[0], py - center[1]
         r = self.radius(t) + rho
         if self.shape == "capsule":
-            dz = P[:, 2] - jnp.clip(P[:, 2], 0.0, self.height)
-            return jnp.sqrt(jnp.sum(d_xy * d_xy, axis=1) + dz * dz + 1e-12) - r
+            dz = pz - jnp.clip(pz, 0.0, self.height)
+            return jnp.sqrt(dx * dx + dy * dy + dz * dz + 1e-12) - r
         c = self.height / 2.0 + rho
         # (a - a0)^2 + (b - b0)^2 + (z - H/2)^2 r^2 / (H/2)^2 - r^2 >= 0, in units of length via r:
-        scaled = jnp.sum(d_xy * d_xy, axis=1) + (P[:, 2] - self.height / 2.0) ** 2 * (r / c) ** 2
+        scaled = dx * dx + dy * dy + (pz - self.height / 2.0) ** 2 * (r / c) ** 2
         return jnp.sqrt(scaled + 1e-12) - r
+
+
+CHUNKS = 2  # the states are evaluated in this many chunks, a loop (why: _in_chunks)
+
+
+def _in_chunks(fn, X, *more):
+    """fn(X, *more) -> pytree of N arrays (B,), evaluated as a loop over CHUNKS chunks of the B states, each
+    leaf list stacked to (N, B) after it.
+
+    Why a loop: XLA CPU fuses an elementwise pass into each of its consumers (a transpose, a stack,
+    every check of the reduced path) and recomputes it there, element by element (measured 3-10x
+    slower); the outputs of a loop are materialised once. With 2 iterations the loop is not simplified
+    away, and each still vectorises over half the states. The rows are stacked after the loop, not
+    inside it: a stack of one unrolled pass's outputs recomputes the pass for every output.
+    """
+    B = X.shape[0]
+    size = -(-B // CHUNKS)
+    pad = lambda A: jnp.concatenate([A, jnp.repeat(A[-1:], CHUNKS * size - B, axis=0)])  # noqa: E731
+    parts = tuple(pad(A).reshape((CHUNKS, size) + A.shape[1:]) for A in (X,) + more)
+    out = jax.lax.map(lambda a: fn(*a), parts)
+    return _stack_rows(out, B)
+
+
+def _stack_rows(out, B):
+    """(lists of N arrays (CHUNKS, size)) -> (N, B) arrays, for a list or a tuple of lists."""
+    if isinstance(out, list):
+        return jnp.stack(out).reshape(len(out), -1)[:, :B]
+    return tuple(_stack_rows(o, B) for o in out)
+
+
+class BatchedRows(Set):
+    """A set of few components whose h at many states (``h_batch``, ``rates``) is one structure-of-arrays pass.
+
+    ``h(x)`` (one state: construction checks, Jacobians of kept rows) uses ``safefilter.robots``;
+    ``h_batch`` and ``rates`` (every component at every constraint time, along the reduced path's
+    directions) use ``soa.py``, and ``rates`` is the JVP of that elementwise pass: one fused loop over
+    the states instead of one JVP of a ``lax.scan`` per state (BENCHMARKS.md, "Filter call: IRB 6640").
+    The two paths compute the same function (tests/test_manipulator.py checks them against each other).
+
+    Args:
+        h_one: ``h(x, p) -> (N,)`` for one state (x (n,)).
+        h_soa: ``h(X, p) -> N arrays (B,)`` for states X (B, n), elementwise over them.
+        n: State dimension.
+        bounds (tuple): Box (lo, hi) containing the set (sampling domain).
+        parametric: Whether h takes the per-call parameters p (``bind(p)`` first).
+        p (Any): Bound parameters (internal).
+    """
+
+    def __init__(self, h_one: Callable, h_soa: Callable, n: int, bounds: tuple, parametric: bool, p=None):
+        self._one, self._soa, self.n, self._bounds = h_one, h_soa, int(n), bounds
+        self.parametric, self._p = parametric and p is None, p
+
+    def _params(self):
+        if self.parametric:
+            raise TypeError("this set takes per-call parameters: evaluate set.bind(p), or give the filter params=...")
+        return self._p
+
+    def h(self, x):
+        return self._one(x, self._params())
+
+    def h_batch(self, X):
+        p = self._params()
+        return _in_chunks(lambda X: list(self._soa(X, p)), X)
+
+    def rates(self, X, W):
+        p = self._params()
+        return _in_chunks(lambda X, W: jax.jvp(lambda X: list(self._soa(X, p)), (X,), (W,)), X, W)
+
+    def bind(self, p) -> "BatchedRows":
+        return BatchedRows(self._one, self._soa, self.n, self._bounds, True, p) if self.parametric else self
+
+    def bounds(self):
+        return self._bounds[0].copy(), self._bounds[1].copy()
 
 
 @dataclass(frozen=True)
@@ -109,11 +192,18 @@ class ManipulatorFilter:
 
     # -- backup law (57) --------------------------------------------------------------------------
     def a_des(self, x):
-        """Desired accelerations of (57), shape (6,)."""
+        """Desired accelerations of (57), shape (6,) (or (6, B) for states x (13, B), columns).
+
+        Written with a mask, not a scatter into the PD joints: it runs in every RK stage of the rollout.
+        """
         gn, q, qd = self.gains, x[:N_Q], x[N_Q:2 * N_Q]
-        e = q[self.pd] - jnp.asarray(self.arm.backup_q)
-        a = -gn.kr * qd
-        return a.at[self.pd].set(-gn.kp * gn.c * jnp.tanh(e / gn.c) - gn.kd * qd[self.pd])
+        shape = (N_Q,) + (1,) * (jnp.ndim(x) - 1)
+        is_pd = np.zeros(N_Q, bool)
+        is_pd[self.pd] = True
+        centre = np.zeros(N_Q)
+        centre[self.pd] = self.arm.backup_q
+        pd = -gn.kp * gn.c * jnp.tanh((q - centre.reshape(shape)) / gn.c) - gn.kd * qd
+        return jnp.where(is_pd.reshape(shape), pd, -gn.kr * qd)
 
     def backup(self, x):
         """u_b = RNEA(q, qd, a_des(q, qd)) (57), N m."""
@@ -161,21 +251,39 @@ class ManipulatorFilter:
         """Centres of the collision spheres, (K, 3) (forward kinematics (55))."""
         return points(self.chain, q, self.arm.sphere_link, self.arm.sphere_offset)
 
-    def human_set(self) -> FunctionSet:
+    def sphere_centres_soa(self, X):
+        """Sphere centres at states X (B, n): K tuples (x, y, z) of arrays (B,) (soa.py, structure of arrays)."""
+        XT = soa.columns(X)
+        return soa.points(self.chain, list(XT[:N_Q]), self.arm.sphere_link, self.arm.sphere_offset)
+
+    def human_set(self) -> BatchedRows:
         """Complement of the human's reachable set (54): one component per collision sphere; params ``p['human']``."""
         rho = jnp.asarray(self.arm.sphere_radius)
-        lo, hi = self.domain()
 
         def h(x, p):
             return self.human.clearance(self.sphere_centres(x[:N_Q]), rho, p["human"], x[2 * N_Q])
 
-        return FunctionSet(h, N_X, bounds=(lo, hi))
+        def h_soa(X, p):  # K arrays (B,)
+            t, c = X[:, 2 * N_Q], p["human"]
+            P = self.sphere_centres_soa(X)
+            return [self.human.clearance_xyz(*p_k, r, c, t) for p_k, r in zip(P, self.arm.sphere_radius)]
 
-    def torque_set(self) -> FunctionSet:
+        return BatchedRows(h, h_soa, N_X, self.domain(), parametric=True)
+
+    def torque_set(self) -> BatchedRows:
         """u_b inside U: 1 - (tau_b,i / tau_max,i)^2 >= 0, 6 components."""
         tau = jnp.asarray(self.arm.tau_max)
-        lo, hi = self.domain()
-        return FunctionSet(lambda x: 1.0 - (self.backup(x) / tau) ** 2, N_X, bounds=(lo, hi))
+
+        def h(x, p):
+            return 1.0 - (self.backup(x) / tau) ** 2
+
+        def h_soa(X, p):  # 6 arrays (B,): RNEA of (57), structure of arrays
+            XT = soa.columns(X)  # (n, B): its rows feed the unrolled pass
+            A = self.a_des(XT)
+            t = soa.rnea(self.chain, list(XT[:N_Q]), list(XT[N_Q:2 * N_Q]), list(A))
+            return [1.0 - (ti / mx) ** 2 for ti, mx in zip(t, self.arm.tau_max)]
+
+        return BatchedRows(h, h_soa, N_X, self.domain(), parametric=False)
 
     def safety_set(self):
         """Union(backup box (53), human complement) intersected with the torque rows."""
