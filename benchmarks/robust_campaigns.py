@@ -51,6 +51,7 @@ def build(args):
     from dataclasses import replace
 
     kw: dict = {"interpolate": args.interpolate}
+    kw.update({k: v for k, v in (("alpha", args.alpha), ("alpha_b", args.alpha_b)) if v is not None})
     decl = {"mismatch": args.mismatch, "disturbance": args.disturbance}
     if args.blending:
         return blending_setup(args.app, None if args.nominal else decl, kw)
@@ -63,12 +64,20 @@ def build(args):
         from safefilter.verify.campaign import sbi_sampler
 
         f, m = setup.filt, setup.meta
-        if args.app != "pendulum":
-            raise SystemExit("--epsilon: pendulum only")
-        lo, hi = f.safety.lower, f.safety.upper
+        lo, hi = hand_margin_box(args.app, f)
         return replace(setup, sample=sbi_sampler(f.system, f.safety, f.backup, f.backup_set, m["horizon"], m["dt"],
                                                  lo, hi, margin=args.epsilon + 1e-3, backup_margin=1e-3))
     return as_setup(args.app, **kw, robust=decl)
+
+
+def hand_margin_box(app: str, filt) -> tuple:
+    """The box the hand-margin campaign draws its initial states from: the app campaign's own box (pendulum: the
+    safety box; Segway: the safety box with |v|, |psi_dot| <= 1, segway.campaign.setup's defaults)."""
+    if app == "segway":
+        from safefilter.apps.segway.model import sampling_domain
+
+        return sampling_domain(filt.safety, 1.0, 1.0)
+    return filt.safety.lower, filt.safety.upper
 
 
 def blending_setup(app: str, decl: dict | None, kw: dict):
@@ -105,6 +114,8 @@ def main(argv=None) -> int:
     ap.add_argument("--nominal", action="store_true", help="the nominal filter (no --robust)")
     ap.add_argument("--epsilon", type=float, default=None, help="hand margin on the nominal filter")
     ap.add_argument("--blending", action="store_true", help="pendulum BlendingFilter (ramp6) instead of the QP filter")
+    ap.add_argument("--alpha", type=float, default=None, help="class-K gain of (21b) (default: the app's)")
+    ap.add_argument("--alpha-b", type=float, default=None, help="class-K gain of (21a) (default: the app's)")
     ap.add_argument("--target", type=int, default=100000, help="trials in all (default 100000)")
     ap.add_argument("--block", type=int, default=3072, help="trials per block (default 3072)")
     ap.add_argument("--seed0", type=int, default=1)
@@ -137,6 +148,7 @@ def main(argv=None) -> int:
                "violations_by_adversary": r.violations_by_adversary,
                "settings": {"app": args.app, "mismatch": args.mismatch, "disturbance": args.disturbance,
                             "robust": setup.meta.get("robust"), "epsilon": args.epsilon,
+                            "alpha": args.alpha, "alpha_b": args.alpha_b,
                             "filter": type(setup.filt).__name__, **r.settings}}
         with log.open("a") as fh:
             fh.write(json.dumps(row, default=float) + "\n")

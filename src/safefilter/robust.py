@@ -763,8 +763,11 @@ def robust_blending_filter(system: ControlAffine, safety: Set, backup: Callable,
 def parameter_vertices(rhs: Callable, system: ControlAffine, backup: Callable, lower, upper):
     """DisturbanceVertices whose vertex fields are the plant's backup closed loop at each corner of a parameter box.
 
-    Vertex j: x' = f_cl(x) + E(x) e_j with column j of E(x) the difference rhs(x, u_b(x), theta_j) -
-    f_cl(x), i.e. exactly the plant at corner theta_j under the backup law. The filter then needs
+    Vertex j: x' = f_cl(x) + F(x, theta_j) with F(x, theta) = rhs(x, u_b(x), theta) - f_cl(x) (a
+    rollouts.VertexTerm, the vertices are the corners theta_j themselves), i.e. exactly the plant at corner
+    theta_j under the backup law; each vertex evaluates only its own corner's plant (the earlier form
+    f_cl + E(x) e_j, E's V columns all corners' differences, evaluated all V plants at every vertex:
+    V^2 plant evaluations per field evaluation instead of V, benchmarks/robust_segway_speed.py). The filter then needs
     (21) along every corner's backup flow (rollouts.over_vertices), with the Theorem 1 margins and the
     backup-set checks at every corner (problem.BackupProblem). Sound for constant parameters where the
     corners are the worst case (monotone dependence; check_vertex_worst_case samples that).
@@ -784,14 +787,13 @@ def parameter_vertices(rhs: Callable, system: ControlAffine, backup: Callable, l
     lo, hi = np.atleast_1d(np.asarray(lower, float)), np.atleast_1d(np.asarray(upper, float))
     if lo.shape != hi.shape or lo.ndim != 1 or np.any(lo > hi):
         raise ValueError(f"parameter box must be two (k,) arrays with lower <= upper, got {lower}, {upper}")
-    thetas = jnp.asarray(np.array(list(itertools.product(*zip(lo, hi)))))
+    thetas = np.array(list(itertools.product(*zip(lo, hi))))
     f_cl = system.closed_loop(backup)
 
-    def E(x):
-        u = backup(x)
-        return jax.vmap(lambda th: rhs(x, u, th) - f_cl(x))(thetas).T  # (n, V)
+    def corner_minus_model(x, theta):  # F(x, theta_j): one plant evaluation per vertex under the vmap
+        return rhs(x, backup(x), theta) - f_cl(x)
 
-    return DisturbanceVertices(np.eye(thetas.shape[0]), matrix=E)
+    return DisturbanceVertices(thetas, term=corner_minus_model)
 
 
 def additive_vertices(w):

@@ -17,6 +17,11 @@ the closed-loop field f_cl that the filters integrate with its sensitivity
   ``DisturbanceVertices(w, matrix=E)``: the disturbance enters through a
   state-dependent matrix, x' = f_cl(x) + E(x) w_j (rows w_j of a (V, k)
   array; E(x) of shape (n, k)), e.g. a torque on a rigid body, E = [0; M^-1].
+  ``DisturbanceVertices(theta, term=F)``: a term not linear in the vertex,
+  x' = f_cl(x) + F(x, theta_j) (rows theta_j of a (V, k) array), e.g. the
+  plant at a corner of a parameter box minus the model (robust.parameter_vertices):
+  under the vmap over the vertices every vertex evaluates its own term once,
+  where E(x) d_j would build all V columns of E for every vertex.
 """
 
 from __future__ import annotations
@@ -101,26 +106,53 @@ class ExactClosedLoop(NominalRollout):
         return f"ExactClosedLoop({getattr(self.f_cl, '__name__', self.f_cl)!r})"
 
 
+class VertexTerm:
+    """A disturbance term F(x, d) -> (n,) of a vertex d, not necessarily linear in d (the ``term=`` of
+    DisturbanceVertices). It travels in the rollout's ``matrix`` slot; ``_push`` calls it with the vertex.
+
+    Args:
+        fn: ``F(x (n,), d (k,)) -> (n,)`` in ``jax.numpy``, in state units per second.
+
+    Raises:
+        TypeError: ``fn`` is not callable.
+    """
+
+    def __init__(self, fn: Callable):
+        if not callable(fn):
+            raise TypeError("DisturbanceVertices(term=F): F must be a callable (x, d) -> (n,) array")
+        self.fn = fn
+
+    def __call__(self, x, d):
+        return self.fn(x, d)
+
+    def __repr__(self):
+        return f"VertexTerm({getattr(self.fn, '__name__', self.fn)!r})"
+
+
 class DisturbanceVertices(NominalRollout):
     """Constant disturbances d_j (rows of ``d``): constraints hold at every vertex.
 
     Without ``matrix`` d has shape (V, n) and is added to the closed loop; with
     ``matrix`` = E, a callable x -> (n, k), d has shape (V, k) and the vertex
-    fields are f_cl(x) + E(x) d_j.
+    fields are f_cl(x) + E(x) d_j; with ``term`` = F, a callable (x, d) -> (n,), d has shape (V, k) and
+    the vertex fields are f_cl(x) + F(x, d_j) (one evaluation of F per vertex under the vmap).
 
     Args:
         d (array_like): Vertices, shape ``(V, n)`` (or ``(V, k)`` with ``matrix``), V >= 1, finite,
             in state units per second (or the units of w).
         base: The rollout the disturbances are added to; default None: NominalRollout().
         matrix: Optional ``E(x) -> (n, k)``; default None: d is added directly.
+        term: Optional ``F(x, d) -> (n,)``, instead of ``matrix``; default None.
 
     Raises:
         ValueError: ``d`` is not 2-D with V >= 1 rows, or contains NaN/inf; (at filter construction)
             its columns do not match n or E(x)'s shape.
-        TypeError: ``matrix`` is given but not callable.
+        TypeError: ``matrix`` or ``term`` is given but not callable.
+        ValueError: both ``matrix`` and ``term`` are given.
     """
 
-    def __init__(self, d, base: NominalRollout | None = None, *, matrix: Callable | None = None):
+    def __init__(self, d, base: NominalRollout | None = None, *, matrix: Callable | None = None,
+                 term: Callable | None = None):
         d = np.asarray(d, dtype=np.float64)
         if d.ndim != 2 or d.shape[0] < 1:
             raise ValueError(f"disturbance vertices must be an array of shape (V, n) (or (V, k) with matrix), "
@@ -129,6 +161,10 @@ class DisturbanceVertices(NominalRollout):
             raise ValueError("disturbance vertices contain NaN or inf")
         if matrix is not None and not callable(matrix):
             raise TypeError("DisturbanceVertices(matrix=E): E must be a callable x -> (n, k) array")
+        if term is not None:
+            if matrix is not None:
+                raise ValueError("DisturbanceVertices: give matrix=E or term=F, not both")
+            matrix = term if isinstance(term, VertexTerm) else VertexTerm(term)
         self.vertices = d
         self.matrix = matrix
         self.base = NominalRollout() if base is None else base
@@ -140,7 +176,16 @@ class DisturbanceVertices(NominalRollout):
         k = self.vertices.shape[1]
         if self.matrix is None and k != system.n:
             raise ValueError(f"disturbance vertices must have n = {system.n} columns, got {k}")
-        if self.matrix is not None:
+        if isinstance(self.matrix, VertexTerm):
+            spec = jax.ShapeDtypeStruct((system.n,), jnp.float64), jax.ShapeDtypeStruct((k,), jnp.float64)
+            try:
+                shape = jax.eval_shape(self.matrix, *spec).shape
+            except Exception as e:
+                raise ValueError(f"the vertex term F(x, d) failed on a state of shape ({system.n},) and a vertex of "
+                                 f"shape ({k},): {e}") from e
+            if shape != (system.n,):
+                raise ValueError(f"the vertex term F(x, d) must return shape ({system.n},), got {shape}")
+        elif self.matrix is not None:
             try:
                 shape = jax.eval_shape(self.matrix, jax.ShapeDtypeStruct((system.n,), jnp.float64)).shape
             except Exception as e:
@@ -151,12 +196,15 @@ class DisturbanceVertices(NominalRollout):
         self.base.check(system, backup, f_cl, states)
 
     def __repr__(self):
-        via = "" if self.matrix is None else ", through a matrix E(x)"
+        via = ("" if self.matrix is None else ", through a term F(x, d)" if isinstance(self.matrix, VertexTerm)
+               else ", through a matrix E(x)")
         return f"DisturbanceVertices({self.vertices.shape[0]} vertices{via}, base={self.base!r})"
 
 
 def _push(matrix: Callable | None, x, d):
-    """The disturbance's term in x': d itself, or E(x) d."""
+    """The disturbance's term in x': d itself, E(x) d, or F(x, d) (a VertexTerm)."""
+    if isinstance(matrix, VertexTerm):
+        return matrix(x, d)
     return d if matrix is None else jnp.sum(matrix(x) * d, axis=-1)
 
 
