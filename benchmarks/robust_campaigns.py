@@ -130,18 +130,27 @@ def main(argv=None) -> int:
         return 0
     if args.app is None or args.log is None:
         ap.error("give APP and --log (or --total LOG)")
-    safefilter.enable_compilation_cache()  # as the CLI: every block recompiles the same programs
+    safefilter.enable_compilation_cache()  # as the CLI
     t0 = time.perf_counter()
     setup = build(args)
     print(f"setup built in {time.perf_counter() - t0:.1f} s ({setup.meta.get('robust', 'nominal')})", flush=True)
+    run_blocks(setup, args)
+    return 0
+
+
+def run_blocks(setup, args, until: float | None = None) -> None:
+    """Blocks of ``args.block`` trials of ``setup`` (seeds continuing ``args.log``) until ``args.target`` trials
+    are logged (or the Unix time ``until`` has passed after a block). The blocks share one compiled simulation
+    (run_campaign reuses it for the same setup object): only the first block compiles."""
     log = Path(args.log)
     log.parent.mkdir(parents=True, exist_ok=True)
     done = sum(json.loads(s)["trials"] for s in log.read_text().splitlines() if s.strip()) if log.exists() else 0
     seed = args.seed0 + (len(log.read_text().splitlines()) if log.exists() else 0)
-    while done < args.target:
+    while done < args.target and (until is None or time.time() < until):
         n = min(args.block, args.target - done)
         r = run_campaign(setup, trials=n, duration=args.duration, adversaries=("max", "min", "bangbang"),
-                         mismatch=args.mismatch, disturbance=args.disturbance, chunk=args.chunk, seed=seed)
+                         mismatch=args.mismatch, disturbance=args.disturbance, chunk=args.chunk, seed=seed,
+                         progress=False, worst=False)
         row = {"seed": seed, "trials": r.trials, "steps": r.settings["steps"], "violations": r.violations,
                "min_h": r.min_h, "bad_outputs": r.bad_outputs, "intervention": r.intervention_fraction,
                "mean_abs_du": r.mean_abs_du, "status": r.status_counts, "wall_s": r.wall_s,
@@ -156,8 +165,6 @@ def main(argv=None) -> int:
         seed += 1
         print(f"block seed {row['seed']}: {n} trials, {r.violations} violations, min h {r.min_h:.4g}, "
               f"{r.wall_s:.0f} s; {done}/{args.target}", flush=True)
-    return 0
-
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -73,12 +73,12 @@ def segway_box(v_max: float = 1.0, w_max: float = 1.0) -> tuple:
     return sampling_domain(safety_set(), v_max, w_max)
 
 
-def segway_fractions(eps_list, mismatch: float = 0.1, samples: int = 20000, seed: int = 0) -> dict:
+def segway_fractions(eps_list, mismatch: float = 0.1, samples: int = 20000, seed: int = 0, filt=None) -> dict:
     """Sampled volume fractions of the Segway's 4-D campaign box (segway_box) inside: the nominal SBI
     {h_S_T >= 0, h_b(phi_T) >= 0}, the nominal SBI tightened by each hand margin eps (h_S_T >= eps), and the
     robust SBI of the +-``mismatch`` filter (least over its 16 corner fields, its robust backup set; without and
     with its largest Theorem 1 eps). The same ``samples`` uniform states for every set (binomial standard error
-    <= 0.5 / sqrt(samples))."""
+    <= 0.5 / sqrt(samples)). ``filt``: the robust filter if already built (segway.campaign.setup(robust=...))."""
     from safefilter.analysis import SafeBackwardImage
     from safefilter.apps.segway import campaign as sc
     from safefilter.robust import RobustSBI
@@ -91,7 +91,7 @@ def segway_fractions(eps_list, mismatch: float = 0.1, samples: int = 20000, seed
     out = {"samples": samples, "box": [lo.tolist(), hi.tolist()], "nominal": float(np.mean((hs >= 0) & (hb >= 0)))}
     for e in eps_list:
         out[f"eps {e:g}"] = float(np.mean((hs >= e) & (hb >= 0)))
-    f = sc.setup(robust={"mismatch": mismatch}, interpolate=10).filt
+    f = sc.setup(robust={"mismatch": mismatch}, interpolate=10).filt if filt is None else filt
     eps = float(np.max(f.epsilon))
     for name, e in (("robust", 0.0), ("robust_with_eps", eps)):
         r = RobustSBI(f.system, f.safety, f.backup, f.backup_set, f.problem.rollout, f.horizon, f.dt, eps=e)(X)

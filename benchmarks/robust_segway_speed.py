@@ -1,7 +1,7 @@
 """Per-trial time of the Segway's 16-corner robust filter (+-10 % mismatch, issue #18): the vertex term
 against the earlier E(x) e_j form, same process, back to back.
 
-    PYTHONPATH=src taskset -c 0 nice -n 10 .venv/bin/python benchmarks/robust_segway_speed.py [--trials 48]
+    PYTHONPATH=src taskset -c 0 nice -n 10 .venv/bin/python benchmarks/robust_segway_speed.py [--block 96 --blocks 3]
 
 Both filters come from the same declaration (``segway.campaign.robust_parts``, +-10 % on mb, Jw, K, mu_v:
 16 corners) and differ only in how a vertex field is written:
@@ -12,10 +12,12 @@ Both filters come from the same declaration (``segway.campaign.robust_parts``, +
 * *term* (``robust.parameter_vertices`` now): x' = f_cl(x) + F(x, theta_j), F = rhs(x, u_b(x), theta_j) -
   f_cl(x), one corner plant per vertex (rollouts.VertexTerm).
 
-For each: the construction time (BackupProblem's checks and margins at every corner), then the campaign of
-``safefilter verify segway --robust --mismatch 0.1`` (2 s per trial, interpolate 10, chunks of 16, adversaries
-max/min/bangbang) on the same initial states: one block of 16 trials to compile, then ``--trials`` trials timed
-(``--repeats`` times, median). Also the jitted ``filt.step`` (median over ``--calls`` states of the robust SBI)
+and in how the campaign runs them: *before*, run_campaign compiled a new batched simulation for every call, i.e.
+for every block of benchmarks/robust_campaigns.py (emulated here by clearing its cache before each block); *now*
+the blocks reuse the first block's (verify.campaign._sim_for). For each: the construction time (BackupProblem's
+checks and margins at every corner), then ``--blocks`` blocks of ``--block`` trials of the campaign of
+``benchmarks/robust_campaigns.py segway --mismatch 0.1`` (2 s per trial, interpolate 10, chunks of 16,
+adversaries max/min/bangbang, seeds 1, 2, ...), timed whole (sampling, compile, simulation). Also the jitted ``filt.step`` (median over ``--calls`` states of the robust SBI)
 and the largest difference between the two filters' outputs on those states (the same filter, up to rounding).
 """
 
@@ -34,6 +36,7 @@ import numpy as np  # noqa: E402
 
 from safefilter.apps.segway import campaign as sc  # noqa: E402
 from safefilter.rollouts import DisturbanceVertices  # noqa: E402
+from safefilter.verify import campaign as vc  # noqa: E402
 from safefilter.verify.campaign import run_campaign  # noqa: E402
 
 
@@ -63,11 +66,16 @@ def median_us(fn, X, U) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--mismatch", type=float, default=0.1)
-    ap.add_argument("--trials", type=int, default=48)
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--block", type=int, default=96, help="trials per block (the campaign's --block)")
+    ap.add_argument("--blocks", type=int, default=3)
     ap.add_argument("--calls", type=int, default=300)
     args = ap.parse_args()
-    m = args.mismatch
+    measure(*build_setups(args.mismatch), args)
+
+
+def build_setups(m: float, have: dict | None = None) -> tuple:
+    """The two Segway robust campaign setups {"matrix": ..., "term": ...} and their build times [s] (``have``:
+    setups already built, reused)."""
     lo, hi = np.full(len(sc.MISMATCH), 1 - m), np.full(len(sc.MISMATCH), 1 + m)
     declared = sc.robust_parts
 
@@ -77,38 +85,53 @@ def main() -> None:
 
     setups, build = {}, {}
     for name, parts in (("matrix", matrix_parts), ("term", declared)):
+        if name in (have or {}):
+            setups[name], build[name] = have[name], float("nan")
+            continue
         sc.robust_parts = parts  # setup() looks it up at call time
         t0 = time.perf_counter()
         setups[name] = sc.setup(robust={"mismatch": m}, interpolate=10)
         build[name] = time.perf_counter() - t0
     sc.robust_parts = declared
+    return setups, build
+
+
+def measure(setups: dict, build: dict, args) -> None:
+    """Time both setups back to back (jitted step, then the campaign blocks) and print the table."""
+    m = args.mismatch
     new = setups["term"]
     print(f"built: {build}", flush=True)
     X = new.sample(np.random.default_rng(0), args.calls)
     U = np.random.default_rng(1).uniform(-20, 20, (args.calls, 1))
-    outs, step_us, trial_ms = {}, {}, {}
+    outs, step_us, walls = {}, {}, {}
+    kw = dict(duration=2.0, adversaries=("max", "min", "bangbang"), mismatch=m, chunk=16, progress=False, worst=False)
     for name, s in setups.items():  # back to back, same process
         step = jax.jit(s.filt.step)
         outs[name] = np.array([np.asarray(step(jnp.asarray(x), jnp.asarray(u))[0]) for x, u in zip(X, U)])
         step_us[name] = median_us(lambda x, u: step(jnp.asarray(x), jnp.asarray(u))[0], X, U)
-        kw = dict(duration=2.0, adversaries=("max", "min", "bangbang"), mismatch=m, chunk=16, progress=False,
-                  worst=False)
-        run_campaign(s, trials=16, seed=0, **kw)  # compile
-        walls = []
-        for r in range(args.repeats):
-            res = run_campaign(s, trials=args.trials, seed=1 + r, **kw)
-            walls.append(res.wall_s)
-            print(f"{name}: {args.trials} trials in {res.wall_s:.1f} s, {res.violations} violations", flush=True)
-        trial_ms[name] = 1e3 * float(np.median(walls)) / args.trials
-    print("\n| vertex fields | build [s] | jitted step [us] | per trial [ms] |")
-    print("|---|---|---|---|")
+        walls[name] = []
+        vc._SIMS.clear()  # "now" compiles in its first block too
+        for b in range(args.blocks):
+            if name == "matrix":
+                vc._SIMS.clear()  # the earlier run_campaign: a new compiled simulation for every call (block)
+            t0 = time.perf_counter()
+            res = run_campaign(s, trials=args.block, seed=1 + b, **kw)
+            walls[name].append(time.perf_counter() - t0)
+            print(f"{name}: block {b}: {args.block} trials in {walls[name][-1]:.1f} s, {res.violations} violations",
+                  flush=True)
+    print("\n| vertex fields, simulation | build [s] | jitted step [us] | first block [s] | later blocks [s] "
+          "| per trial over all blocks [ms] |")
+    print("|---|---|---|---|---|---|")
+    label = {"matrix": "E(x) e_j, compiled per block (before)", "term": "VertexTerm, compiled once (now)"}
+    per = {k: 1e3 * sum(w) / (args.block * len(w)) for k, w in walls.items()}
     for name in setups:
-        print(f"| {name} | {build[name]:.0f} | {step_us[name]:.0f} | {trial_ms[name]:.0f} |")
-    print(f"\nratio matrix / term: step {step_us['matrix'] / step_us['term']:.2f}, "
-          f"trial {trial_ms['matrix'] / trial_ms['term']:.2f}; largest |u_matrix - u_term| on {args.calls} states: "
+        w = walls[name]
+        later = f"{np.median(w[1:]):.1f}" if len(w) > 1 else "-"
+        print(f"| {label[name]} | {build[name]:.0f} | {step_us[name]:.0f} | {w[0]:.1f} | {later} | {per[name]:.0f} |")
+    print(f"\nratio before / now: step {step_us['matrix'] / step_us['term']:.2f}, per trial {per['matrix'] / per['term']:.2f}"
+          f" ({args.blocks} blocks of {args.block}); largest |u_before - u_now| on {args.calls} states: "
           f"{np.max(np.abs(outs['matrix'] - outs['term'])):.3g}")
     print(f"jax {jax.__version__}, numpy {np.__version__}")
-
 
 if __name__ == "__main__":
     main()

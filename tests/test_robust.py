@@ -249,3 +249,51 @@ def _corner_loop_min_h(filt, pend):
         return jnp.min(jax.lax.scan(body, x0, None, length=60)[1])
 
     return min_h
+
+
+def test_vertex_term_matches_the_matrix_form_and_checks_its_shape(pend):
+    """parameter_vertices' VertexTerm (one corner plant per vertex) gives the same fields as the earlier
+    f_cl + E(x) e_j form, whose E held every corner's difference; a term of the wrong shape is refused."""
+    from safefilter.problem import BackupProblem
+    from safefilter.rollouts import DisturbanceVertices, over_vertices
+
+    lo, hi = np.array([0.9, 0.95]), np.array([1.1, 1.05])
+    ro = robust.parameter_vertices(pendulum.plant, pend.system, pend.backup, lo, hi)
+    assert ro.vertices.shape == (4, 2) and "term" in repr(ro)
+    thetas = jnp.asarray(ro.vertices)
+    f_cl = pend.system.closed_loop(pend.backup)
+
+    def E(x):
+        return jax.vmap(lambda th: pendulum.plant(x, pend.backup(x), th) - f_cl(x))(thetas).T
+
+    old = DisturbanceVertices(np.eye(4), matrix=E)
+    X = jnp.asarray(np.random.default_rng(3).uniform(-2.5, 2.5, (32, 2)))
+
+    def fields(r):
+        return over_vertices(lambda fld: jax.vmap(fld)(X), f_cl, r.vertices, r.matrix)
+
+    np.testing.assert_allclose(np.asarray(fields(ro)), np.asarray(fields(old)), rtol=1e-12, atol=1e-13)
+    with pytest.raises(ValueError, match="not both"):
+        DisturbanceVertices(np.eye(2), matrix=E, term=lambda x, d: x)
+    with pytest.raises(TypeError, match="callable"):
+        DisturbanceVertices(np.eye(2), term=3.0)
+    bad = DisturbanceVertices(np.eye(2), term=lambda x, d: jnp.concatenate([x, d]))  # (4,), not (2,)
+    with pytest.raises(ValueError, match=r"F\(x, d\) must return shape \(2,\)"):
+        BackupProblem(pend.system, pend.safety, pend.backup, pend.backup_set, 1.0, 0.05, rollout=bad,
+                      check_backup_set=False)
+
+
+def test_campaign_blocks_reuse_one_compiled_simulation(pend):
+    """run_campaign on the same setup object builds its batched closed loop once (the Segway robust campaign's
+    blocks recompiled it every block); a new setup object gets its own, and the results do not depend on it."""
+    from safefilter.verify import campaign as vc
+
+    setup = vc.as_setup("pendulum", horizon=1.0, dt=0.05)
+    kw = dict(trials=6, duration=0.5, adversaries=("max", "min"), chunk=3, progress=False, worst=False, mismatch=0.1)
+    a = vc.run_campaign(setup, seed=1, **kw)
+    sims = dict(vc._SIMS[setup.filt])
+    b = vc.run_campaign(setup, seed=1, **kw)
+    assert vc._SIMS[setup.filt] == sims and len(sims) == 1  # the second call found the first one's simulation
+    assert (a.min_h, a.mean_abs_du, a.violations) == (b.min_h, b.mean_abs_du, b.violations)
+    vc.run_campaign(setup, seed=1, **{**kw, "duration": 0.25})
+    assert len(vc._SIMS[setup.filt]) == 2  # another number of steps: another program

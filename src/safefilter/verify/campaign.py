@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import json
 import time
+import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -301,6 +302,26 @@ class _Sim:
         x = np.concatenate([np.asarray(x0)[None], np.asarray(xs)])
         return {"x": x, "u": np.asarray(us), "u_applied": np.asarray(uas), "status": np.asarray(st),
                 "h": np.asarray(hs), "u_des_used": np.asarray(udu)}
+
+
+_SIMS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+
+
+def _sim_for(setup: CampaignSetup, dt: float, steps: int, delay: bool, substeps: int, disturbed: bool) -> _Sim:
+    """The compiled simulation of ``setup`` (with_disturbance'd when ``disturbed``), made once per (setup object, dt,
+    steps, delay, substeps, disturbed) and reused by later run_campaign calls on the same setup object.
+
+    A campaign run in blocks (benchmarks/robust_campaigns.py) otherwise traced and compiled its batched closed
+    loop again for every block: for the Segway's 16-corner robust filter 50 s of compile per block against
+    1.5 s per chunk of 16 trials (loaded machine, docs/robust.md)."""
+    cache = _SIMS.setdefault(setup.filt, {})
+    key = (id(setup), float(dt), int(steps), bool(delay), int(substeps), bool(disturbed))
+    hit = cache.get(key)
+    if hit is not None and hit[0] is setup:
+        return hit[1]
+    sim = _Sim(with_disturbance(setup) if disturbed else setup, dt, steps, delay, substeps)
+    cache[key] = (setup, sim)
+    return sim
 
 
 class ChunkWorker:
@@ -594,9 +615,8 @@ def run_campaign(app, *, trials: int = 1024, duration: float = 3.0, dt: float | 
     rng = np.random.default_rng(seed)
     lo, hi = np.asarray(sysm.u_min), np.asarray(sysm.u_max)
     n_plant = max(setup.n_params, 1)
-    if disturbance > 0:
-        setup = with_disturbance(setup)
-    sim = _Sim(setup, dt, steps, bool(delay), substeps)
+    sim = _sim_for(setup, dt, steps, bool(delay), substeps, disturbance > 0)
+    setup = sim.setup
 
     # trials per adversary
     base, extra = divmod(trials, len(adversaries))

@@ -6,7 +6,7 @@ from dataclasses import replace
 
 
 from ...verify.campaign import CampaignSetup, robust_sampler, sbi_sampler
-from .model import make, rhs, sampling_domain
+from .model import ALPHA, ALPHA_B, make, rhs, sampling_domain
 
 HORIZON = 1.0
 DT = 0.01
@@ -27,7 +27,8 @@ def setup(horizon: float = HORIZON, dt: float = DT, margin: float = 1e-3, v_max:
           w_max: float = 1.0, robust: dict | None = None, **filter_kw) -> CampaignSetup:
     """Segway (Sec. VII-A); plant parameters ``MISMATCH`` scaled by theta (model.Params).
     Initial velocities sampled in |v| <= v_max, |psi_dot| <= w_max. ``robust={"mismatch": m}`` or
-    ``{"disturbance": w}``: the robust filter from that declared bound, initial states in its robust SBI."""
+    ``{"disturbance": w}``: the robust filter from that declared bound (class-K gains ALPHA, ALPHA_B as the
+    nominal filter's unless given), initial states in its robust SBI."""
     seg = make()
     base = seg.params
 
@@ -41,6 +42,8 @@ def setup(horizon: float = HORIZON, dt: float = DT, margin: float = 1e-3, v_max:
 
         bound, rollout = robust_parts(seg, plant, **robust)
         filter_kw.setdefault("domain", seg.domain)
+        filter_kw.setdefault("alpha", ALPHA)  # the nominal filter's class-K gains (#17), docs/robust.md: as safe
+        filter_kw.setdefault("alpha_b", ALPHA_B)
         filt = robust_filter(seg.system, seg.safety, seg.backup, seg.backup_set, bound, horizon, dt,
                              rollout=rollout, **filter_kw)
         sample = robust_sampler(filt, lo, hi, margin)
