@@ -73,7 +73,7 @@ def segway_box(v_max: float = 1.0, w_max: float = 1.0) -> tuple:
     return sampling_domain(safety_set(), v_max, w_max)
 
 
-def segway_fractions(eps_list, mismatch: float = 0.1, samples: int = 20000, seed: int = 0, filt=None) -> dict:
+def segway_fractions(eps_list, mismatch: float = 0.1, samples: int = 8000, seed: int = 0, filt=None) -> dict:
     """Sampled volume fractions of the Segway's 4-D campaign box (segway_box) inside: the nominal SBI
     {h_S_T >= 0, h_b(phi_T) >= 0}, the nominal SBI tightened by each hand margin eps (h_S_T >= eps), and the
     robust SBI of the +-``mismatch`` filter (least over its 16 corner fields, its robust backup set; without and
