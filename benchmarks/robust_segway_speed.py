@@ -26,7 +26,6 @@ from __future__ import annotations
 import argparse
 import itertools
 import time
-from dataclasses import replace
 
 import safefilter  # noqa: F401  (float64, XLA CPU options)
 
@@ -132,6 +131,7 @@ def measure(setups: dict, build: dict, args) -> None:
           f" ({args.blocks} blocks of {args.block}); largest |u_before - u_now| on {args.calls} states: "
           f"{np.max(np.abs(outs['matrix'] - outs['term'])):.3g}")
     print(f"jax {jax.__version__}, numpy {np.__version__}")
+
 
 if __name__ == "__main__":
     main()
