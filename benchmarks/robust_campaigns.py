@@ -51,6 +51,7 @@ def build(args):
     from dataclasses import replace
 
     kw: dict = {"interpolate": args.interpolate}
+    kw.update({k: v for k, v in (("alpha", args.alpha), ("alpha_b", args.alpha_b)) if v is not None})
     decl = {"mismatch": args.mismatch, "disturbance": args.disturbance}
     if args.blending:
         return blending_setup(args.app, None if args.nominal else decl, kw)
@@ -63,12 +64,20 @@ def build(args):
         from safefilter.verify.campaign import sbi_sampler
 
         f, m = setup.filt, setup.meta
-        if args.app != "pendulum":
-            raise SystemExit("--epsilon: pendulum only")
-        lo, hi = f.safety.lower, f.safety.upper
+        lo, hi = hand_margin_box(args.app, f)
         return replace(setup, sample=sbi_sampler(f.system, f.safety, f.backup, f.backup_set, m["horizon"], m["dt"],
                                                  lo, hi, margin=args.epsilon + 1e-3, backup_margin=1e-3))
     return as_setup(args.app, **kw, robust=decl)
+
+
+def hand_margin_box(app: str, filt) -> tuple:
+    """The box the hand-margin campaign draws its initial states from: the app campaign's own box (pendulum: the
+    safety box; Segway: the safety box with |v|, |psi_dot| <= 1, segway.campaign.setup's defaults)."""
+    if app == "segway":
+        from safefilter.apps.segway.model import sampling_domain
+
+        return sampling_domain(filt.safety, 1.0, 1.0)
+    return filt.safety.lower, filt.safety.upper
 
 
 def blending_setup(app: str, decl: dict | None, kw: dict):
@@ -105,6 +114,8 @@ def main(argv=None) -> int:
     ap.add_argument("--nominal", action="store_true", help="the nominal filter (no --robust)")
     ap.add_argument("--epsilon", type=float, default=None, help="hand margin on the nominal filter")
     ap.add_argument("--blending", action="store_true", help="pendulum BlendingFilter (ramp6) instead of the QP filter")
+    ap.add_argument("--alpha", type=float, default=None, help="class-K gain of (21b) (default: the app's)")
+    ap.add_argument("--alpha-b", type=float, default=None, help="class-K gain of (21a) (default: the app's)")
     ap.add_argument("--target", type=int, default=100000, help="trials in all (default 100000)")
     ap.add_argument("--block", type=int, default=3072, help="trials per block (default 3072)")
     ap.add_argument("--seed0", type=int, default=1)
@@ -119,24 +130,34 @@ def main(argv=None) -> int:
         return 0
     if args.app is None or args.log is None:
         ap.error("give APP and --log (or --total LOG)")
-    safefilter.enable_compilation_cache()  # as the CLI: every block recompiles the same programs
+    safefilter.enable_compilation_cache()  # as the CLI
     t0 = time.perf_counter()
     setup = build(args)
     print(f"setup built in {time.perf_counter() - t0:.1f} s ({setup.meta.get('robust', 'nominal')})", flush=True)
+    run_blocks(setup, args)
+    return 0
+
+
+def run_blocks(setup, args, until: float | None = None) -> None:
+    """Blocks of ``args.block`` trials of ``setup`` (seeds continuing ``args.log``) until ``args.target`` trials
+    are logged (or the Unix time ``until`` has passed after a block). The blocks share one compiled simulation
+    (run_campaign reuses it for the same setup object): only the first block compiles."""
     log = Path(args.log)
     log.parent.mkdir(parents=True, exist_ok=True)
     done = sum(json.loads(s)["trials"] for s in log.read_text().splitlines() if s.strip()) if log.exists() else 0
     seed = args.seed0 + (len(log.read_text().splitlines()) if log.exists() else 0)
-    while done < args.target:
+    while done < args.target and (until is None or time.time() < until):
         n = min(args.block, args.target - done)
         r = run_campaign(setup, trials=n, duration=args.duration, adversaries=("max", "min", "bangbang"),
-                         mismatch=args.mismatch, disturbance=args.disturbance, chunk=args.chunk, seed=seed)
+                         mismatch=args.mismatch, disturbance=args.disturbance, chunk=args.chunk, seed=seed,
+                         progress=False, worst=False)
         row = {"seed": seed, "trials": r.trials, "steps": r.settings["steps"], "violations": r.violations,
                "min_h": r.min_h, "bad_outputs": r.bad_outputs, "intervention": r.intervention_fraction,
                "mean_abs_du": r.mean_abs_du, "status": r.status_counts, "wall_s": r.wall_s,
                "violations_by_adversary": r.violations_by_adversary,
                "settings": {"app": args.app, "mismatch": args.mismatch, "disturbance": args.disturbance,
                             "robust": setup.meta.get("robust"), "epsilon": args.epsilon,
+                            "alpha": args.alpha, "alpha_b": args.alpha_b,
                             "filter": type(setup.filt).__name__, **r.settings}}
         with log.open("a") as fh:
             fh.write(json.dumps(row, default=float) + "\n")
@@ -144,8 +165,6 @@ def main(argv=None) -> int:
         seed += 1
         print(f"block seed {row['seed']}: {n} trials, {r.violations} violations, min h {r.min_h:.4g}, "
               f"{r.wall_s:.0f} s; {done}/{args.target}", flush=True)
-    return 0
-
 
 if __name__ == "__main__":
     sys.exit(main())
