@@ -37,7 +37,7 @@ from ...robots import forward_dynamics, mass_matrix_inverse, points, rnea
 from ...rollouts import ExactClosedLoop
 from ...sets import Box, FunctionSet, Set, Union
 from ...systems import ControlAffine
-from . import soa
+from .soa import columns as soa_columns, points as soa_points, rnea as soa_rnea
 from .model import Arm
 
 N_Q = 6
@@ -253,8 +253,8 @@ class ManipulatorFilter:
 
     def sphere_centres_soa(self, X):
         """Sphere centres at states X (B, n): K tuples (x, y, z) of arrays (B,) (soa.py, structure of arrays)."""
-        XT = soa.columns(X)
-        return soa.points(self.chain, list(XT[:N_Q]), self.arm.sphere_link, self.arm.sphere_offset)
+        XT = soa_columns(X)
+        return soa_points(self.chain, list(XT[:N_Q]), self.arm.sphere_link, self.arm.sphere_offset)
 
     def human_set(self) -> BatchedRows:
         """Complement of the human's reachable set (54): one component per collision sphere; params ``p['human']``."""
@@ -278,9 +278,9 @@ class ManipulatorFilter:
             return 1.0 - (self.backup(x) / tau) ** 2
 
         def h_soa(X, p):  # 6 arrays (B,): RNEA of (57), structure of arrays
-            XT = soa.columns(X)  # (n, B): its rows feed the unrolled pass
+            XT = soa_columns(X)  # (n, B): its rows feed the unrolled pass
             A = self.a_des(XT)
-            t = soa.rnea(self.chain, list(XT[:N_Q]), list(XT[N_Q:2 * N_Q]), list(A))
+            t = soa_rnea(self.chain, list(XT[:N_Q]), list(XT[N_Q:2 * N_Q]), list(A))
             return [1.0 - (ti / mx) ** 2 for ti, mx in zip(t, self.arm.tau_max)]
 
         return BatchedRows(h, h_soa, N_X, self.domain(), parametric=False)
