@@ -72,7 +72,7 @@ def envelope_rows(scans: int = 40) -> list:
     full = generate(0, small=False)
     cam = depth_camera()
     sc = Scanner(full, cam)
-    m = OctoMapper(0.25)
+    m = OctoMapper(0.25, keep_points=True)
     m.free_bubble(full.start, 1.2)
     p = full.start.copy()
     for k in range(scans):

@@ -391,9 +391,12 @@ def test_envelope_keeps_the_scan_points_of_occupied_voxels(cave, scan):
     """Figs. 34-35: the envelope's obstacle points are the scans' own points, one per occupied voxel (on the
     surface), not voxel centres; every kept point lies in its voxel; the rest are voxel centres (frontier)."""
     p, pts, hit = scan
-    m = OctoMapper(0.25)
+    m = OctoMapper(0.25, keep_points=True)
     m.insert(pts, p, 15.0)
     assert 0 < len(m.surface) <= int(hit.sum())
+    lidar_map = OctoMapper(0.25)
+    lidar_map.insert(pts, p, 15.0)
+    assert not lidar_map.surface  # the lidar mode keeps no points (its cloud is the scan itself)
     kept = np.array(list(m.surface.values()))
     assert np.array_equal(m.keys(kept), np.array(list(m.surface.keys())))  # each kept point lies in its voxel
     assert np.all(cave.sdf(kept) < 0.05)  # on the surface (the sdf is a lower bound: ~0 there)

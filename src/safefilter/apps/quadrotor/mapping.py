@@ -31,9 +31,10 @@ def _octomap():
 class OctoMapper:
     """An OcTree of resolution ``res`` (m) with NumPy read-back."""
 
-    def __init__(self, res: float = 0.25):
+    def __init__(self, res: float = 0.25, keep_points: bool = False):
         self.res = float(res)
         self.tree = _octomap().OcTree(self.res)
+        self.keep_points = keep_points  # the FOV envelope's surface points; the lidar mode does not need them
         self.surface: dict[int, tuple] = {}  # voxel key -> the latest scan point in it (one point per voxel)
 
     def keys(self, points: np.ndarray) -> np.ndarray:
@@ -43,11 +44,13 @@ class OctoMapper:
 
     def insert(self, points: np.ndarray, origin: np.ndarray, max_range: float) -> None:
         """Insert a scan with OctoMap's ray casting: free along every beam, occupied at its end unless the
-        beam reached ``max_range`` (OctoMap's maxrange truncation: those ends stay unknown). The hits are
-        kept, one per voxel (the latest)."""
+        beam reached ``max_range`` (OctoMap's maxrange truncation: those ends stay unknown). With
+        ``keep_points`` the hits are kept, one per voxel (the latest)."""
         points = np.ascontiguousarray(points, float)
         origin = np.asarray(origin, float)
         self.tree.insertPointCloud(points, origin, maxrange=float(max_range) - 1e-3)
+        if not self.keep_points:
+            return
         hits = points[np.linalg.norm(points - origin, axis=1) < float(max_range) - 1e-3]
         self.surface.update(zip(self.keys(hits).tolist(), map(tuple, hits.tolist())))
 

@@ -106,7 +106,7 @@ def run(cfg: RunConfig = RunConfig(), progress: bool = True, snapshot_times=()) 
     fc = cfg.filter
     n_cloud = cfg.envelope_points if cfg.fov else sensor.count
     filt = make_filter(fc, n_cloud)
-    mapper = OctoMapper(0.25)
+    mapper = OctoMapper(0.25, keep_points=cfg.fov)
     if cfg.fov:
         mapper.free_bubble(cave.start, cfg.bubble)
     planner = Planner(mapper, cave.size, replace(cfg.planner, frontier_at_vehicle=True) if cfg.fov else cfg.planner)
