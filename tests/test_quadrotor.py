@@ -413,3 +413,28 @@ def test_envelope_keeps_the_scan_points_of_occupied_voxels(cave, scan):
     is_kept = np.min(np.linalg.norm(env[:, None] - kept[None], axis=2), axis=1) < 1e-12
     frac = (env[~is_kept] - origin) / 0.25 - 0.5
     assert np.allclose(frac, np.round(frac))  # the others are voxel centres
+
+
+def test_progress_watch_gives_up_an_alternation_but_not_a_transit_or_mapping():
+    """ProgressWatch: flying back and forth between two goals 6 m apart (the full cave's 13-minute stall at
+    (129.2, 52.4) m, where a timer that restarted with every new goal never fired) is given up after the timeout;
+    a long transit towards one goal, newly known cells and reached goals are progress."""
+    from safefilter.apps.quadrotor.planner import ProgressWatch
+
+    A, B = np.array([0.0, 0.0]), np.array([6.0, 0.0])
+    w = ProgressWatch(timeout=8.0)
+    fired = []
+    for k in range(40):  # 1 s checks; the goal flips every 2 s, the vehicle swings between x = 2 and x = 4
+        goal = A if (k // 2) % 2 == 0 else B
+        x = 2.0 + 2.0 * ((k // 2) % 2) + 0.3 * (k % 2)
+        if w(float(k), np.array([x, 0.0, 1.5]), goal, 1000, 0):
+            fired.append(k)
+    assert fired and fired[0] <= 14, fired  # within the timeout after the last new best distance
+    w = ProgressWatch(timeout=8.0)
+    assert not any(w(float(k), np.array([k * 3.0, 0.0, 1.5]), np.array([200.0, 0.0]), 1000, 0) for k in range(60))
+    w = ProgressWatch(timeout=8.0)  # hovering, but the map keeps growing / goals keep being reached
+    assert not any(w(float(k), np.zeros(3), A + 5.0, 1000 - 20 * k, 0) for k in range(30))
+    w = ProgressWatch(timeout=8.0)
+    assert not any(w(float(k), np.zeros(3), A + 5.0 + k % 2 * 4.0, 1000, k // 5) for k in range(30))
+    w = ProgressWatch(timeout=8.0)  # without a goal there is nothing to give up
+    assert not any(w(float(k), np.zeros(3), None, 1000, 0) for k in range(30))

@@ -359,3 +359,52 @@ def _smooth(pts: np.ndarray) -> np.ndarray:
     L = np.sum(np.linalg.norm(np.diff(pts, axis=0), axis=1))
     u = np.linspace(0, 1, max(int(L / 0.25), 4))
     return np.stack(splev(u, tck), axis=1)
+
+
+class ProgressWatch:
+    """When to give a goal up: after ``timeout`` s without progress.
+
+    Progress is one of: a goal reached; at least ``cells`` grid cells newly known
+    (the least count of UNKNOWN cells seen so far drops); a new best distance to
+    the current goal, by ``step`` m. Each goal (up to ``same`` m of drift) keeps
+    its best distance, so flying back and forth between two goals is not progress.
+    A timer that restarted whenever the goal changed never fired for such an
+    alternation: the full cave's vehicle flew at one spot for 13 minutes.
+    """
+
+    def __init__(self, timeout: float = 8.0, step: float = 0.5, cells: int = 16, same: float = 2.0):
+        self.timeout, self.step, self.cells, self.same = timeout, step, cells, same
+        self.reset()
+
+    def reset(self) -> None:
+        self.t_progress = None
+        self.best: list = []  # [goal xy, best distance] per goal since the last give-up or goal reached
+        self.unknown = None
+        self.reached = 0
+
+    def __call__(self, t: float, p: np.ndarray, goal: np.ndarray | None, unknown: int, reached: int) -> bool:
+        """True when the current goal should be given up now (the watch then starts over)."""
+        if self.t_progress is None:
+            self.t_progress, self.unknown, self.reached = t, unknown, reached
+        if reached > self.reached:
+            self.best = []  # a goal reached: the goals after it start afresh
+        progress = reached > self.reached or unknown <= self.unknown - self.cells
+        self.reached, self.unknown = reached, min(self.unknown, unknown)
+        if goal is not None:
+            d = float(np.linalg.norm(np.asarray(p)[:2] - goal))
+            for entry in self.best:
+                if np.linalg.norm(entry[0] - goal) < self.same:
+                    if d < entry[1] - self.step:
+                        entry[1], progress = d, True
+                    break
+            else:
+                self.best.append([np.array(goal, float), d])
+                if len(self.best) == 1:
+                    progress = True  # the first goal: the timer starts with it
+        if progress:
+            self.t_progress = t
+            return False
+        if goal is not None and t - self.t_progress > self.timeout:
+            self.reset()
+            return True
+        return False

@@ -17,8 +17,8 @@ import numpy as np
 
 from .cave import Cave, generate
 from .lidar import Scanner, depth_camera, lidar
-from .mapping import FREE, OCCUPIED, OctoMapper, envelope_points
-from .planner import Planner, PlannerConfig
+from .mapping import FREE, OCCUPIED, UNKNOWN, OctoMapper, envelope_points
+from .planner import Planner, PlannerConfig, ProgressWatch
 from .safety import FilterConfig, NearestPoints, make_filter, performance_filter
 from .vehicle import QuadParams, controller, hover, plant_step
 
@@ -75,6 +75,16 @@ class RunResult:
     map_grid: np.ndarray | None = None
     map_origin: np.ndarray | None = None
     snapshots: list = field(default_factory=list)
+
+
+def planner_state(planner: Planner, v_des: np.ndarray, v_safe: np.ndarray) -> dict:
+    """The planner's state for a checkpoint (where a long run stalls, and why)."""
+    as_list = lambda a: None if a is None else np.round(np.asarray(a, float), 2).tolist()  # noqa: E731
+    return {"goal": as_list(planner.goal), "path m": None if planner.path is None else
+            float(np.sum(np.linalg.norm(np.diff(planner.path, axis=0), axis=1))),
+            "v_des": as_list(v_des), "v_safe": as_list(v_safe), "fails": planner.fails,
+            "given up": [as_list(q) for q in planner.given_up], "blocked": [as_list(q) for q in planner.blocked],
+            "lifted": len(planner.lifted), "visited": len(planner.visited)}
 
 
 def free_points(cave: Cave, res: float = 0.5) -> np.ndarray:
@@ -145,7 +155,7 @@ def run(cfg: RunConfig = RunConfig(), progress: bool = True, snapshot_times=()) 
     coverage = []
     free = free_points(cave)
     last_plan = -10 ** 9
-    progress_ref = None
+    watch = ProgressWatch()
     sdf_done = np.zeros(0)
     for k in range(steps):
         t = k * dt
@@ -170,16 +180,11 @@ def run(cfg: RunConfig = RunConfig(), progress: bool = True, snapshot_times=()) 
             if snap_times and t >= snap_times[0]:
                 snap_times.pop(0)
                 snaps.append(dict(t=t, p=s.p.copy(), yaw=s.yaw, cloud=cloud.copy(), scan=pts.copy(), hit=hit.copy()))
-        if planner.goal is not None and k % plan_every == 0:  # no progress towards the goal for 8 s: give it up
-            dist_goal = float(np.linalg.norm(s.p[:2] - planner.goal))
-            if progress_ref is None or dist_goal < progress_ref[1] - 0.5 or \
-                    np.linalg.norm(planner.goal - progress_ref[2]) > 2.0:  # a new goal (not the frontier's drift)
-                progress_ref = (t, dist_goal, planner.goal.copy())
-            elif t - progress_ref[0] > 8.0:
-                planner.give_up(s.p)
-                counts["goals given up"] = counts.get("goals given up", 0) + 1
-                progress_ref = None
-                last_plan = -10 ** 9
+        if k % plan_every == 0 and watch(t, s.p, planner.goal, int(np.count_nonzero(planner.grid == UNKNOWN)),
+                                         len(planner.visited)):  # no progress for 8 s: give the goal up
+            planner.give_up(s.p)
+            counts["goals given up"] = counts.get("goals given up", 0) + 1
+            last_plan = -10 ** 9
         due = k - last_plan >= plan_every or (planner.reached(s.p) and k - last_plan >= plan_every // 4)
         if due and not planner.done:
             last_plan = k
@@ -239,7 +244,7 @@ def run(cfg: RunConfig = RunConfig(), progress: bool = True, snapshot_times=()) 
                 now = _metrics(cfg, cave, part, sdf_done, counts, t, wall_now, done_time, coverage, rays=False)
                 Path(cfg.checkpoint).write_text(json.dumps(
                     {"t": t, "wall s": wall_now, "p": s.p.tolist(), "coverage": coverage, **counts,
-                     "metrics so far": now}, indent=1))
+                     "planner": planner_state(planner, v_des, v_safe), "metrics so far": now}, indent=1))
         if planner.done and np.linalg.norm(s.v) < 0.2:
             break
         if cfg.max_wall is not None and k % int(cfg.control_rate) == 0 and time.perf_counter() - wall0 > cfg.max_wall:
