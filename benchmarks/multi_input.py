@@ -32,16 +32,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from safefilter.apps import pendulum  # noqa: E402
-
-
-def double_integrator(k: int, with_time: bool = False) -> sf.ControlAffine:
-    """k independent double integrators q_i'' = u_i, |u_i| <= 1; state [q, q_dot] (and t)."""
-    s = sf.ControlAffine(lambda x: jnp.concatenate([x[k:], jnp.zeros(k)]),
-                         lambda x: jnp.concatenate([jnp.zeros((k, k)), jnp.eye(k)]), -np.ones(k), np.ones(k), n=2 * k)
-    return s.with_time() if with_time else s
-
-
-OBSTACLES = ((0.8, 0.2), (-0.5, -0.9), (0.2, 1.2))
+from safefilter.verify.examples import OBSTACLES, SPHERES, double_integrator  # noqa: E402,F401
 
 
 def di_filter(qp: str, **kw) -> sf.ImplicitFilter:
@@ -57,9 +48,6 @@ def di_filter(qp: str, **kw) -> sf.ImplicitFilter:
     # the rest set meets the obstacles, so it is not a subset of the safety set: the check is skipped (speed only)
     return sf.ImplicitFilter(s, sf.FunctionSet(h, 4, bounds=(lo, hi)), backup, bset, 1.0, 0.01, qp=qp,
                              check_backup_set=False, **kw)
-
-
-SPHERES = ((0.6, 0.3, 0.0), (-0.5, -0.6, 0.4))
 
 
 def pm3_filter(qp: str, **kw) -> sf.ImplicitFilter:

@@ -18,40 +18,13 @@ obstacle. Hence a verified backup set here.) Prints each campaign's summary.
 from __future__ import annotations
 
 import argparse
-import sys
 import time
-from pathlib import Path
 
-import safefilter as sf  # first: applies the XLA CPU option before JAX initialises
-
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
+import safefilter  # noqa: F401  (first: applies the XLA CPU option before JAX initialises)
 
 from safefilter.verify.campaign import run_campaign, sbi_sampler  # noqa: E402
 
-sys.path.insert(0, str(Path(__file__).parent))
-from multi_input import OBSTACLES, double_integrator  # noqa: E402
-
-SPHERES = ((0.6, 0.3, 0.0), (-0.5, -0.6, 0.4))
-
-
-def point_mass(k: int, centres):
-    """k-D double integrator in the box |p_i| <= 2 (k = 2) or 1.5 (k = 3), |v_i| <= 1, round obstacles of
-    radius 0.3; backup law: a saturated PD law to rest at the origin; backup set: its verified Lyapunov
-    ellipsoid (checked inside the safety set and invariant at construction)."""
-    s = double_integrator(k)
-    edge = 2.0 if k == 2 else 1.5
-    lo, hi = np.r_[-edge * np.ones(k), -np.ones(k)], np.r_[edge * np.ones(k), np.ones(k)]
-
-    def h(x):
-        obs = [jnp.sum((x[:k] - jnp.array(c)) ** 2) - 0.09 for c in centres]
-        return jnp.concatenate([x - lo, hi - x, jnp.stack(obs)])
-
-    safety = sf.FunctionSet(h, 2 * k, bounds=(lo, hi))
-    backup = sf.saturate(lambda x: -1.0 * x[:k] - 2.0 * x[k:], s)
-    bset, _ = sf.lyapunov_backup_set(s, backup, safety, np.zeros(2 * k))
-    filt = sf.ImplicitFilter(s, safety, backup, bset, 1.0, 0.01)
-    return s, filt, (safety, backup, bset, lo, hi)
+from safefilter.verify.examples import OBSTACLES, SPHERES, point_mass  # noqa: E402
 
 
 def main() -> None:
