@@ -228,11 +228,13 @@ def test_planner_declares_explored_only_after_patience_and_retries_abandoned_goa
     assert pl.plan(p) and pl.goal[0] > 12.0 and not pl.given_up
     pl.given_up.append(np.array([12.9, 3.0]))  # abandoned again: for good
     assert not pl.plan(p) and pl.fails == 1 and not pl.done
+    assert list(pl.rejected) == ["no goal cell (none walkable with goal clearance, or all near visited/given-up "
+                                 "goals)"], pl.rejected  # the failed plan says why (the run reports it)
     pl.grid[pl.grid == UNKNOWN] = OCCUPIED  # all known: nothing left to explore
     for i in range(pl.cfg.patience - 1):
         assert not pl.done
         assert not pl.plan(p)
-    assert pl.done
+    assert pl.done and pl.rejected == {"no frontier": 2}  # the window, then the whole map
 
 
 def test_planner_prefers_a_wide_frontier_to_a_closer_narrow_pocket_and_slows_in_narrow_passages():

@@ -95,6 +95,7 @@ class Planner:
         self.clear = None  # (clearance grid (m), its first cell) of the last plan's window: the speed cap
         self.blocked: list = []  # bottlenecks where the vehicle got stuck: not walkable any more
         self.lifted: list = []  # blocks lifted once because nothing else could be planned
+        self.rejected: dict = {}  # the last failed plan: why its frontier clusters were not goals (reason: count)
 
     # ------------------------------------------------------------------ map
 
@@ -147,6 +148,7 @@ class Planner:
         tries = [(w0, w1, False), (np.zeros(2, int), np.array(g.shape), False)]
         if c.frontier_at_vehicle:
             tries.append((np.zeros(2, int), np.array(g.shape), True))
+        self._why: dict = {}
         for w0, w1, near_ok in tries:
             sub = g[w0[0]:w1[0], w0[1]:w1[1]]
             res = self._plan_window(p, sub, w0, near_ok)
@@ -168,6 +170,7 @@ class Planner:
             self.lifted += lift
             self.blocked = [q for q in self.blocked if not any(q is a for a in lift)]
             return self.plan(p)
+        self.rejected = dict(self._why)
         self.fails += 1
         self.done = self.fails >= c.patience  # nothing reachable, repeatedly: explored
         return False
@@ -207,16 +210,16 @@ class Planner:
                     walk &= np.sum((cen - q) ** 2, axis=-1) > c.block_radius ** 2
         start = self.cell(p[:2]) - w0
         if not (0 <= start[0] < sub.shape[0] and 0 <= start[1] < sub.shape[1]):
-            return None
+            return self._reject("start outside the window")
         # the vehicle's own cell may be too close to a wall: let it leave through free cells
         walk[max(start[0] - 2, 0):start[0] + 3, max(start[1] - 2, 0):start[1] + 3] |= \
             sub[max(start[0] - 2, 0):start[0] + 3, max(start[1] - 2, 0):start[1] + 3] == FREE
         if not walk[start[0], start[1]]:  # inside the inflated walls: start from the nearest walkable cell
             if not walk.any():
-                return None
+                return self._reject("no walkable cell")
             dw, near = ndimage.distance_transform_edt(~walk, return_indices=True)
             if dw[start[0], start[1]] * c.res > 2.0:
-                return None
+                return self._reject("start > 2 m from a walkable cell")
             start = near[:, start[0], start[1]]
             snapped = True
         else:
@@ -227,7 +230,7 @@ class Planner:
         fr_reach = ndimage.binary_dilation(fr, iterations=2) & walk & (clear >= c.goal_clearance)
         labels, k = ndimage.label(fr, structure=np.ones((3, 3)))
         if k == 0 or not walk[start[0], start[1]]:
-            return None
+            return self._reject("no frontier" if k == 0 else "start not walkable")
         idx = -np.ones(sub.shape, int)
         nodes = np.argwhere(walk)
         idx[walk] = np.arange(len(nodes))
@@ -253,6 +256,7 @@ class Planner:
         for lab in range(1, k + 1):
             size = int((labels == lab).sum())
             if size < c.min_cluster:
+                self._reject("cluster < min_cluster cells")
                 continue
             cells = np.argwhere(lab_reach == lab)
             if (self.visited or self.given_up) and len(cells):  # goals reached before that stayed frontier: not again
@@ -267,21 +271,25 @@ class Planner:
             if near_ok and len(cells):
                 cells = cells[np.linalg.norm(self.centre(cells + w0) - p[:2], axis=1) >= c.reached]
             if len(cells) == 0:
+                self._reject("no goal cell (none walkable with goal clearance, or all near visited/given-up goals)")
                 continue
             cl = clear[cells[:, 0], cells[:, 1]]
             if size < c.tiny_cluster and cl.max() < c.goal_pref:
+                self._reject("tiny and narrow (pocket tip)")
                 continue  # a small frontier in a narrow place: the tip of a pocket, seen from its mouth
             # narrow goals cost more: the filter's soft margin (1 m) makes a vehicle crawl there
             narrow = c.narrow_goal_cost * np.clip((c.goal_pref - cl) / (c.goal_pref - c.goal_clearance), 0, 1)
             d = dist[idx[cells[:, 0], cells[:, 1]]] + narrow
             j = int(np.argmin(d))
             if not np.isfinite(d[j]):
+                self._reject("unreachable")
                 continue
             cost = d[j] - c.w_size * np.sqrt(size * c.res ** 2)
             if self.goal is not None and np.min(np.linalg.norm(self.centre(cells + w0) - self.goal, axis=1)) < 2.0:
                 cost -= c.hysteresis  # keep the current goal unless another is clearly better
             goal = self.centre(cells[j] + w0)
             if np.linalg.norm(goal - p[:2]) < 0.5 * c.reached:
+                self._reject("at the vehicle")
                 continue  # already there: the cluster is about to vanish
             if cost < best_cost:
                 best, best_cost = cells[j], cost
@@ -299,6 +307,10 @@ class Planner:
         else:
             pts[0] = p[:2]
         return _smooth(pts), pts[-1]
+
+    def _reject(self, why: str) -> None:
+        """Count a reason a plan found no goal (``rejected``: what a run reports when it declares the map explored)."""
+        self._why[why] = self._why.get(why, 0) + 1
 
     # ------------------------------------------------------------------ local plan
 

@@ -84,7 +84,8 @@ def planner_state(planner: Planner, v_des: np.ndarray, v_safe: np.ndarray) -> di
             float(np.sum(np.linalg.norm(np.diff(planner.path, axis=0), axis=1))),
             "v_des": as_list(v_des), "v_safe": as_list(v_safe), "fails": planner.fails,
             "given up": [as_list(q) for q in planner.given_up], "blocked": [as_list(q) for q in planner.blocked],
-            "lifted": len(planner.lifted), "visited": len(planner.visited)}
+            "lifted": len(planner.lifted), "visited": len(planner.visited),
+            "last failed plan": planner.rejected}
 
 
 def free_points(cave: Cave, res: float = 0.5) -> np.ndarray:
@@ -188,12 +189,13 @@ def run(cfg: RunConfig = RunConfig(), progress: bool = True, snapshot_times=()) 
         due = k - last_plan >= plan_every or (planner.reached(s.p) and k - last_plan >= plan_every // 4)
         if due and not planner.done:
             last_plan = k
-            if True:
-                planner.refresh(s.p)
-                planner.plan(s.p)
-                counts["plans"] += 1
-                if planner.done and done_time is None:
-                    done_time = t
+            planner.refresh(s.p)
+            planner.plan(s.p)
+            counts["plans"] += 1
+            if planner.done and done_time is None:
+                done_time = t
+                counts["declared explored at"] = f"({s.p[0]:.1f}, {s.p[1]:.1f}) m"
+                counts["why no goal"] = "; ".join(f"{why}: {n}" for why, n in planner.rejected.items()) or "-"
         if k % filt_every == 0:
             v_des = planner.velocity(s.p)
             near = near_fn(s.p)
@@ -302,6 +304,8 @@ def _metrics(cfg, cave, logs, sdf, counts, flight, wall, done_time, coverage, ra
         "scans": counts["scans"],
         "plans": counts["plans"],
         "goals given up": counts.get("goals given up", 0),
+        "declared explored at": counts.get("declared explored at"),
+        "why no goal (clusters of the last plan)": counts.get("why no goal"),
         "wall s": float(wall),
         "sim/wall": float(flight / wall),
         "log dt s": float(np.median(dts)) if len(dts) else 0.0,
