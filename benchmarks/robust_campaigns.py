@@ -3,6 +3,7 @@
     PYTHONPATH=src nice -n 10 .venv/bin/python benchmarks/robust_campaigns.py pendulum --mismatch 0.1 \\
         --target 100000 --block 3072 --log out/robust/pend_mis.jsonl
     .venv/bin/python benchmarks/robust_campaigns.py --total out/robust/pend_mis.jsonl     # the sum so far
+    .venv/bin/python benchmarks/robust_campaigns.py --total benchmarks/results/seg_mis3*.jsonl  # two processes
 
 The same campaign as ``safefilter verify APP --robust --mismatch M --duration 2 --chunk 16 --interpolate 10
 --adversaries max,min,bangbang`` (``--nominal``: without ``--robust``; ``--epsilon``: a uniform hand margin on the
@@ -25,11 +26,15 @@ import safefilter  # noqa: F401  (float64, XLA CPU options)
 from safefilter.verify.campaign import as_setup, run_campaign  # noqa: E402
 
 
-def total(log: str | Path) -> dict:
-    """The finished blocks of ``log`` added up: trials, violations, min h, mean |u - u_des|, statuses, wall."""
-    rows = [json.loads(s) for s in Path(log).read_text().splitlines() if s.strip()]
+def total(*logs: str | Path) -> dict:
+    """The finished blocks of ``logs`` added up: trials, violations, min h, mean |u - u_des|, statuses, wall.
+    Logs of one campaign run in parallel (disjoint seeds) add up to one campaign; a seed twice is an error."""
+    rows = [json.loads(s) for log in logs for s in Path(log).read_text().splitlines() if s.strip()]
     if not rows:
-        raise ValueError(f"{log}: no finished block")
+        raise ValueError(f"{', '.join(map(str, logs))}: no finished block")
+    seeds = [r["seed"] for r in rows]
+    if len(set(seeds)) < len(seeds):
+        raise ValueError(f"{', '.join(map(str, logs))}: a seed appears twice (the same trials counted twice)")
     trials = sum(r["trials"] for r in rows)
     steps = sum(r["trials"] * r["steps"] for r in rows)
     status: dict = {}
@@ -123,10 +128,11 @@ def main(argv=None) -> int:
     ap.add_argument("--chunk", type=int, default=16)
     ap.add_argument("--interpolate", type=int, default=10)
     ap.add_argument("--log", default=None, help="JSON-lines file, one line per finished block")
-    ap.add_argument("--total", default=None, metavar="LOG", help="print the sum of a log's finished blocks")
+    ap.add_argument("--total", nargs="+", default=None, metavar="LOG",
+                    help="print the sum of the logs' finished blocks (disjoint seeds)")
     args = ap.parse_args(argv)
     if args.total:
-        print(json.dumps(total(args.total), indent=1))
+        print(json.dumps(total(*args.total), indent=1))
         return 0
     if args.app is None or args.log is None:
         ap.error("give APP and --log (or --total LOG)")
