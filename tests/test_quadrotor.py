@@ -434,6 +434,24 @@ def test_progress_watch_gives_up_an_alternation_but_not_a_transit_or_mapping():
     assert fired and fired[0] <= 14, fired  # within the timeout after the last new best distance
     w = ProgressWatch(timeout=8.0)
     assert not any(w(float(k), np.array([k * 3.0, 0.0, 1.5]), np.array([200.0, 0.0]), 1000, 0) for k in range(60))
+    # a passage winding away from its goal: east 30 m, north 10 m, back west to the goal at (0, 10) at 2 m/s; the
+    # straight-line distance grows for 15 s (given up in mid-transit before), the path still to fly shrinks
+    from safefilter.apps.quadrotor.planner import Planner
+
+    pl = Planner(None, np.array([40.0, 20.0]))
+    pl.path = np.concatenate([np.c_[np.arange(0, 30, 0.25), np.zeros(120)], np.c_[30 * np.ones(40), np.arange(0, 10, 0.25)],
+                              np.c_[np.arange(30, -0.01, -0.25), 10 * np.ones(121)]])
+    pl.goal = pl.path[-1]
+    legs = np.cumsum(np.linalg.norm(np.diff(pl.path, axis=0), axis=1))
+    w, w_line = ProgressWatch(timeout=8.0), ProgressWatch(timeout=8.0)
+    given_up, line_given_up = [], []
+    for k in range(34):
+        q = pl.path[min(int(np.searchsorted(legs, 2.0 * k)), len(pl.path) - 1)]
+        p = np.r_[q, 1.5]
+        given_up.append(w(float(k), p, pl.goal, 1000, 0, pl.to_go(p)))
+        line_given_up.append(w_line(float(k), p, pl.goal, 1000, 0))
+    assert not any(given_up) and any(line_given_up)
+    assert pl.to_go(np.r_[pl.path[0], 1.5]) == pytest.approx(70.0, abs=0.3)
     w = ProgressWatch(timeout=8.0)  # hovering, but the map keeps growing / goals keep being reached
     assert not any(w(float(k), np.zeros(3), A + 5.0, 1000 - 20 * k, 0) for k in range(30))
     w = ProgressWatch(timeout=8.0)

@@ -346,6 +346,15 @@ class Planner:
         c0, c1, f0 = self.cfg.v_narrow
         return float(f0 + (1.0 - f0) * np.clip((cmin - c0) / (c1 - c0), 0.0, 1.0))
 
+    def to_go(self, p: np.ndarray) -> float | None:
+        """Length of the path still to fly from p to the goal (to its nearest point, then along it); None
+        without a path."""
+        if self.path is None or len(self.path) == 0:
+            return None
+        d = np.linalg.norm(self.path - p[:2], axis=1)
+        i = int(np.argmin(d))
+        return float(d[i] + np.sum(np.linalg.norm(np.diff(self.path[i:], axis=0), axis=1)))
+
     def reached(self, p: np.ndarray) -> bool:
         """Whether p is at the goal (then remembered: a frontier still there later is not chosen again)."""
         if self.goal is None:
@@ -378,10 +387,14 @@ class ProgressWatch:
 
     Progress is one of: a goal reached; at least ``cells`` grid cells newly known
     (the least count of UNKNOWN cells seen so far drops); a new best distance to
-    the current goal, by ``step`` m. Each goal (up to ``same`` m of drift) keeps
-    its best distance, so flying back and forth between two goals is not progress.
-    A timer that restarted whenever the goal changed never fired for such an
-    alternation: the full cave's vehicle flew at one spot for 13 minutes.
+    go to the current goal, by ``step`` m: the length of the planned path still to
+    fly (``Planner.to_go``; the straight-line distance without a path). Each goal
+    (up to ``same`` m of drift) keeps its best distance, so flying back and forth
+    between two goals is not progress. A timer that restarted whenever the goal
+    changed never fired for such an alternation: the full cave's vehicle flew at
+    one spot for 13 minutes. The straight-line distance alone is not enough: a
+    passage that winds away from its goal gave goals up in mid-transit (and blocked
+    the passage behind them), so the full cave was declared explored at 25 %.
     """
 
     def __init__(self, timeout: float = 8.0, step: float = 0.5, cells: int = 16, same: float = 2.0):
@@ -394,8 +407,10 @@ class ProgressWatch:
         self.unknown = None
         self.reached = 0
 
-    def __call__(self, t: float, p: np.ndarray, goal: np.ndarray | None, unknown: int, reached: int) -> bool:
-        """True when the current goal should be given up now (the watch then starts over)."""
+    def __call__(self, t: float, p: np.ndarray, goal: np.ndarray | None, unknown: int, reached: int,
+                 to_go: float | None = None) -> bool:
+        """True when the current goal should be given up now (the watch then starts over). ``to_go``: the path
+        length still to fly to the goal (default: the straight-line distance)."""
         if self.t_progress is None:
             self.t_progress, self.unknown, self.reached = t, unknown, reached
         if reached > self.reached:
@@ -403,7 +418,7 @@ class ProgressWatch:
         progress = reached > self.reached or unknown <= self.unknown - self.cells
         self.reached, self.unknown = reached, min(self.unknown, unknown)
         if goal is not None:
-            d = float(np.linalg.norm(np.asarray(p)[:2] - goal))
+            d = float(np.linalg.norm(np.asarray(p)[:2] - goal)) if to_go is None else float(to_go)
             for entry in self.best:
                 if np.linalg.norm(entry[0] - goal) < self.same:
                     if d < entry[1] - self.step:

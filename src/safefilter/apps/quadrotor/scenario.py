@@ -182,7 +182,7 @@ def run(cfg: RunConfig = RunConfig(), progress: bool = True, snapshot_times=()) 
                 snap_times.pop(0)
                 snaps.append(dict(t=t, p=s.p.copy(), yaw=s.yaw, cloud=cloud.copy(), scan=pts.copy(), hit=hit.copy()))
         if k % plan_every == 0 and watch(t, s.p, planner.goal, int(np.count_nonzero(planner.grid == UNKNOWN)),
-                                         len(planner.visited)):  # no progress for 8 s: give the goal up
+                                         len(planner.visited), planner.to_go(s.p)):  # no progress for 8 s: give up
             planner.give_up(s.p)
             counts["goals given up"] = counts.get("goals given up", 0) + 1
             last_plan = -10 ** 9
