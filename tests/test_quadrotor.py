@@ -237,23 +237,6 @@ def test_planner_declares_explored_only_after_patience_and_retries_abandoned_goa
     assert pl.done and pl.rejected == {"no frontier": 2}  # the window, then the whole map
 
 
-def test_planner_merges_a_fragmented_frontier_with_frontier_merge():
-    """The depth camera's frontier comes in 1-2 cell pieces (the full cave's FOV run declared 12.6 % explored with
-    130 clusters rejected as smaller than min_cluster): the frontier behind the narrowing cut into single cells
-    two cells apart is no goal as 8-connected clusters, one cluster with ``frontier_merge``."""
-    from dataclasses import replace
-
-    pl = _narrowing_map()
-    ij = np.argwhere(pl.grid == UNKNOWN)
-    x, y = pl.centre(ij).T
-    gaps = (x < 13.3) & (np.floor((y - pl.origin[1]) / pl.cfg.res).astype(int) % 2 == 0) & (y > 0.7) & (y < 5.3)
-    pl.grid[ij[~gaps, 0], ij[~gaps, 1]] = OCCUPIED  # unknown only in a row of cells every other cell
-    p = np.array([3.0, 3.0, 1.5])
-    assert not pl.plan(p) and pl.rejected.get("cluster < min_cluster cells", 0) >= 5, pl.rejected
-    pl.cfg = replace(pl.cfg, frontier_merge=2)
-    assert pl.plan(p) and pl.goal[0] > 12.0, pl.rejected
-
-
 def test_planner_prefers_a_wide_frontier_to_a_closer_narrow_pocket_and_slows_in_narrow_passages():
     """The full-cave stall: goals in a narrow pocket cost up to ``narrow_goal_cost`` m more, so a wider frontier
     further away wins; the look-ahead speed is capped by the least clearance along the path."""

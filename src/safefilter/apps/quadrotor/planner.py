@@ -73,7 +73,6 @@ class PlannerConfig:
     reached: float = 1.5
     hysteresis: float = 8.0
     frontier_at_vehicle: bool = False  # depth camera: a cluster touching the vehicle is a goal through its far cells
-    frontier_merge: int = 0  # frontier cells up to 2 x this many cells apart form one cluster (depth camera: 2)
 
 
 class Planner:
@@ -229,11 +228,7 @@ class Planner:
         # frontier cells are next to unknown space; reach them through their walkable free neighbours
         # goals need room (a pocket tapering below ~0.7 m is seen from its mouth, not entered)
         fr_reach = ndimage.binary_dilation(fr, iterations=2) & walk & (clear >= c.goal_clearance)
-        # clusters: 8-connected frontier cells; with ``frontier_merge`` also fragments a few cells apart (a depth
-        # camera's frontier is many 1-2 cell pieces: the full cave's FOV run rejected 130 clusters as too small)
-        near = ndimage.binary_dilation(fr, iterations=c.frontier_merge) if c.frontier_merge else fr
-        labels, k = ndimage.label(near, structure=np.ones((3, 3)))
-        labels *= fr
+        labels, k = ndimage.label(fr, structure=np.ones((3, 3)))
         if k == 0 or not walk[start[0], start[1]]:
             return self._reject("no frontier" if k == 0 else "start not walkable")
         idx = -np.ones(sub.shape, int)

@@ -120,8 +120,7 @@ def run(cfg: RunConfig = RunConfig(), progress: bool = True, snapshot_times=()) 
     mapper = OctoMapper(0.25, keep_points=cfg.fov)
     if cfg.fov:
         mapper.free_bubble(cave.start, cfg.bubble)
-    pcfg = replace(cfg.planner, frontier_at_vehicle=True, frontier_merge=2) if cfg.fov else cfg.planner
-    planner = Planner(mapper, cave.size, pcfg)
+    planner = Planner(mapper, cave.size, replace(cfg.planner, frontier_at_vehicle=True) if cfg.fov else cfg.planner)
     q = cfg.quad
     s = hover(cave.start)
     dt = 1.0 / cfg.control_rate
