@@ -417,44 +417,32 @@ def test_envelope_keeps_the_scan_points_of_occupied_voxels(cave, scan):
     assert np.allclose(frac, np.round(frac))  # the others are voxel centres
 
 
-def test_progress_watch_gives_up_an_alternation_but_not_a_transit_or_mapping():
-    """ProgressWatch: flying back and forth between two goals 6 m apart (the full cave's 13-minute stall at
-    (129.2, 52.4) m, where a timer that restarted with every new goal never fired) is given up after the timeout;
-    a long transit towards one goal, newly known cells and reached goals are progress."""
+def test_progress_watch_gives_up_a_stall_and_a_hover_but_not_a_transit():
+    """ProgressWatch: no new best distance for 8 s to one goal is a stall (given up); flying back and forth
+    between two goals 6 m apart, each new goal restarting that timer (the full cave's 13-minute hover at
+    (129.2, 52.4) m), is given up by the hover rule after 40 s within 2.5 m; a long transit, a receding frontier goal and one
+    drifting by a cell are not."""
     from safefilter.apps.quadrotor.planner import ProgressWatch
 
     A, B = np.array([0.0, 0.0]), np.array([6.0, 0.0])
-    w = ProgressWatch(timeout=8.0)
+    w = ProgressWatch()
+    fired = [k for k in range(60) if w(float(k), np.array([2.0, 0.0, 1.5]), B)]
+    assert fired and 8 <= fired[0] <= 10, fired  # a stall: the timeout
+    w = ProgressWatch()
     fired = []
-    for k in range(40):  # 1 s checks; the goal flips every 2 s, the vehicle swings between x = 2 and x = 4
+    for k in range(80):  # 1 s checks; the goal flips every 2 s, the vehicle swings between x = 2 and x = 4
         goal = A if (k // 2) % 2 == 0 else B
         x = 2.0 + 2.0 * ((k // 2) % 2) + 0.3 * (k % 2)
-        if w(float(k), np.array([x, 0.0, 1.5]), goal, 1000, 0):
+        if w(float(k), np.array([x, 0.0, 1.5]), goal):
             fired.append(k)
-    assert fired and fired[0] <= 14, fired  # within the timeout after the last new best distance
-    w = ProgressWatch(timeout=8.0)
-    assert not any(w(float(k), np.array([k * 3.0, 0.0, 1.5]), np.array([200.0, 0.0]), 1000, 0) for k in range(60))
-    # a passage winding away from its goal: east 30 m, north 10 m, back west to the goal at (0, 10) at 2 m/s; the
-    # straight-line distance grows for 15 s (given up in mid-transit before), the path still to fly shrinks
-    from safefilter.apps.quadrotor.planner import Planner
+    assert fired and 40 <= fired[0] <= 42, fired
+    w = ProgressWatch()  # flying away from a goal that recedes by 3 m every 4 s (a frontier as the map grows): each
+    # new goal restarts the timer, as in runs E0-F; a goal fixed behind a winding passage would be given up
+    assert not any(w(float(k), np.array([2.0 * k, 0.0, 1.5]), np.array([0.0, 10.0 + 3.0 * (k // 4)]))
+                   for k in range(60))
+    w = ProgressWatch()
+    assert not any(w(float(k), np.array([k * 3.0, 0.0, 1.5]), np.array([200.0 + 0.25 * (k % 3), 0.0]))
+                   for k in range(60))
+    w = ProgressWatch()  # without a goal there is nothing to give up
+    assert not any(w(float(k), np.zeros(3), None) for k in range(60))
 
-    pl = Planner(None, np.array([40.0, 20.0]))
-    pl.path = np.concatenate([np.c_[np.arange(0, 30, 0.25), np.zeros(120)], np.c_[30 * np.ones(40), np.arange(0, 10, 0.25)],
-                              np.c_[np.arange(30, -0.01, -0.25), 10 * np.ones(121)]])
-    pl.goal = pl.path[-1]
-    legs = np.cumsum(np.linalg.norm(np.diff(pl.path, axis=0), axis=1))
-    w, w_line = ProgressWatch(timeout=8.0), ProgressWatch(timeout=8.0)
-    given_up, line_given_up = [], []
-    for k in range(34):
-        q = pl.path[min(int(np.searchsorted(legs, 2.0 * k)), len(pl.path) - 1)]
-        p = np.r_[q, 1.5]
-        given_up.append(w(float(k), p, pl.goal, 1000, 0, pl.to_go(p)))
-        line_given_up.append(w_line(float(k), p, pl.goal, 1000, 0))
-    assert not any(given_up) and any(line_given_up)
-    assert pl.to_go(np.r_[pl.path[0], 1.5]) == pytest.approx(70.0, abs=0.3)
-    w = ProgressWatch(timeout=8.0)  # hovering, but the map keeps growing / goals keep being reached
-    assert not any(w(float(k), np.zeros(3), A + 5.0, 1000 - 20 * k, 0) for k in range(30))
-    w = ProgressWatch(timeout=8.0)
-    assert not any(w(float(k), np.zeros(3), A + 5.0 + k % 2 * 4.0, 1000, k // 5) for k in range(30))
-    w = ProgressWatch(timeout=8.0)  # without a goal there is nothing to give up
-    assert not any(w(float(k), np.zeros(3), None, 1000, 0) for k in range(30))

@@ -346,15 +346,6 @@ class Planner:
         c0, c1, f0 = self.cfg.v_narrow
         return float(f0 + (1.0 - f0) * np.clip((cmin - c0) / (c1 - c0), 0.0, 1.0))
 
-    def to_go(self, p: np.ndarray) -> float | None:
-        """Length of the path still to fly from p to the goal (to its nearest point, then along it); None
-        without a path."""
-        if self.path is None or len(self.path) == 0:
-            return None
-        d = np.linalg.norm(self.path - p[:2], axis=1)
-        i = int(np.argmin(d))
-        return float(d[i] + np.sum(np.linalg.norm(np.diff(self.path[i:], axis=0), axis=1)))
-
     def reached(self, p: np.ndarray) -> bool:
         """Whether p is at the goal (then remembered: a frontier still there later is not chosen again)."""
         if self.goal is None:
@@ -383,55 +374,42 @@ def _smooth(pts: np.ndarray) -> np.ndarray:
 
 
 class ProgressWatch:
-    """When to give a goal up: after ``timeout`` s without progress.
+    """When to give a goal up: after ``timeout`` s without progress towards it, or after ``hover_time`` s
+    within ``hover_radius`` m of one spot.
 
-    Progress is one of: a goal reached; at least ``cells`` grid cells newly known
-    (the least count of UNKNOWN cells seen so far drops); a new best distance to
-    go to the current goal, by ``step`` m: the length of the planned path still to
-    fly (``Planner.to_go``; the straight-line distance without a path). Each goal
-    (up to ``same`` m of drift) keeps its best distance, so flying back and forth
-    between two goals is not progress. A timer that restarted whenever the goal
-    changed never fired for such an alternation: the full cave's vehicle flew at
-    one spot for 13 minutes. The straight-line distance alone is not enough: a
-    passage that winds away from its goal gave goals up in mid-transit (and blocked
-    the passage behind them), so the full cave was declared explored at 25 %.
+    Progress: a new best straight-line distance to the goal, by ``step`` m, or a new goal (more than ``same``
+    m from the last one; a frontier goal drifts by a cell or two as the map grows). That rule alone got the
+    full cave to 67 % (runs E0-F) and then let the vehicle hover at (129.2, 52.4) m for 13 minutes: it
+    restarts with every new goal, and goals > 2 m apart alternated. The hover rule catches that. Two stricter
+    rules tried instead (a best distance kept per goal, by straight line or along the path) gave goals up
+    where the old one did not and stopped the full cave at 25 % and 18 % (docs/quadrotor.md, runs H and K).
     """
 
-    def __init__(self, timeout: float = 8.0, step: float = 0.5, cells: int = 16, same: float = 2.0):
-        self.timeout, self.step, self.cells, self.same = timeout, step, cells, same
+    def __init__(self, timeout: float = 8.0, step: float = 0.5, same: float = 2.0, hover_time: float = 40.0,
+                 hover_radius: float = 2.5):
+        self.timeout, self.step, self.same = timeout, step, same
+        self.hover_time, self.hover_radius = hover_time, hover_radius
         self.reset()
 
     def reset(self) -> None:
-        self.t_progress = None
-        self.best: list = []  # [goal xy, best distance] per goal since the last give-up or goal reached
-        self.unknown = None
-        self.reached = 0
+        self.ref = None  # (t, distance, goal) of the last progress
+        self.anchor = None  # (t, p) where the vehicle was when it last left a hover_radius disc
 
-    def __call__(self, t: float, p: np.ndarray, goal: np.ndarray | None, unknown: int, reached: int,
-                 to_go: float | None = None) -> bool:
-        """True when the current goal should be given up now (the watch then starts over). ``to_go``: the path
-        length still to fly to the goal (default: the straight-line distance)."""
-        if self.t_progress is None:
-            self.t_progress, self.unknown, self.reached = t, unknown, reached
-        if reached > self.reached:
-            self.best = []  # a goal reached: the goals after it start afresh
-        progress = reached > self.reached or unknown <= self.unknown - self.cells
-        self.reached, self.unknown = reached, min(self.unknown, unknown)
-        if goal is not None:
-            d = float(np.linalg.norm(np.asarray(p)[:2] - goal)) if to_go is None else float(to_go)
-            for entry in self.best:
-                if np.linalg.norm(entry[0] - goal) < self.same:
-                    if d < entry[1] - self.step:
-                        entry[1], progress = d, True
-                    break
-            else:
-                self.best.append([np.array(goal, float), d])
-                if len(self.best) == 1:
-                    progress = True  # the first goal: the timer starts with it
-        if progress:
-            self.t_progress = t
+    def __call__(self, t: float, p: np.ndarray, goal: np.ndarray | None) -> bool:
+        """True when the current goal should be given up now (the watch then starts over)."""
+        xy = np.asarray(p, float)[:2]
+        if goal is None:
+            self.anchor = None
             return False
-        if goal is not None and t - self.t_progress > self.timeout:
+        if self.anchor is None or np.linalg.norm(xy - self.anchor[1]) > self.hover_radius:
+            self.anchor = (t, xy)
+        elif t - self.anchor[0] > self.hover_time:
+            self.reset()
+            return True
+        d = float(np.linalg.norm(xy - goal))
+        if self.ref is None or d < self.ref[1] - self.step or np.linalg.norm(goal - self.ref[2]) > self.same:
+            self.ref = (t, d, np.array(goal, float))
+        elif t - self.ref[0] > self.timeout:
             self.reset()
             return True
         return False

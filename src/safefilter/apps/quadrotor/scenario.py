@@ -17,7 +17,7 @@ import numpy as np
 
 from .cave import Cave, generate
 from .lidar import Scanner, depth_camera, lidar
-from .mapping import FREE, OCCUPIED, UNKNOWN, OctoMapper, envelope_points
+from .mapping import FREE, OCCUPIED, OctoMapper, envelope_points
 from .planner import Planner, PlannerConfig, ProgressWatch
 from .safety import FilterConfig, NearestPoints, make_filter, performance_filter
 from .vehicle import QuadParams, controller, hover, plant_step
@@ -181,8 +181,7 @@ def run(cfg: RunConfig = RunConfig(), progress: bool = True, snapshot_times=()) 
             if snap_times and t >= snap_times[0]:
                 snap_times.pop(0)
                 snaps.append(dict(t=t, p=s.p.copy(), yaw=s.yaw, cloud=cloud.copy(), scan=pts.copy(), hit=hit.copy()))
-        if k % plan_every == 0 and watch(t, s.p, planner.goal, int(np.count_nonzero(planner.grid == UNKNOWN)),
-                                         len(planner.visited), planner.to_go(s.p)):  # no progress for 8 s: give up
+        if k % plan_every == 0 and watch(t, s.p, planner.goal):  # no progress for 8 s, or hovering: give up
             planner.give_up(s.p)
             counts["goals given up"] = counts.get("goals given up", 0) + 1
             last_plan = -10 ** 9
