@@ -420,8 +420,9 @@ def test_envelope_keeps_the_scan_points_of_occupied_voxels(cave, scan):
 def test_progress_watch_gives_up_a_stall_and_a_hover_but_not_a_transit():
     """ProgressWatch: no new best distance for 8 s to one goal is a stall (given up); flying back and forth
     between two goals 6 m apart, each new goal restarting that timer (the full cave's 13-minute hover at
-    (129.2, 52.4) m), is given up by the hover rule after 40 s within 2.5 m; a long transit, a receding frontier goal and one
-    drifting by a cell are not."""
+    (129.2, 52.4) m), is given up by the hover rule after 400 s within 2.5 m (not sooner: the stall at the full
+    cave's two-pocket gap lasts 3-5 minutes and the timer's give-ups resolve it); a long transit, a receding
+    frontier goal and one drifting by a cell are not."""
     from safefilter.apps.quadrotor.planner import ProgressWatch
 
     A, B = np.array([0.0, 0.0]), np.array([6.0, 0.0])
@@ -430,12 +431,12 @@ def test_progress_watch_gives_up_a_stall_and_a_hover_but_not_a_transit():
     assert fired and 8 <= fired[0] <= 10, fired  # a stall: the timeout
     w = ProgressWatch()
     fired = []
-    for k in range(80):  # 1 s checks; the goal flips every 2 s, the vehicle swings between x = 2 and x = 4
+    for k in range(420):  # 1 s checks; the goal flips every 2 s, the vehicle swings between x = 2 and x = 4
         goal = A if (k // 2) % 2 == 0 else B
         x = 2.0 + 2.0 * ((k // 2) % 2) + 0.3 * (k % 2)
         if w(float(k), np.array([x, 0.0, 1.5]), goal):
             fired.append(k)
-    assert fired and 40 <= fired[0] <= 42, fired
+    assert fired and 400 <= fired[0] <= 402, fired
     w = ProgressWatch()  # flying away from a goal that recedes by 3 m every 4 s (a frontier as the map grows): each
     # new goal restarts the timer, as in runs E0-F; a goal fixed behind a winding passage would be given up
     assert not any(w(float(k), np.array([2.0 * k, 0.0, 1.5]), np.array([0.0, 10.0 + 3.0 * (k // 4)]))
