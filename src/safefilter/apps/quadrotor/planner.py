@@ -380,10 +380,9 @@ class ProgressWatch:
     Progress: a new best straight-line distance to the goal, by ``step`` m, or a new goal (more than ``same``
     m from the last one; a frontier goal drifts by a cell or two as the map grows). That rule alone got the
     full cave to 67 % (runs E0-F) and then let the vehicle hover at (129.2, 52.4) m for 13 minutes: it
-    restarts with every new goal, and goals > 2 m apart alternated. The hover rule catches that, and only
-    that: at 40 s it also fired in the 3-5 minute stall at the two-pocket gap, which the timer's give-ups
-    resolve, and the full cave stopped at 21 % (run L); with the timer alone the current code flies run E0's
-    path (run M). Two stricter rules (a best distance kept per goal, by straight line or along the path)
+    restarts with every new goal, and goals > 2 m apart alternated. The hover rule catches that; its 400 s
+    are longer than the 3-5 minute stall at the full cave's two-pocket gap, which the timer's give-ups
+    resolve. Two stricter rules (a best distance kept per goal, by straight line or along the path)
     stopped the full cave at 25 % and 18 % (docs/quadrotor.md, runs H and K).
     """
 
