@@ -96,6 +96,7 @@ class Planner:
         self.blocked: list = []  # bottlenecks where the vehicle got stuck: not walkable any more
         self.lifted: list = []  # blocks lifted once because nothing else could be planned
         self.rejected: dict = {}  # the last failed plan: why its frontier clusters were not goals (reason: count)
+        self._why: dict = {}  # the same, counted during the plan in progress
 
     # ------------------------------------------------------------------ map
 
@@ -148,7 +149,7 @@ class Planner:
         tries = [(w0, w1, False), (np.zeros(2, int), np.array(g.shape), False)]
         if c.frontier_at_vehicle:
             tries.append((np.zeros(2, int), np.array(g.shape), True))
-        self._why: dict = {}
+        self._why = {}
         for w0, w1, near_ok in tries:
             sub = g[w0[0]:w1[0], w0[1]:w1[1]]
             res = self._plan_window(p, sub, w0, near_ok)
