@@ -270,6 +270,32 @@ def test_planner_prefers_a_wide_frontier_to_a_closer_narrow_pocket_and_slows_in_
 
 
 
+def test_look_ahead_stays_in_sight_around_a_hairpin():
+    """The full cave's hairpin at (22, 71) m: pure pursuit 4 m ahead on the path aimed across the thin inner
+    wall, the filter held the vehicle against it and it stopped for good. The look-ahead point (and the
+    closest path point) must be in sight on the clearance grid: V_des then follows the leg the vehicle is on."""
+    from scipy import ndimage
+
+    from safefilter.apps.quadrotor.planner import Planner
+
+    pl = Planner(None, np.array([20.0, 10.0]))
+    ij = np.argwhere(np.ones(pl.grid.shape, bool))
+    x, y = (v.reshape(pl.grid.shape) for v in pl.centre(ij).T)
+    free = (x > 2) & (x < 12) & (y > 2) & (y < 6) & ~((x < 10.75) & (np.abs(y - 4) < 0.25))  # U round a 0.5 m wall
+    pl.grid[:] = np.where(free, FREE, OCCUPIED)
+    pl.clear = (ndimage.distance_transform_edt(pl.grid != OCCUPIED) * pl.cfg.res, np.zeros(2, int))
+    leg = np.linspace(3.0, 11.4, 43)
+    pl.path = np.r_[np.c_[leg, np.full(43, 5.1)], np.c_[np.full(5, 11.4), np.linspace(5.1, 2.9, 5)],
+                    np.c_[leg[::-1], np.full(43, 2.9)]]  # out along y = 5.1, round the end, back along y = 2.9
+    p = np.array([9.0, 5.1, 1.5])
+    v = pl.velocity(p)
+    assert v[0] > 0.5 and abs(v[1]) < 0.5 * v[0]  # on along its own leg, towards the bend
+    blind = Planner(None, pl.size)
+    blind.path = pl.path  # no clearance grid: the target 4 m on lies behind the wall, across it
+    assert blind.velocity(p)[1] < -0.5
+    assert not pl._in_sight(p[:2], np.array([9.0, 2.9])) and pl._in_sight(p[:2], np.array([11.4, 5.1]))
+
+
 def test_campaign_vehicle_and_lidar_match_the_numpy_ones(cave):
     """The campaign's JAX cascade + rigid body follows vehicle.py; its JAX lidar returns Scanner's points (all
     capsules, enough march steps) and, with the campaign's capsule and step limits, points on the surface or in

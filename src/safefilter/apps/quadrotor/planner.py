@@ -322,16 +322,38 @@ class Planner:
         if self.path is None:
             return np.array([0.0, 0.0, vz])
         d = np.linalg.norm(self.path - p[:2], axis=1)
-        i = int(np.argmin(d))
+        # the closest point among those in sight (in a hairpin the other leg, behind a thin wall, can be closer)
+        seen = np.array([self._in_sight(p[:2], q) for q in self.path[d < 2.0]], bool)
+        cand = np.flatnonzero(d < 2.0)[seen] if seen.any() else np.arange(len(d))
+        i = int(cand[np.argmin(d[cand])])
         seg = np.linalg.norm(np.diff(self.path[i:], axis=0), axis=1)
-        j = i + int(np.searchsorted(np.cumsum(seg), c.lookahead))
-        target = self.path[min(j, len(self.path) - 1)]
+        j = min(i + int(np.searchsorted(np.cumsum(seg), c.lookahead)), len(self.path) - 1)
+        # the look-ahead point must be in sight: pure pursuit across a hairpin's inner wall pushes the vehicle
+        # into it, and the filter holds it there (the full cave's hairpin at (22, 71) m stopped it so)
+        while j > i + 1 and not self._in_sight(p[:2], self.path[j]):
+            j -= 1
+        target = self.path[j]
         v = (target - p[:2]) / c.t_lookahead
         n = np.linalg.norm(v)
         cap = V_MAX * self._width_factor(self.path[i:j + 1])
         if n > cap:
             v *= cap / n
         return np.r_[v, vz]
+
+    def _in_sight(self, a: np.ndarray, b: np.ndarray) -> bool:
+        """Whether the segment a-b crosses no wall cell and keeps ``clearance_min`` from the walls (or, from a
+        start closer than that, the start's clearance) on the last plan's clearance grid (True without a
+        grid; the part outside the grid is not checked)."""
+        if self.clear is None:
+            return True
+        clear, w0 = self.clear
+        n = max(int(np.ceil(np.linalg.norm(b - a) / (0.5 * self.cfg.res))), 1)
+        ij = self.cell(a + np.linspace(0.0, 1.0, n + 1)[:, None] * (b - a)) - w0
+        ok = (ij[:, 0] >= 0) & (ij[:, 0] < clear.shape[0]) & (ij[:, 1] >= 0) & (ij[:, 1] < clear.shape[1])
+        if not ok.any():
+            return True
+        cl = clear[ij[ok, 0], ij[ok, 1]]
+        return bool(np.all(cl > 0) and np.all(cl >= min(self.cfg.clearance_min, cl[0])))
 
     def _width_factor(self, pts: np.ndarray) -> float:
         """Speed factor by passage width: a ramp from f0 at clearance c0 to 1 at c1 of the least map clearance
