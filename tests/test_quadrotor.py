@@ -234,7 +234,7 @@ def test_planner_declares_explored_only_after_patience_and_retries_abandoned_goa
     for i in range(pl.cfg.patience - 1):
         assert not pl.done
         assert not pl.plan(p)
-    assert pl.done and pl.rejected == {"no frontier": 2}  # the window, then the whole map
+    assert pl.done and pl.rejected == {"no frontier": 3}  # the window, the whole map, its small narrow clusters
 
 
 def test_planner_prefers_a_wide_frontier_to_a_closer_narrow_pocket_and_slows_in_narrow_passages():
@@ -267,6 +267,11 @@ def test_planner_prefers_a_wide_frontier_to_a_closer_narrow_pocket_and_slows_in_
     pl2.path = np.c_[np.linspace(12.5, 15.0, 20), np.full(20, 6.5)]
     slow = pl2.velocity(np.array([12.5, 6.5, 1.5]))
     assert np.hypot(*slow[:2]) < 0.6 * S.V_MAX and np.hypot(*far[:2]) > 0.9 * S.V_MAX
+    # with the hall explored, the pocket's small narrow frontier is the last one left: a goal then, not
+    # "explored" (the frontier of a narrow passage on the main route looks just like a pocket's tip)
+    pl.grid[hall & (x > 23)] = OCCUPIED
+    pl.goal = pl.path = None
+    assert pl.plan(p) and 12.0 < pl.goal[0] < 16.0 and abs(pl.goal[1] - 6.5) < 0.5
 
 
 

@@ -17,7 +17,9 @@
   itself) are walkable at a high cost, so a 1.2 m narrowing (diagonal to the
   grid, wall voxels inflated) stays open; a goal cell needs
   ``goal_clearance``. A start cell inside the inflated walls is replaced by
-  the nearest walkable cell. A failed plan first retries the abandoned goals
+  the nearest walkable cell. Small frontier clusters in narrow places (a
+  tapering pocket's tip, seen from its mouth) are goals only when nothing
+  else is left. A failed plan first retries the abandoned goals
   (each once), then lifts the blocked bottlenecks (each once); the cave
   counts as explored only after ``patience`` failed plans in a row.
 * Local plan: a smoothing spline through the path; the look-ahead point
@@ -146,13 +148,18 @@ class Planner:
         # the window, then the whole map; with a depth camera last clusters whose best cell is at the vehicle,
         # through their cells >= reached away (the camera cone's edges start at the vehicle: that frontier does
         # not vanish by itself; with a 360-degree lidar such a frontier is one the sensor cannot see: skipped)
-        tries = [(w0, w1, False), (np.zeros(2, int), np.array(g.shape), False)]
+        # Last, the small narrow clusters (what a tapering pocket's tip looks like, skipped until then): the
+        # frontier of a narrow passage of the main route looks the same (the full cave's 1.3 m passage north
+        # at (215-222, 55-74) m; skipped for good, the run declared the cave explored at 12.7 %).
+        whole = (np.zeros(2, int), np.array(g.shape))
+        tries = [(w0, w1, False, False), (*whole, False, False)]
         if c.frontier_at_vehicle:
-            tries.append((np.zeros(2, int), np.array(g.shape), True))
+            tries.append((*whole, True, False))
+        tries.append((*whole, c.frontier_at_vehicle, True))
         self._why = {}
-        for w0, w1, near_ok in tries:
+        for w0, w1, near_ok, narrow_ok in tries:
             sub = g[w0[0]:w1[0], w0[1]:w1[1]]
-            res = self._plan_window(p, sub, w0, near_ok)
+            res = self._plan_window(p, sub, w0, near_ok, narrow_ok)
             if res is not None:
                 self.path, self.goal = res
                 self.fails = 0
@@ -199,7 +206,7 @@ class Planner:
         if cl[k] < c.clearance:
             self.blocked.append(near[ok][k].copy())
 
-    def _plan_window(self, p, sub, w0, near_ok: bool = False):
+    def _plan_window(self, p, sub, w0, near_ok: bool = False, narrow_ok: bool = False):
         c = self.cfg
         clear = ndimage.distance_transform_edt(sub != OCCUPIED) * c.res
         self.clear = (clear, w0)
@@ -275,7 +282,7 @@ class Planner:
                 self._reject("no goal cell (none walkable with goal clearance, or all near visited/given-up goals)")
                 continue
             cl = clear[cells[:, 0], cells[:, 1]]
-            if size < c.tiny_cluster and cl.max() < c.goal_pref:
+            if size < c.tiny_cluster and cl.max() < c.goal_pref and not narrow_ok:
                 self._reject("tiny and narrow (pocket tip)")
                 continue  # a small frontier in a narrow place: the tip of a pocket, seen from its mouth
             # narrow goals cost more: the filter's soft margin (1 m) makes a vehicle crawl there
