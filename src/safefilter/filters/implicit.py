@@ -17,7 +17,7 @@ from ..rollouts import NominalRollout
 from ..sets import Box, Set
 from ..systems import ControlAffine, matvec
 from .base import Assembly, FilterStatus, QPFilter, class_k, into_box
-from .reduced import constraint_rows, reduced_step
+from .reduced import constraint_rows, directional_rows, reduced_step
 
 
 def _interval_rows(obs):
@@ -449,10 +449,14 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
                 h = coef * x[cols] + offset
                 a = coef[:, None] * V[cols]
                 return h, a, -(coef * dx[cols] - matvec(a, ub0) + self.alpha(h - self._eps_at(k)))
-        else:
-            def observe_k(x, V, dx, k):  # one constraint time t_k (dx = f_cl(x_k)): rows of (21b)
+        elif pb.safety.affine() is not None:
+            def observe_k(x, V, dx, k):  # one constraint time t_k (dx = f_cl(x_k)): rows of (21b), J constant
                 h = h_fn(x)
                 r = rows(h, J_fn(x), dx, V, self.alpha(h - self._eps_at(k)))
+                return _interval_rows(r) if self._fold else r
+        else:
+            def observe_k(x, V, dx, k):  # the same from m + 1 directional derivatives (no Jacobian in the loop)
+                r = directional_rows(h_fn, x, dx, V, lambda h: self.alpha(h - self._eps_at(k)), ub0)
                 return _interval_rows(r) if self._fold else r
 
         shifted = self.initial_rows == "shifted"
