@@ -237,6 +237,23 @@ def test_planner_declares_explored_only_after_patience_and_retries_abandoned_goa
     assert pl.done and pl.rejected == {"no frontier": 3}  # the window, the whole map, its small narrow clusters
 
 
+def test_small_frontier_clusters_are_goals_last_with_the_depth_camera():
+    """A frontier of 2 cells (under min_cluster) is noise for the lidar's planner (nothing left: the plan fails)
+    but the last goal of the depth camera's (``small_clusters_last``: its frontier comes in such pieces)."""
+    from dataclasses import replace
+
+    pl = _narrowing_map()
+    pl.grid[pl.grid == UNKNOWN] = OCCUPIED
+    i, j = pl.cell(np.array([3.0, 3.0]))
+    pl.grid[i, j] = UNKNOWN
+    pl.grid[i + 1, j] = pl.grid[i, j + 1] = OCCUPIED  # frontier: the two cells (i - 1, j), (i, j - 1)
+    p = np.array([12.0, 3.0, 1.5])
+    assert not pl.plan(p) and pl.rejected.get("cluster < min_cluster cells", 0) >= 1
+    fov = type(pl)(None, pl.size, replace(pl.cfg, small_clusters_last=True))
+    fov.grid[:] = pl.grid
+    assert fov.plan(p) and np.linalg.norm(fov.goal - [3.0, 3.0]) < 1.0
+
+
 def test_planner_prefers_a_wide_frontier_to_a_closer_narrow_pocket_and_slows_in_narrow_passages():
     """The full-cave stall: goals in a narrow pocket cost up to ``narrow_goal_cost`` m more, so a wider frontier
     further away wins; the look-ahead speed is capped by the least clearance along the path."""

@@ -75,6 +75,7 @@ class PlannerConfig:
     reached: float = 1.5
     hysteresis: float = 8.0
     frontier_at_vehicle: bool = False  # depth camera: a cluster touching the vehicle is a goal through its far cells
+    small_clusters_last: bool = False  # depth camera: clusters under min_cluster are goals when nothing else is left
 
 
 class Planner:
@@ -151,15 +152,19 @@ class Planner:
         # Last, the small narrow clusters (what a tapering pocket's tip looks like, skipped until then): the
         # frontier of a narrow passage of the main route looks the same (the full cave's 1.3 m passage north
         # at (215-222, 55-74) m; skipped for good, the run declared the cave explored at 12.7 %).
+        # With ``small_clusters_last`` (depth camera: its frontier at flight height comes in 1-2 cell pieces,
+        # 130 of them when the full cave's FOV run declared 12.7 % explored) the clusters under min_cluster too.
         whole = (np.zeros(2, int), np.array(g.shape))
-        tries = [(w0, w1, False, False), (*whole, False, False)]
+        tries = [(w0, w1, False, 0), (*whole, False, 0)]
         if c.frontier_at_vehicle:
-            tries.append((*whole, True, False))
-        tries.append((*whole, c.frontier_at_vehicle, True))
+            tries.append((*whole, True, 0))
+        tries.append((*whole, c.frontier_at_vehicle, 1))
+        if c.small_clusters_last:
+            tries.append((*whole, c.frontier_at_vehicle, 2))
         self._why = {}
-        for w0, w1, near_ok, narrow_ok in tries:
+        for w0, w1, near_ok, tier in tries:
             sub = g[w0[0]:w1[0], w0[1]:w1[1]]
-            res = self._plan_window(p, sub, w0, near_ok, narrow_ok)
+            res = self._plan_window(p, sub, w0, near_ok, tier)
             if res is not None:
                 self.path, self.goal = res
                 self.fails = 0
@@ -206,7 +211,9 @@ class Planner:
         if cl[k] < c.clearance:
             self.blocked.append(near[ok][k].copy())
 
-    def _plan_window(self, p, sub, w0, near_ok: bool = False, narrow_ok: bool = False):
+    def _plan_window(self, p, sub, w0, near_ok: bool = False, tier: int = 0):
+        """The best goal in the window ``sub`` (first cell w0) and the path to it, or None. ``tier`` 1 also
+        takes small narrow clusters (pocket tips), 2 also clusters under ``min_cluster`` cells."""
         c = self.cfg
         clear = ndimage.distance_transform_edt(sub != OCCUPIED) * c.res
         self.clear = (clear, w0)
@@ -263,7 +270,7 @@ class Planner:
         lab_reach = ndimage.grey_dilation(labels, size=(5, 5)) * fr_reach
         for lab in range(1, k + 1):
             size = int((labels == lab).sum())
-            if size < c.min_cluster:
+            if size < c.min_cluster and tier < 2:
                 self._reject("cluster < min_cluster cells")
                 continue
             cells = np.argwhere(lab_reach == lab)
@@ -282,7 +289,7 @@ class Planner:
                 self._reject("no goal cell (none walkable with goal clearance, or all near visited/given-up goals)")
                 continue
             cl = clear[cells[:, 0], cells[:, 1]]
-            if size < c.tiny_cluster and cl.max() < c.goal_pref and not narrow_ok:
+            if size < c.tiny_cluster and cl.max() < c.goal_pref and tier < 1:
                 self._reject("tiny and narrow (pocket tip)")
                 continue  # a small frontier in a narrow place: the tip of a pocket, seen from its mouth
             # narrow goals cost more: the filter's soft margin (1 m) makes a vehicle crawl there

@@ -120,7 +120,8 @@ def run(cfg: RunConfig = RunConfig(), progress: bool = True, snapshot_times=()) 
     mapper = OctoMapper(0.25, keep_points=cfg.fov)
     if cfg.fov:
         mapper.free_bubble(cave.start, cfg.bubble)
-    planner = Planner(mapper, cave.size, replace(cfg.planner, frontier_at_vehicle=True) if cfg.fov else cfg.planner)
+    fov_planner = replace(cfg.planner, frontier_at_vehicle=True, small_clusters_last=True)
+    planner = Planner(mapper, cave.size, fov_planner if cfg.fov else cfg.planner)
     q = cfg.quad
     s = hover(cave.start)
     dt = 1.0 / cfg.control_rate
