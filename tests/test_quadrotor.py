@@ -173,6 +173,8 @@ def test_small_flight_explores_without_collision(tmp_path):
     assert m["mean actual speed m/s"] > 1.0
     assert m["fallbacks"] == 0
     assert len(m["coverage"]) >= 4 and m["coverage"][-1][1] == m["explored fraction"]
+    saved = np.load(tmp_path / "planner_map.npz")  # the checkpoint's planner map (where a long run stalls)
+    assert saved["grid"].ndim == 2 and (saved["grid"] == FREE).sum() > 100 and float(saved["res"]) == 0.25
 
 
 def test_run_logs_are_finite_and_bounded():

@@ -88,6 +88,16 @@ def planner_state(planner: Planner, v_des: np.ndarray, v_safe: np.ndarray) -> di
             "last failed plan": planner.rejected}
 
 
+def save_planner_map(planner: Planner, path) -> None:
+    """The planner's 2-D grid (FREE / OCCUPIED / UNKNOWN at flight height), its origin and resolution, path,
+    goal, blocks, given-up and visited goals, as a compressed .npz (where a long run stalled, and why)."""
+    pts = lambda a: np.asarray(a, float).reshape(-1, 2)  # noqa: E731
+    np.savez_compressed(path, grid=planner.grid, origin=planner.origin, res=planner.cfg.res,
+                        path=pts(planner.path if planner.path is not None else []),
+                        goal=pts(planner.goal if planner.goal is not None else []), blocked=pts(planner.blocked),
+                        given_up=pts(planner.given_up), visited=pts(planner.visited))
+
+
 def free_points(cave: Cave, res: float = 0.5) -> np.ndarray:
     """Centres of a res-grid over the box at 4 heights that lie in the cave's free space (the volume measure)."""
     xs = np.arange(res / 2, cave.size[0], res)
@@ -247,6 +257,7 @@ def run(cfg: RunConfig = RunConfig(), progress: bool = True, snapshot_times=()) 
                 Path(cfg.checkpoint).write_text(json.dumps(
                     {"t": t, "wall s": wall_now, "p": s.p.tolist(), "coverage": coverage, **counts,
                      "planner": planner_state(planner, v_des, v_safe), "metrics so far": now}, indent=1))
+                save_planner_map(planner, Path(cfg.checkpoint).with_name("planner_map.npz"))
         if planner.done and np.linalg.norm(s.v) < 0.2:
             break
         if cfg.max_wall is not None and k % int(cfg.control_rate) == 0 and time.perf_counter() - wall0 > cfg.max_wall:
@@ -331,4 +342,5 @@ def config_dict(cfg: RunConfig) -> dict:
     return asdict(cfg)
 
 
-__all__ = ["RunConfig", "RunResult", "run", "summary_text", "explored_fraction", "free_points", "config_dict"]
+__all__ = ["RunConfig", "RunResult", "run", "summary_text", "explored_fraction", "free_points", "config_dict",
+           "save_planner_map"]
