@@ -73,6 +73,7 @@ class PlannerConfig:
     z_fly: float = 1.5
     k_z: float = 1.5
     reached: float = 1.5
+    visits: int = 2  # a frontier goal reached this often (within 1 m) is not chosen again
     hysteresis: float = 8.0
     frontier_at_vehicle: bool = False  # depth camera: a cluster touching the vehicle is a goal through its far cells
     small_clusters_last: bool = False  # depth camera: clusters under min_cluster are goals when nothing else is left
@@ -276,9 +277,11 @@ class Planner:
             cells = np.argwhere(lab_reach == lab)
             if (self.visited or self.given_up) and len(cells):  # goals reached before that stayed frontier: not again
                 near_visited = np.zeros(len(cells), bool)
-                if self.visited:
-                    near_visited |= np.min(np.linalg.norm(self.centre(cells + w0)[:, None] -
-                                                          np.array(self.visited)[None], axis=2), axis=1) < 1.0
+                if self.visited:  # reached ``visits`` times (a pass through the goal's radius between two
+                    # map insertions may not have seen past it: the full cave's 1.3 m passage north was so)
+                    near_visited |= np.sum(np.linalg.norm(self.centre(cells + w0)[:, None] -
+                                                          np.array(self.visited)[None], axis=2) < 1.0,
+                                           axis=1) >= c.visits
                 if self.given_up:
                     near_visited |= np.min(np.linalg.norm(self.centre(cells + w0)[:, None] -
                                                           np.array(self.given_up)[None], axis=2), axis=1) < 3.0
