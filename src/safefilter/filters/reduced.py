@@ -74,8 +74,9 @@ def constraint_rows(h, J, dx, V, alpha_h, ub0):
 def directional_rows(h_fn: Callable, x, dx, V, alpha_fn: Callable, ub0):
     """The rows of ``constraint_rows`` from m + 1 directional derivatives of h at x (along dx = f_cl(x) and the
     m columns of V) instead of the full Jacobian: inside the rollout loop the Jacobian of a set that is not
-    affine (n JVPs and a product with V) cost 2.3x as much per rollout for the 2-input point mass
-    (benchmarks/multi_input.py). ``alpha_fn(h)`` gives alpha(h - eps). Returns (h, a, l)."""
+    affine (n JVPs and a product with V) made the 2-input point mass's rows cost 129 us over the bare
+    rollout, these 63 us (BENCHMARKS.md, "Multi-input implicit filters"). ``alpha_fn(h)`` gives
+    alpha(h - eps). Returns (h, a, l)."""
     dirs = jnp.concatenate([dx[None], jnp.moveaxis(V, -1, 0)])  # (m + 1, n)
     h, D = jax.vmap(lambda w: jax.jvp(h_fn, (x,), (w,)), out_axes=(None, 0))(dirs)  # (N,), (m + 1, N)
     a = jnp.moveaxis(D[1:], 0, -1)  # (N, m): grad h Q g0
