@@ -340,9 +340,9 @@ class Planner:
             return np.array([0.0, 0.0, vz])
         d = np.linalg.norm(self.path - p[:2], axis=1)
         # the closest point among those in sight (in a hairpin the other leg, behind a thin wall, can be closer)
-        seen = np.array([self._in_sight(p[:2], q) for q in self.path[d < 2.0]], bool)
-        cand = np.flatnonzero(d < 2.0)[seen] if seen.any() else np.arange(len(d))
-        i = int(cand[np.argmin(d[cand])])
+        near = np.flatnonzero(d < 2.0)
+        near = near[np.argsort(d[near])]  # nearest first: usually the first one is in sight
+        i = next((int(k) for k in near if self._in_sight(p[:2], self.path[k])), int(np.argmin(d)))
         seg = np.linalg.norm(np.diff(self.path[i:], axis=0), axis=1)
         j = min(i + int(np.searchsorted(np.cumsum(seg), c.lookahead)), len(self.path) - 1)
         # the look-ahead point must be in sight: pure pursuit across a hairpin's inner wall pushes the vehicle
