@@ -256,6 +256,47 @@ def test_small_frontier_clusters_are_goals_last_with_the_depth_camera():
     assert fov.plan(p) and np.linalg.norm(fov.goal - [3.0, 3.0]) < 1.0
 
 
+def _bend_map(cfg):
+    """A room with a 3 m hall north (unknown past y = 16 m) and a 1.3 m passage east that bends north at
+    x = 12 m (unknown past the corner): the full cave's bend at (14, 286.3) m."""
+    from safefilter.apps.quadrotor.planner import Planner
+
+    from scipy import ndimage
+
+    pl = Planner(None, np.array([20.0, 20.0]), cfg)
+    ij = np.argwhere(np.ones(pl.grid.shape, bool))
+    x, y = (v.reshape(pl.grid.shape) for v in pl.centre(ij).T)
+    room = (x > 1) & (x < 6) & (y > 1) & (y < 6)
+    hall = (x > 1) & (x < 4) & (y >= 6) & (y < 18)
+    passage = (x >= 6) & (x < 12.65) & (np.abs(y - 3.0) < 0.65)
+    leg = (np.abs(x - 12.0) < 0.65) & (y >= 3.0) & (y < 12)
+    free = room | hall | passage | leg
+    wall = ndimage.binary_dilation(free) & ~free
+    pl.grid[:] = np.where(free, FREE, np.where(wall, OCCUPIED, UNKNOWN))
+    pl.grid[(hall & (y > 16)) | (ndimage.binary_dilation(leg) & (y > 3.9))] = UNKNOWN
+    return pl
+
+
+def test_a_last_resort_frontier_just_short_of_the_vehicle_is_looked_at_first_and_closely():
+    """Run Q stopped 2 m short of the frontier at a 1.3 m bend (a last-resort cluster: 3 cells, clearance
+    0.5 m), left for the larger clusters elsewhere and never came back. A last-resort goal within look_near
+    comes first, and is reached only within reached_last (0.5 m), not reached (1.5 m)."""
+    from dataclasses import replace
+
+    from safefilter.apps.quadrotor.planner import PlannerConfig
+
+    cfg = replace(PlannerConfig(), tiny_cluster=50, goal_pref=1.0)  # the bend's frontier is last-resort here
+    p = np.array([10.0, 3.0, 1.5])
+    pl = _bend_map(cfg)
+    assert pl.plan(p) and pl.goal[0] > 11.0 and abs(pl.goal[1] - 3.0) < 0.65  # the corner, 1.9 m away
+    assert pl.radius == cfg.reached_last
+    assert not pl.reached(np.r_[pl.goal - [1.0, 0.0], 1.5]) and pl.reached(np.r_[pl.goal - [0.4, 0.0], 1.5])
+    old = _bend_map(replace(cfg, look_near=-1.0))  # without: the hall's frontier 13 m away, as run Q did
+    assert old.plan(p) and old.goal[1] > 14.0 and old.radius == cfg.reached
+    far = _bend_map(cfg)  # 3.9 m short: not "just stopped short", the normal order holds
+    assert far.plan(np.array([8.0, 3.0, 1.5])) and far.goal[1] > 14.0
+
+
 def test_planner_prefers_a_wide_frontier_to_a_closer_narrow_pocket_and_slows_in_narrow_passages():
     """The full-cave stall: goals in a narrow pocket cost up to ``narrow_goal_cost`` m more, so a wider frontier
     further away wins; the look-ahead speed is capped by the least clearance along the path."""

@@ -73,6 +73,8 @@ class PlannerConfig:
     z_fly: float = 1.5
     k_z: float = 1.5
     reached: float = 1.5
+    reached_last: float = 0.5  # a last-resort goal is reached nearer: 2 m short of a bend's corner sees nothing past it
+    look_near: float = 3.0  # a last-resort goal this near (m) comes first: the vehicle just stopped short of it
     visits: int = 2  # a frontier goal reached this often (within 1 m) is not chosen again
     hysteresis: float = 8.0
     frontier_at_vehicle: bool = False  # depth camera: a cluster touching the vehicle is a goal through its far cells
@@ -91,6 +93,7 @@ class Planner:
         self.origin = -self.pad * np.ones(2)
         self.path = None  # (M, 2) smoothed path
         self.goal = None
+        self.radius = cfg.reached  # the current goal's reached radius (``reached_last`` for a last-resort goal)
         self.done = False
         self.visited: list = []  # goals reached so far
         self.fails = 0
@@ -155,19 +158,23 @@ class Planner:
         # at (215-222, 55-74) m; skipped for good, the run declared the cave explored at 12.7 %).
         # With ``small_clusters_last`` (depth camera: its frontier at flight height comes in 1-2 cell pieces,
         # 130 of them when the full cave's FOV run declared 12.7 % explored) the clusters under min_cluster too.
+        # A last-resort goal within ``look_near`` m (in the window) comes before all others: the full
+        # run's lidar stopped 2 m short of the frontier at the 1.3 m main route's 95-degree bend at (14, 286.3)
+        # m, left for larger clusters elsewhere, and never came back (one of ~40 last-resort clusters).
         whole = (np.zeros(2, int), np.array(g.shape))
-        tries = [(w0, w1, False, 0), (*whole, False, 0)]
+        tries = [(w0, w1, False, 0, c.look_near), (*whole, False, 0, -1.0)]
         if c.frontier_at_vehicle:
-            tries.append((*whole, True, 0))
-        tries.append((*whole, c.frontier_at_vehicle, 1))
+            tries.append((*whole, True, 0, -1.0))
+        tries.append((*whole, c.frontier_at_vehicle, 1, -1.0))
         if c.small_clusters_last:
-            tries.append((*whole, c.frontier_at_vehicle, 2))
+            tries.append((*whole, c.frontier_at_vehicle, 2, -1.0))
         self._why = {}
-        for w0, w1, near_ok, tier in tries:
+        for w0, w1, near_ok, tier, near in tries:
             sub = g[w0[0]:w1[0], w0[1]:w1[1]]
-            res = self._plan_window(p, sub, w0, near_ok, tier)
+            res = self._plan_window(p, sub, w0, near_ok, tier, near)
             if res is not None:
-                self.path, self.goal = res
+                self.path, self.goal, last = res
+                self.radius = c.reached_last if last else c.reached
                 self.fails = 0
                 return True
         self.path, self.goal = None, None
@@ -212,9 +219,10 @@ class Planner:
         if cl[k] < c.clearance:
             self.blocked.append(near[ok][k].copy())
 
-    def _plan_window(self, p, sub, w0, near_ok: bool = False, tier: int = 0):
-        """The best goal in the window ``sub`` (first cell w0) and the path to it, or None. ``tier`` 1 also
-        takes small narrow clusters (pocket tips), 2 also clusters under ``min_cluster`` cells."""
+    def _plan_window(self, p, sub, w0, near_ok: bool = False, tier: int = 0, near: float = -1.0):
+        """The best goal in the window ``sub`` (first cell w0), the path to it and whether it is a last-resort
+        goal, or None. ``tier`` 1 also takes small narrow clusters (pocket tips), 2 also clusters under
+        ``min_cluster`` cells; a last-resort goal within ``near`` m of p (-1: none) comes first, at any tier."""
         c = self.cfg
         clear = ndimage.distance_transform_edt(sub != OCCUPIED) * c.res
         self.clear = (clear, w0)
@@ -267,11 +275,12 @@ class Planner:
                        shape=(len(nodes), len(nodes))).tocsr()
         s = idx[start[0], start[1]]
         dist, pred = dijkstra(A, directed=False, indices=s, return_predecessors=True)
-        best, best_cost = None, np.inf
+        best, best_key, best_last = None, (True, np.inf), False
         lab_reach = ndimage.grey_dilation(labels, size=(5, 5)) * fr_reach
         for lab in range(1, k + 1):
             size = int((labels == lab).sum())
-            if size < c.min_cluster and tier < 2:
+            small = size < c.min_cluster
+            if small and tier < 2:
                 self._reject("cluster < min_cluster cells")
                 continue
             cells = np.argwhere(lab_reach == lab)
@@ -292,25 +301,27 @@ class Planner:
                 self._reject("no goal cell (none walkable with goal clearance, or all near visited/given-up goals)")
                 continue
             cl = clear[cells[:, 0], cells[:, 1]]
-            if size < c.tiny_cluster and cl.max() < c.goal_pref and tier < 1:
-                self._reject("tiny and narrow (pocket tip)")
-                continue  # a small frontier in a narrow place: the tip of a pocket, seen from its mouth
             # narrow goals cost more: the filter's soft margin (1 m) makes a vehicle crawl there
             narrow = c.narrow_goal_cost * np.clip((c.goal_pref - cl) / (c.goal_pref - c.goal_clearance), 0, 1)
             d = dist[idx[cells[:, 0], cells[:, 1]]] + narrow
             j = int(np.argmin(d))
+            last = small or (size < c.tiny_cluster and cl.max() < c.goal_pref)
+            goal = self.centre(cells[j] + w0)
+            first = last and np.linalg.norm(goal - p[:2]) <= near  # a last-resort cluster right here: first
+            if last and tier < 1 and not first:
+                self._reject("tiny and narrow (pocket tip)")
+                continue  # a small frontier in a narrow place: the tip of a pocket, seen from its mouth
             if not np.isfinite(d[j]):
                 self._reject("unreachable")
                 continue
             cost = d[j] - c.w_size * np.sqrt(size * c.res ** 2)
             if self.goal is not None and np.min(np.linalg.norm(self.centre(cells + w0) - self.goal, axis=1)) < 2.0:
                 cost -= c.hysteresis  # keep the current goal unless another is clearly better
-            goal = self.centre(cells[j] + w0)
-            if np.linalg.norm(goal - p[:2]) < 0.5 * c.reached:
+            if np.linalg.norm(goal - p[:2]) < 0.5 * (c.reached_last if last else c.reached):
                 self._reject("at the vehicle")
                 continue  # already there: the cluster is about to vanish
-            if cost < best_cost:
-                best, best_cost = cells[j], cost
+            if (not first, cost) < best_key:
+                best, best_key, best_last = cells[j], (not first, cost), last
         if best is None:
             return None
         node = idx[best[0], best[1]]
@@ -324,7 +335,7 @@ class Planner:
             pts = np.vstack([p[:2], pts])
         else:
             pts[0] = p[:2]
-        return _smooth(pts), pts[-1]
+        return _smooth(pts), pts[-1], best_last
 
     def _reject(self, why: str) -> None:
         """Count a reason a plan found no goal (``rejected``: what a run reports when it declares the map explored)."""
@@ -390,7 +401,7 @@ class Planner:
         """Whether p is at the goal (then remembered: a frontier still there later is not chosen again)."""
         if self.goal is None:
             return True
-        at = bool(np.linalg.norm(p[:2] - self.goal) < self.cfg.reached)
+        at = bool(np.linalg.norm(p[:2] - self.goal) < self.radius)
         if at and (not self.visited or np.linalg.norm(self.visited[-1] - self.goal) > 1e-9):
             self.visited.append(self.goal.copy())
         return at
