@@ -65,6 +65,19 @@ def test_rollout_observe_matches_rollout_at_the_constraint_times(f_cl, stride):
     assert np.allclose(xT, ref.xs[-1]) and np.allclose(VT, ref.Vs[-1])
 
 
+@pytest.mark.parametrize("interpolate", [1, 5])
+def test_rollout_observe_keeps_one_part_and_folds_the_other_in_one_loop(f_cl, interpolate):
+    """keep=True: observe returns (kept, folded); kept is stacked as without reduce, folded reduced."""
+    x0, D = jnp.array([-1.0, 0.5]), jnp.eye(2)
+    stored, _ = rollout_observe(f_cl, x0, D, 0.01, 100, lambda x, V, dx: (x, V), interpolate=interpolate)
+    fold = lambda acc, h: h if acc is None else jnp.minimum(acc, h)  # noqa: E731
+    (kept, acc), (xT, _) = rollout_observe(f_cl, x0, D, 0.01, 100, lambda x, V, dx: (V, x), reduce=fold,
+                                           interpolate=interpolate, keep=True)
+    assert np.array_equal(kept, stored[1])
+    assert np.array_equal(np.min(acc, axis=0), np.min(stored[0], axis=0))
+    assert np.array_equal(xT, stored[0][-1])
+
+
 def test_dense_output_is_exact_at_the_steps_and_fourth_order_between(f_cl):
     """interpolate=c: RK4 steps of c dt, cubic Hermite in between (flow.dense_step)."""
     x0, D, dt, N = jnp.array([2.0, -1.0]), jnp.eye(2), 0.01, 100

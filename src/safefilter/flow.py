@@ -168,7 +168,7 @@ def check_interpolate(interpolate, steps: int, stride: int = 1) -> int:
 
 def rollout_observe(f_cl: Callable, x0: Array, directions: Array, dt: float, steps: int, observe: Callable,
                     stride: int = 1, method: str = "rk4", reduce: Callable | None = None, interpolate: int = 1,
-                    indexed: bool = False):
+                    indexed: bool = False, keep: bool = False):
     """Roll out the flow and sensitivities, applying ``observe(x, V, dx)`` at t_k = k stride dt.
 
     ``dx`` is the trajectory's time derivative there (f_cl(x) at the
@@ -178,7 +178,12 @@ def rollout_observe(f_cl: Callable, x0: Array, directions: Array, dt: float, ste
     are folded into a running accumulator instead (nothing is stored per
     step; ``reduce(None, obs)`` starts it). ``reduce`` receives observations
     stacked on a leading axis of length ``interpolate`` (1 without), so it
-    must be an elementwise fold such as a running min.
+    must be an elementwise fold such as a running min. With ``reduce`` and
+    ``keep=True``, ``observe`` returns (kept, folded): kept stacked, folded
+    reduced, both in one loop; the observations are then (kept, acc). Each
+    stacked output costs a buffer written at every step: on XLA CPU storing
+    the 2-input filter's h, a and l (3 outputs) cost 44 us more than folding
+    them, storing a and l packed with h folded (keep) about 10 us.
 
     With ``interpolate = c > 1`` the integrator takes steps of c dt and the
     c - 1 times in between come from the step's cubic Hermite interpolant
@@ -215,6 +220,14 @@ def rollout_observe(f_cl: Callable, x0: Array, directions: Array, dt: float, ste
 
     n_adv = steps // (c * stride)
     js = jnp.arange(n_adv, dtype=jnp.int32)
+    if reduce is not None and keep:
+        def body_k(carry, j):
+            z, Fz, acc = carry
+            z, Fz, (kept, folded) = advance(z, Fz, j)
+            return (z, Fz, reduce(acc, folded)), kept
+
+        (zT, _, acc), kept = jax.lax.scan(body_k, (z0, F0, reduce(None, first[1])), js)
+        return (_with_first(first[0], kept), acc), zT
     if reduce is not None:
         def body_r(carry, j):
             z, Fz, acc = carry
@@ -229,7 +242,12 @@ def rollout_observe(f_cl: Callable, x0: Array, directions: Array, dt: float, ste
         return (z, Fz), obs
 
     (zT, _), obs = jax.lax.scan(body, (z0, F0), js)
-    return jax.tree.map(lambda a, b: jnp.concatenate([a[:1], b.reshape((-1,) + b.shape[2:])], 0), first, obs), zT
+    return _with_first(first, obs), zT
+
+
+def _with_first(first, obs):
+    """t_0's observation (broadcast on a leading axis) then the loop's (steps, c, ...), as one (N_b + 1, ...) stack."""
+    return jax.tree.map(lambda a, b: jnp.concatenate([a[:1], b.reshape((-1,) + b.shape[2:])], 0), first, obs)
 
 
 def time_to_safety(f_cl: Callable, h_b: Callable, x0, directions, dt: float, steps: int, method: str = "rk4",

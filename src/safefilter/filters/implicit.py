@@ -85,6 +85,11 @@ def _interval_fold(acc, rows):
 _FOLD_OPS = (jnp.minimum, jnp.maximum, jnp.minimum, jnp.maximum)
 
 
+def _min_fold(acc, h):
+    """Running elementwise min of h (the rows' h_min, folded in the rollout instead of stored)."""
+    return h if acc is None else jnp.minimum(acc, h)
+
+
 def _interval_total(acc):
     """(min h, lo, hi, bad) over every row of an accumulator."""
     return tuple(jnp.min(v) if op is jnp.minimum else jnp.max(v) for op, v in zip(_FOLD_OPS, acc))
@@ -464,14 +469,17 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
         def observe(x, V, dx, k):
             o = observe_k(x, V, dx, k)
             if shifted and isinstance(k, int) and k == 0:  # t_0 (rollout_observe passes a Python 0)
-                return _drop_input_free(o, self._fold)  # the rows no input can change (class docstring)
-            return o
-        reduce = _interval_fold if self._fold else None
+                o = _drop_input_free(o, self._fold)  # the rows no input can change (class docstring)
+            if self._fold:
+                return o
+            h, a, l = o  # rows [a | l] stored as one array, h folded into its running min (flow.rollout_observe)
+            return jnp.concatenate([a, l[..., None]], -1), h
+        reduce = _interval_fold if self._fold else _min_fold
 
         def roll(f_cl):  # rows of (21b) along the rollout of f_cl, and of (21a) at its end
             obs, (xT, VT) = rollout_observe(
                 f_cl, x0, g0, self.dt, self.steps, observe, self.stride, self.integrator, reduce, self.interpolate,
-                indexed=True)
+                indexed=True, keep=not self._fold)
             hb = pb.backup_set.h(xT)
             return obs, xT, VT, hb, rows(hb, pb.backup_set.jacobian(xT), f_cl(xT), VT, self.alpha_b(hb))
 
@@ -486,9 +494,9 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
             l = jnp.stack([jnp.maximum(lo, lb[0]), -jnp.minimum(hi, ub[0]),
                            jnp.where((bad > 0) | jnp.isnan(bad), bad, -1.0)])
         else:
-            h, a, l = obs
-            A = jnp.concatenate([a.reshape(-1, s.m), term[1].reshape(-1, s.m)], 0)
-            l = jnp.concatenate([l.reshape(-1), term[2].reshape(-1)])
+            al, h = obs
+            A = jnp.concatenate([al[..., :-1].reshape(-1, s.m), term[1].reshape(-1, s.m)], 0)
+            l = jnp.concatenate([al[..., -1].reshape(-1), term[2].reshape(-1)])
         # NaN/inf in a state persists to x_T (each RK step adds to it), so the end of the rollout tells
         finite = jnp.all(jnp.isfinite(xT)) & jnp.all(jnp.isfinite(VT)) & jnp.all(jnp.isfinite(ub0))
         return Assembly(

@@ -31,8 +31,12 @@ active at y_j (its set S, at most d) plus the ``k`` rows now most violated (so
 chosen). The
 answer's cost then rises strictly from round to round (y_j is the unique optimum
 over S, which W_{j+1} keeps, and violates a row of W_{j+1}), so rounds cannot
-cycle. The loop has a fixed trip count (``rounds``; a converged round is
-skipped by ``lax.cond``, a select under vmap). The answer is SOLVED only when it
+cycle. The rounds are a ``lax.while_loop`` that stops at the first answer
+meeting every row, at a certificate of infeasibility or after ``rounds``
+solves (under vmap it runs until every problem has stopped; the stopped ones
+keep their state). A fixed-trip loop with converged rounds skipped by
+``lax.cond`` cost 27 % more per 2-input filter call: a skipped round is
+still a trip (BENCHMARKS.md). The answer is SOLVED only when it
 meets every row; rounds exhausted first: FAILED (the filter then falls back).
 """
 
@@ -224,20 +228,18 @@ def enumeration_solve(H: Array, c: Array, A: Array, l: Array, lb: Array, ub: Arr
     # state: support, y, residuals at y, done (y meets every row), status (-1 running), solves
     init = (jnp.full((d,), -1, jnp.int32), y0, v0, jnp.max(v0) <= 0.0, jnp.int32(-1), jnp.int32(0))
 
-    def body(_, st):
+    def body(st):
         support, y, v, done, status, n = st
+        sup, y_new, found, feasible = solve(support, v)
+        v_new = viol(y_new)
+        met = found & (jnp.max(v_new) <= 0.0)
+        st_new = jnp.where(~feasible, QPStatus.INFEASIBLE, jnp.where(found, -1, QPStatus.FAILED))
+        return sup, jnp.where(found, y_new, y), jnp.where(found, v_new, v), met, st_new.astype(jnp.int32), n + 1
 
-        def run():
-            sup, y_new, found, feasible = solve(support, v)
-            v_new = viol(y_new)
-            met = found & (jnp.max(v_new) <= 0.0)
-            st_new = jnp.where(~feasible, QPStatus.INFEASIBLE, jnp.where(found, -1, QPStatus.FAILED))
-            return (sup, jnp.where(found, y_new, y), jnp.where(found, v_new, v), met, st_new.astype(jnp.int32),
-                    n + 1)
+    def running(st):
+        return ~st[3] & (st[4] < 0) & (st[5] < int(rounds))
 
-        return jax.lax.cond(done | (status >= 0), lambda: st, run)
-
-    support, y, v, done, status, n = jax.lax.fori_loop(0, int(rounds), body, init)
+    support, y, v, done, status, n = jax.lax.while_loop(running, body, init)
     status = jnp.where(~ok, QPStatus.FAILED,
                        jnp.where(done, QPStatus.SOLVED, jnp.where(status >= 0, status, QPStatus.FAILED)))
     z = jnp.clip(t + y / hs, lb, ub)
