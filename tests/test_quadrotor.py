@@ -256,9 +256,10 @@ def test_small_frontier_clusters_are_goals_last_with_the_depth_camera():
     assert fov.plan(p) and np.linalg.norm(fov.goal - [3.0, 3.0]) < 1.0
 
 
-def _bend_map(cfg):
+def _bend_map(cfg, seen_bend: bool = False):
     """A room with a 3 m hall north (unknown past y = 16 m) and a 1.3 m passage east that bends north at
-    x = 12 m (unknown past the corner): the full cave's bend at (14, 286.3) m."""
+    x = 12 m (unknown past the corner: the full cave's bend at (14, 286.3) m; ``seen_bend``: known, and a
+    0.8 m pocket from the room runs beside the passage behind a 1 m wall, unknown past x = 9 m)."""
     from safefilter.apps.quadrotor.planner import Planner
 
     from scipy import ndimage
@@ -270,10 +271,13 @@ def _bend_map(cfg):
     hall = (x > 1) & (x < 4) & (y >= 6) & (y < 18)
     passage = (x >= 6) & (x < 12.65) & (np.abs(y - 3.0) < 0.65)
     leg = (np.abs(x - 12.0) < 0.65) & (y >= 3.0) & (y < 12)
-    free = room | hall | passage | leg
+    pocket = (x >= 6) & (x < 10) & (np.abs(y - 5.0) < 0.4) if seen_bend else np.zeros_like(room)
+    free = room | hall | passage | leg | pocket
     wall = ndimage.binary_dilation(free) & ~free
     pl.grid[:] = np.where(free, FREE, np.where(wall, OCCUPIED, UNKNOWN))
-    pl.grid[(hall & (y > 16)) | (ndimage.binary_dilation(leg) & (y > 3.9))] = UNKNOWN
+    pl.grid[(hall & (y > 16)) | (ndimage.binary_dilation(pocket) & (x > 9))] = UNKNOWN
+    if not seen_bend:
+        pl.grid[ndimage.binary_dilation(leg) & (y > 3.9)] = UNKNOWN
     return pl
 
 
@@ -295,6 +299,9 @@ def test_a_last_resort_frontier_just_short_of_the_vehicle_is_looked_at_first_and
     assert old.plan(p) and old.goal[1] > 14.0 and old.radius == cfg.reached
     far = _bend_map(cfg)  # 3.9 m short: not "just stopped short", the normal order holds
     assert far.plan(np.array([8.0, 3.0, 1.5])) and far.goal[1] > 14.0
+    # a pocket tip 2 m away through the wall (~10 m by path) is not "right here": run 15 flip-flopped so
+    wall = _bend_map(cfg, seen_bend=True)
+    assert wall.plan(p) and wall.goal[1] > 14.0 and wall.radius == cfg.reached
 
 
 def test_planner_prefers_a_wide_frontier_to_a_closer_narrow_pocket_and_slows_in_narrow_passages():
