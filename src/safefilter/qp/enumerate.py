@@ -35,8 +35,9 @@ cycle. The rounds are a ``lax.while_loop`` that stops at the first answer
 meeting every row, at a certificate of infeasibility or after ``rounds``
 solves (under vmap it runs until every problem has stopped; the stopped ones
 keep their state). A fixed-trip loop with converged rounds skipped by
-``lax.cond`` cost 27 % more per 2-input filter call: a skipped round is
-still a trip (BENCHMARKS.md). The answer is SOLVED only when it
+``lax.cond`` (a select under vmap: every round computed) made the 2-input
+filter's vmapped step 1.5x slower (256 states on the CPU: 71.7 against 46.6
+ms) and a single call 2 % slower (BENCHMARKS.md). The answer is SOLVED only when it
 meets every row; rounds exhausted first: FAILED (the filter then falls back).
 """
 
