@@ -295,6 +295,10 @@ def test_a_last_resort_frontier_just_short_of_the_vehicle_is_looked_at_first_and
     assert pl.plan(p) and pl.goal[0] > 11.0 and abs(pl.goal[1] - 3.0) < 0.65  # the corner, 1.9 m away
     assert pl.radius == cfg.reached_last
     assert not pl.reached(np.r_[pl.goal - [1.0, 0.0], 1.5]) and pl.reached(np.r_[pl.goal - [0.4, 0.0], 1.5])
+    # held 1 m short (the filters' margins in a corner): given up there, it counts as reached, with no block
+    n_visited = len(pl.visited)
+    pl.give_up(np.r_[pl.goal - [1.0, 0.0], 1.5])
+    assert len(pl.visited) == n_visited + 1 and not pl.given_up and not pl.blocked
     old = _bend_map(replace(cfg, look_near=-1.0))  # without: the hall's frontier 13 m away, as run Q did
     assert old.plan(p) and old.goal[1] > 14.0 and old.radius == cfg.reached
     far = _bend_map(cfg)  # 3.9 m short: not "just stopped short", the normal order holds

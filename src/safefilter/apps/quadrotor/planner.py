@@ -199,8 +199,16 @@ class Planner:
     def give_up(self, p: np.ndarray) -> None:
         """The vehicle at p made no progress towards the goal: abandon it, and block the bottleneck that stopped
         it (the least-clearance cell of the path within ``block_ahead`` m of p, if narrower than
-        ``clearance``): a passage too narrow for the filter's margins is not planned through again."""
+        ``clearance``): a passage too narrow for the filter's margins is not planned through again. A
+        last-resort goal (reached within ``reached_last``) the vehicle got within ``reached`` of counts as
+        reached instead: no block, nothing given up."""
         c = self.cfg
+        if self.goal is not None and self.radius < c.reached and np.linalg.norm(p[:2] - self.goal) < c.reached:
+            # a last-resort goal approached as near as the filters let the vehicle: arrived, not stuck (run 16
+            # gave up such a goal in the corner at the main route's turn north at (6, 95) m, blocked the 1.3 m
+            # passage before it, and so cut itself off from the rest of the cave)
+            self.visited.append(self.goal.copy())
+            return
         if self.goal is not None:
             self.given_up.append(self.goal.copy())
         if self.path is None or self.clear is None:
