@@ -181,9 +181,9 @@ def rollout_observe(f_cl: Callable, x0: Array, directions: Array, dt: float, ste
     must be an elementwise fold such as a running min. With ``reduce`` and
     ``keep=True``, ``observe`` returns (kept, folded): kept stacked, folded
     reduced, both in one loop; the observations are then (kept, acc). Each
-    stacked output costs a buffer written at every step: on XLA CPU storing
-    the 2-input filter's h, a and l (3 outputs) cost 44 us more than folding
-    them, storing a and l packed with h folded (keep) about 10 us.
+    stacked output is a buffer written at every step: the 2-input implicit
+    filter's call took 143.8 us with [a | l] kept and h folded, 147.2 us with
+    h, a and l stacked (BENCHMARKS.md, one process).
 
     With ``interpolate = c > 1`` the integrator takes steps of c dt and the
     c - 1 times in between come from the step's cubic Hermite interpolant

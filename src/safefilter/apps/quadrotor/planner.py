@@ -316,8 +316,8 @@ class Planner:
             last = small or (size < c.tiny_cluster and cl.max() < c.goal_pref)
             goal = self.centre(cells[j] + w0)
             # a last-resort goal right here comes first: within ``near`` m, and not behind a wall (path cost, its
-            # length times the clearance penalty >= 1, at most 3 near; run 15 flip-flopped for 400 s between a
-            # frontier ahead and a pocket tip 3 m away through the wall, 52 m by path)
+            # length times the clearance penalty >= 1, at most 3 near; run 15 flip-flopped for ~20 minutes between
+            # a frontier ahead and a pocket tip 3 m away through the wall, 52 m by path)
             first = last and np.linalg.norm(goal - p[:2]) <= near and d[j] - narrow[j] <= 3.0 * near
             if last and tier < 1 and not first:
                 self._reject("tiny and narrow (pocket tip)")
