@@ -204,9 +204,8 @@ class Planner:
         reached instead: no block, nothing given up."""
         c = self.cfg
         if self.goal is not None and self.radius < c.reached and np.linalg.norm(p[:2] - self.goal) < c.reached:
-            # a last-resort goal approached as near as the filters let the vehicle: arrived, not stuck (run 16
-            # gave up such a goal in the corner at the main route's turn north at (6, 95) m, blocked the 1.3 m
-            # passage before it, and so cut itself off from the rest of the cave)
+            # a last-resort goal approached within the usual radius, as near as the filters let the vehicle:
+            # arrived (as before reached_last), not stuck; a give-up would also block the passage on its way
             self.visited.append(self.goal.copy())
             return
         if self.goal is not None:
