@@ -434,10 +434,11 @@ def test_planner_blocks_the_bottleneck_where_the_vehicle_got_stuck():
     assert pl.plan(p) and pl.goal[0] > 12.0
     pl.give_up(p)
     assert len(pl.blocked) == 1 and 5.5 < pl.blocked[0][0] < 11.0  # in the corridor
+    assert not pl.given_up  # the block stopped it, not the goal: the goal stays one, by another way if any
     assert pl._plan_window(p, pl.grid, np.zeros(2, int)) is None  # the only route to room B is closed
     assert pl.plan(p) and pl.goal[0] > 12.0 and not pl.blocked and len(pl.lifted) == 1  # lifted once
     pl.give_up(p)
-    assert len(pl.blocked) == 1
+    assert len(pl.blocked) == 1 and len(pl.given_up) == 1  # stuck at the same place again: the goal goes too
     assert not pl.plan(p) and len(pl.blocked) == 1  # the second block at the same place stays
 
 

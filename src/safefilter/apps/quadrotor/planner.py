@@ -199,32 +199,44 @@ class Planner:
     def give_up(self, p: np.ndarray) -> None:
         """The vehicle at p made no progress towards the goal: abandon it, and block the bottleneck that stopped
         it (the least-clearance cell of the path within ``block_ahead`` m of p, if narrower than
-        ``clearance``): a passage too narrow for the filter's margins is not planned through again. A
-        last-resort goal (reached within ``reached_last``) the vehicle got within ``reached`` of counts as
-        reached instead: no block, nothing given up."""
+        ``clearance``): a passage too narrow for the filter's margins is not planned through again. The goal
+        is given up (its frontier not chosen again until nothing else is left) only without such a block, or
+        with one where a block was set before. A last-resort goal (reached within ``reached_last``) the
+        vehicle got within ``reached`` of counts as reached instead: no block, nothing given up."""
         c = self.cfg
         if self.goal is not None and self.radius < c.reached and np.linalg.norm(p[:2] - self.goal) < c.reached:
             # a last-resort goal approached within the usual radius, as near as the filters let the vehicle:
             # arrived (as before reached_last), not stuck; a give-up would also block the passage on its way
             self.visited.append(self.goal.copy())
             return
-        if self.goal is not None:
+        block = self._bottleneck(p)
+        # the block is what stopped the vehicle: its goal stays a goal, by another way if there is one (runs
+        # 16-17 gave up the goal where the main route turns north at (6.4, 95.1) m, after stalling in a 1 m
+        # connector towards it: its frontier, the only way on, was then excluded); a block where one was
+        # set before did not stop the stalls: then the goal is given up too
+        again = block is not None and any(np.linalg.norm(block - q) < 1.5 for q in self.blocked + self.lifted)
+        if block is not None:
+            self.blocked.append(block)
+        if self.goal is not None and (block is None or again):
             self.given_up.append(self.goal.copy())
+
+    def _bottleneck(self, p: np.ndarray):
+        """The least-clearance cell of the path within ``block_ahead`` m of p if narrower than ``clearance``, or None."""
+        c = self.cfg
         if self.path is None or self.clear is None:
-            return
+            return None
         clear, w0 = self.clear
         d = np.linalg.norm(self.path - p[:2], axis=1)
         near = self.path[d < c.block_ahead]
         if len(near) == 0:
-            return
+            return None
         ij = self.cell(near) - w0
         ok = (ij[:, 0] >= 0) & (ij[:, 0] < clear.shape[0]) & (ij[:, 1] >= 0) & (ij[:, 1] < clear.shape[1])
         if not ok.any():
-            return
+            return None
         cl = clear[ij[ok, 0], ij[ok, 1]]
         k = int(np.argmin(cl))
-        if cl[k] < c.clearance:
-            self.blocked.append(near[ok][k].copy())
+        return near[ok][k].copy() if cl[k] < c.clearance else None
 
     def _plan_window(self, p, sub, w0, near_ok: bool = False, tier: int = 0, near: float = -1.0):
         """The best goal in the window ``sub`` (first cell w0), the path to it and whether it is a last-resort
