@@ -1,7 +1,7 @@
 """Multi-input implicit filters (issue #12): host DAQP on all rows vs the in-JAX QPs.
 
     taskset -c 0 .venv/bin/python benchmarks/multi_input.py [--calls 1000] [--qp daqp active_set enumerate]
-        [--systems di pm3 chain] [--batch-trials 256]
+        [--systems di pm3 chain] [--batch-trials 256] [--interpolate 1 10]
 
 Systems (T, dt as issue #12 states them):
 
@@ -116,6 +116,8 @@ def main() -> None:
     ap.add_argument("--no-batch", action="store_true")
     ap.add_argument("--batch-trials", type=int, default=256)
     ap.add_argument("--systems", nargs="+", default=["di", "pm3", "chain"], help="di, pm3, chain")
+    ap.add_argument("--interpolate", nargs="+", type=int, default=[1],
+                    help="dense-output factors c of the multi-input filters (one row each; 1: plain RK4 steps)")
     a = ap.parse_args()
     qps = [q for q in a.qp if q in sf.qp.BACKENDS]
     rng = np.random.default_rng(0)
@@ -137,12 +139,14 @@ def main() -> None:
         for qp in qps:
             if key == "chain" and qp == "enumerate":
                 continue  # 6 inputs: enumeration would be the active-set solve
-            f = make(qp)
-            label = name + (f" ({f.num_constraint_rows} rows)" if key == "chain" else "")
-            rows.append((label, qp + ("" if f.working_set is None else f" (working set {f.working_set})"),
-                         measure(f, X, U, a.calls)))
-            if key in ("di", "pm3") and f.step is not None and not a.no_batch:
-                batch[(name, qp)] = (batch_rate(f, X, trials=a.batch_trials), sf.sim.batch_mode(f))
+            for c in a.interpolate:
+                f = make(qp, interpolate=c)
+                label = name + (f" ({f.num_constraint_rows} rows)" if key == "chain" else "") + (
+                    f", interpolate {c}" if c > 1 else "")
+                rows.append((label, qp + ("" if f.working_set is None else f" (working set {f.working_set})"),
+                             measure(f, X, U, a.calls)))
+                if key in ("di", "pm3") and f.step is not None and not a.no_batch and c == a.interpolate[0]:
+                    batch[(name, qp)] = (batch_rate(f, X, trials=a.batch_trials), sf.sim.batch_mode(f))
     print(f"Multi-input implicit filters, one core; {platform.machine()}, JAX {jax.__version__}; median of "
           f"{a.calls} calls; command: `taskset -c 0 .venv/bin/python benchmarks/multi_input.py`\n")
     print("| system | QP | median us | kHz | fallback % | mean abs(u - u_des) | max working set | mean QP rounds "

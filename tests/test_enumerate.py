@@ -168,6 +168,7 @@ def test_filter_agrees_with_daqp_on_random_states_and_along_closed_loops(pairs, 
     at random states and at every step of closed loops under adversarial commands."""
     fe, fd = pairs[k]
     assert fe.qp.name == "enumerate" and fe.step is not None and fd.step is None
+    assert fe._separable is not None and fd._separable is None  # box rows folded (test below), DAQP: all rows
     rng = np.random.default_rng(k)
     solved = [0, 0]
 
@@ -262,3 +263,53 @@ def test_step_and_simulate_batch_adversarial_loops_stay_safe(pairs):
             assert sim.batch_mode(fe) == "map"  # measured faster on the CPU (sim.batch_mode)
             vm = jax.jit(jax.vmap(lambda x, u: fe.step(x, u)[0]))(jnp.asarray(res.x[:, 10]), jnp.asarray(u_des[:, 10]))
             np.testing.assert_allclose(np.asarray(vm), res.u[:, 10], atol=1e-10)
+
+
+def test_one_input_rows_fold_into_intervals_and_a_broken_pattern_falls_back(pairs):
+    """The box rows of the k-input integrators each depend on one input (ImplicitFilter._find_separable): they
+    fold into an interval per input inside the rollout and the QP keeps the obstacles' rows only; a box alone
+    stores no rows at all, with DAQP's answers on the full rows. A wrong pattern (an obstacle declared
+    one-input) is caught at every call it matters: an answer is OK only when it is DAQP's, else
+    FALLBACK_SOLVER with the backup input, never a wrong answer."""
+    x, ud = jnp.zeros(4), jnp.zeros(2)
+    for k in (2, 3):
+        fe, _ = pairs[k]
+        one, inputs, rest, _ = fe._separable
+        np.testing.assert_array_equal(one, np.arange(4 * k))  # x - lo, -lo - x: position and velocity bounds
+        np.testing.assert_array_equal(inputs, np.tile(np.arange(k), 4))
+        np.testing.assert_array_equal(rest, [4 * k, 4 * k + 1])  # the two round obstacles
+        rows = jax.eval_shape(fe._assemble, jnp.zeros(2 * k), jnp.zeros(k)).A.shape[0]
+        assert rows == 2 * 51 + 1 + 2 * k + 1  # obstacles at 51 times, (21a), an interval per input, infeasibility
+
+    s = _integrator(2)
+    lo = np.r_[-1.5 * np.ones(2), -np.ones(2)]
+    backup = sf.saturate(lambda x: -3.0 * x[2:], s)
+    bset = sf.FunctionSet(lambda x: jnp.array([0.02 - jnp.sum(x[2:] ** 2)]), 4, bounds=(lo, -lo))
+    box = [sf.ImplicitFilter(s, sf.Box(lo, -lo), backup, bset, 1.0, 0.02, qp=qp, epsilon=1e-3,
+                             check_backup_set=False) for qp in ("auto", "daqp")]
+    assert box[0]._separable[2].size == 0 and jax.eval_shape(box[0]._assemble, x, ud).A.shape[0] == 1 + 4 + 1
+
+    wrong = _filter(2, "auto")
+    one, inputs, rest, others = wrong._separable
+    wrong._separable = (np.r_[one, rest[0]], np.r_[inputs, 0], rest[1:], np.vstack([others, [0.0, 1.0]]))
+    wrong._init_qp("auto", 2)
+    fd = pairs[2][1]
+    rng = np.random.default_rng(3)
+    seen = {"box ok": 0, "solver": 0, "ok": 0}
+    for _ in range(60):
+        x, ud = np.r_[rng.uniform(-1.2, 1.2, 2), rng.uniform(-0.7, 0.7, 2)], rng.uniform(-1, 1, 2)
+        u_ref, i_ref = fd(x, ud)
+        u, info = box[0](x, ud)
+        u2, i2 = box[1](x, ud)
+        assert int(info.status) == int(i2.status)
+        np.testing.assert_allclose(u, u2, atol=1e-6)
+        seen["box ok"] += info.status == sf.FilterStatus.OK
+        u, info = wrong(x, ud)
+        if info.status == sf.FilterStatus.OK:
+            np.testing.assert_allclose(u, u_ref, atol=1e-6)
+            seen["ok"] += 1
+        else:
+            assert info.status == sf.FilterStatus.FALLBACK_SOLVER, info.status_name
+            np.testing.assert_allclose(u, info.u_backup, atol=1e-12)
+            seen["solver"] += 1
+    assert seen["box ok"] >= 10 and seen["solver"] >= 20, seen

@@ -89,6 +89,7 @@ class Assembly(NamedTuple):
     h_min: Array
     h_backup_end: Array
     finite: Array | bool = True  # False when any h, rollout state or backup input behind the rows is non-finite
+    exact: Array | bool = True  # False when the rows do not represent the filter's QP here (FALLBACK_SOLVER)
 
 
 def class_k(alpha) -> Callable[[Array], Array]:
@@ -197,7 +198,8 @@ def _finish(xp, prep: Prepared, z, qp_status, m, relaxed=None, max_slack=np.inf)
 
     The answer z is used only if the data are finite, z is finite, inside the
     box, satisfies every row (FEASIBILITY_TOL, rows scaled by max(1, |a_i|)),
-    the solver said SOLVED, and it costs no more than the backup input when
+    the solver said SOLVED, the rows represent the QP (``asm.exact``; else
+    FALLBACK_SOLVER), and it costs no more than the backup input when
     that is feasible (a cheap test of gross non-optimality). ``relaxed`` =
     (z_relaxed, slack) when a relaxed QP was solved on the unit rows: it is
     used only if the hard answer is rejected, the data are finite, and
@@ -207,11 +209,13 @@ def _finish(xp, prep: Prepared, z, qp_status, m, relaxed=None, max_slack=np.inf)
     """
     asm, finite = prep.asm, prep.finite
     optimal_enough = ~prep.z_backup_ok | (_distance(xp, asm, z) <= prep.cost_backup * (1.0 + 1e-6) + 1e-6)
-    ok = _feasible(xp, asm, prep.scale, z) & finite & (qp_status == QPStatus.SOLVED) & optimal_enough
+    exact = xp.asarray(asm.exact)
+    ok = _feasible(xp, asm, prep.scale, z) & finite & (qp_status == QPStatus.SOLVED) & optimal_enough & exact
     fail_status = xp.where(
         ~finite,
         FilterStatus.FALLBACK_NONFINITE,
-        xp.where(qp_status == QPStatus.INFEASIBLE, FilterStatus.FALLBACK_INFEASIBLE, FilterStatus.FALLBACK_SOLVER),
+        xp.where((qp_status == QPStatus.INFEASIBLE) & exact, FilterStatus.FALLBACK_INFEASIBLE,
+                 FilterStatus.FALLBACK_SOLVER),
     )
     status = xp.where(ok, FilterStatus.OK, fail_status)
     u = xp.where(ok, z[:m], asm.u_fallback)
@@ -222,7 +226,7 @@ def _finish(xp, prep: Prepared, z, qp_status, m, relaxed=None, max_slack=np.inf)
         inside = xp.all(zr >= asm.lb - 1e-9) & xp.all(zr <= asm.ub + 1e-9)
         s_ok = (xp.isfinite(s) & (s >= -FEASIBILITY_TOL) & xp.isfinite(s_meas)
                 & (s_meas <= xp.maximum(s, 0.0) + FEASIBILITY_TOL) & (s_meas <= max_slack))
-        use = ~ok & finite & s_ok & inside & xp.all(xp.isfinite(zr))
+        use = ~ok & finite & exact & s_ok & inside & xp.all(xp.isfinite(zr))
         status = xp.where(use, FilterStatus.RELAXED, status)
         u = xp.where(use, zr[:m], u)
         slack = xp.where(use, s_meas, 0.0)

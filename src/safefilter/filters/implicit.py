@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..analysis import MANY_COMPONENTS
+from ..analysis import MANY_COMPONENTS, sample_set
 from ..flow import check_interpolate, rollout, rollout_observe
 from ..problem import BackupProblem, UsesBackupProblem
 from ..qp import get_backend, interval_relaxed_solve
@@ -80,6 +80,11 @@ def _interval_fold(acc, rows):
     if acc is None:
         return rows
     return tuple(op(p, q) for op, p, q in zip(_FOLD_OPS, acc, rows))
+
+
+def _separable_fold(acc, rows):
+    """_interval_fold of (h, lo, hi, bad) plus a running max of ``off`` (the separable rows, _assemble)."""
+    return rows if acc is None else _interval_fold(acc[:4], rows[:4]) + (jnp.maximum(acc[4], rows[4]),)
 
 
 _FOLD_OPS = (jnp.minimum, jnp.maximum, jnp.minimum, jnp.maximum)
@@ -177,7 +182,12 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
     verified working set of k rows per round, grown by the most violated rows
     at most ``working_set_rounds`` times; every row is checked against the
     answer (filters/working_set.py; ``info.extra`` reports the set's size and
-    the rounds). ``params`` (an example pytree) makes every
+    the rounds). With an in-JAX QP and m > 1 the components whose rows
+    depend on one input only (a box on a decoupled system; found by sampling,
+    ``_find_separable``) fold into an interval per input inside the rollout,
+    as the one-input filter's rows do: the QP sees the other components' rows
+    plus 2 m + 1 (13-state chain: 3625 -> 14 rows, 904 -> 411 us; BENCHMARKS.md).
+    ``params`` (an example pytree) makes every
     call take ``params=p``, passed traced to whatever takes (x, p);
     ``param_range`` declares the values the checks and margins cover
     (problem.BackupProblem). ``rollout``: rollouts.py.
@@ -297,7 +307,44 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
         self._selector = _selector(self.problem.samples()[0].safety)
         self._set_working_set(working_set, working_set_rounds, qp, system.m)
         self._set_rows_per_step(rows_per_step, qp, system.m)
+        self._separable = None
+        self._separable = self._find_separable(qp, system.m)
         self._init_qp(qp, system.m)
+
+    def _find_separable(self, qp, m: int):
+        """Components of S whose rows of (21b) depend on one input only: (components, their inputs, the
+        other components, mask of the other inputs), or None (one input, a host QP, relax, rows_per_step,
+        or no such component).
+
+        A box on a decoupled system (each input drives its own coordinates: the chain of integrators, the
+        double integrators' position and velocity bounds) has rows a u >= l with one nonzero in a. Such a
+        row bounds one input: those rows fold into an interval per input inside the rollout, as the
+        one-input filter folds all of its rows, and the QP sees 2 m rows for them (plus one for rows no
+        input can satisfy). The pattern is taken from rollouts at 16 states sampled in the domain (in the
+        safety set, with finite rows); a call whose rows break it (an entry nonzero where every sample had 0) is not
+        solved: FALLBACK_SOLVER (``Assembly.exact``), never a wrong answer.
+        """
+        if self._fold or m == 1 or self.relax is not None or self.rows_per_step is not None \
+                or not get_backend(qp, m).in_jax:
+            return None
+        b = self.problem.samples()[0]
+        n_s, n_t = b.safety.num_constraints, self.steps // self.stride + 1
+        n_v = 1 if b.vertices is None else b.vertices.shape[0]
+        X = sample_set(b.safety, 64, domain=self.problem.domain, seed=7)[:16]
+        if X.shape[0] == 0:
+            return None
+        p = None if self.param_spec is None else self.param_spec.example
+        A = np.asarray(jax.jit(jax.vmap(lambda x: self._assemble(x, jnp.zeros(m), p).A))(jnp.asarray(X)))
+        A = A[np.all(np.isfinite(A), axis=(1, 2))][:, :n_v * n_t * n_s].reshape(-1, n_s, m)
+        if A.shape[0] == 0:
+            return None
+        nz = np.any(A != 0.0, axis=0)  # (n_s, m): which inputs each component's rows ever depend on
+        one = np.sum(nz, axis=1) <= 1
+        if not np.any(one):
+            return None
+        inputs = np.argmax(nz[one], axis=1)
+        others = np.ones((int(one.sum()), m)) - np.eye(m)[inputs]
+        return np.nonzero(one)[0], inputs, np.nonzero(~one)[0], others
 
     def _step_margin(self) -> np.ndarray:
         """Lemma 1's bound R_u dt / 2 for one step of dt under a constant input: R_u the sampled sup over
@@ -473,18 +520,28 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
             if self._fold:
                 return o
             h, a, l = o  # rows [a | l] stored as one array, h folded into its running min (flow.rollout_observe)
-            return jnp.concatenate([a, l[..., None]], -1), h
-        reduce = _interval_fold if self._fold else _min_fold
+            if sep is None:
+                return jnp.concatenate([a, l[..., None]], -1), h
+            one, inputs, rest, others = sep  # the one-input components' rows folded into intervals (_find_separable)
+            _, lo, hi, bad = _interval_rows((h[one], a[one, inputs][:, None], l[one]))
+            off = jnp.max(jnp.abs(a[one]) * others, axis=-1)  # what the pattern says is 0
+            bad = jnp.where(jnp.isfinite(off), bad, jnp.nan)
+            folded = h, lo, hi, bad, off
+            return (jnp.concatenate([a[rest], l[rest, None]], -1), folded) if keep else folded
+        sep = self._separable
+        keep = not self._fold and (sep is None or sep[2].size > 0)  # rows stored for the QP (else all folded)
+        reduce = _interval_fold if self._fold else _min_fold if sep is None else _separable_fold
 
         def roll(f_cl):  # rows of (21b) along the rollout of f_cl, and of (21a) at its end
             obs, (xT, VT) = rollout_observe(
                 f_cl, x0, g0, self.dt, self.steps, observe, self.stride, self.integrator, reduce, self.interpolate,
-                indexed=True, keep=not self._fold)
+                indexed=True, keep=keep)
             hb = pb.backup_set.h(xT)
             return obs, xT, VT, hb, rows(hb, pb.backup_set.jacobian(xT), f_cl(xT), VT, self.alpha_b(hb))
 
         obs, xT, VT, hb, term = pb.over_vertices(roll)  # vertices on a leading axis
         lb, ub = jnp.asarray(s.u_min), jnp.asarray(s.u_max)
+        exact = True
         if self._fold:
             folded = [_interval_total(obs), _interval_total(_interval_rows(term))]
             h = folded[0][0]
@@ -494,14 +551,25 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
             l = jnp.stack([jnp.maximum(lo, lb[0]), -jnp.minimum(hi, ub[0]),
                            jnp.where((bad > 0) | jnp.isnan(bad), bad, -1.0)])
         else:
-            al, h = obs
+            al, h = obs if keep else (jnp.zeros((0, s.m + 1)), obs)
             A = jnp.concatenate([al[..., :-1].reshape(-1, s.m), term[1].reshape(-1, s.m)], 0)
             l = jnp.concatenate([al[..., -1].reshape(-1), term[2].reshape(-1)])
+            if sep is not None:  # + e_j u >= lo_j, -e_j u >= -hi_j per input j, 0 u >= (infeasible ? bad : -1)
+                h, lo, hi, bad, off = h
+                cols = [np.nonzero(sep[1] == j)[0] for j in range(s.m)]
+                lo_j = [jnp.max(lo[..., c], initial=-jnp.inf) for c in cols]
+                hi_j = [jnp.min(hi[..., c], initial=jnp.inf) for c in cols]
+                l_int = jnp.stack([v for j in range(s.m) for v in (jnp.maximum(lo_j[j], lb[j]),
+                                                                    -jnp.minimum(hi_j[j], ub[j]))])
+                bad = jnp.max(bad)
+                A = jnp.concatenate([A, np.kron(np.eye(s.m), [[1.0], [-1.0]]), np.zeros((1, s.m))], 0)
+                l = jnp.concatenate([l, l_int, jnp.where((bad > 0) | jnp.isnan(bad), bad, -1.0)[None]])
+                exact = ~(jnp.max(off) > 0)
         # NaN/inf in a state persists to x_T (each RK step adds to it), so the end of the rollout tells
         finite = jnp.all(jnp.isfinite(xT)) & jnp.all(jnp.isfinite(VT)) & jnp.all(jnp.isfinite(ub0))
         return Assembly(
             H=jnp.eye(s.m), c=-u_des, A=A, l=l, lb=lb, ub=ub,
-            u_fallback=s.clip(ub0), h_min=jnp.min(h), h_backup_end=jnp.min(hb), finite=finite,
+            u_fallback=s.clip(ub0), h_min=jnp.min(h), h_backup_end=jnp.min(hb), finite=finite, exact=exact,
         )
 
     def _step(self, x0, u_des, p=None):
