@@ -157,8 +157,11 @@ def main() -> None:
         rd = "-" if r["rounds"] is None else f"{r['rounds']:.2f}"
         print(f"| {system} | {qp} | {r['us']:.1f} | {r['kHz']:.2f} | {r['fallback %']:.1f} | {r['|u - u_des|']:.3f} "
               f"| {ws} | {rd} | {r['compile s']:.1f} |")
-    base = rows[0][2]["us"]
-    print(f"\nRatio to the pendulum call of this run ({base:.1f} us): "
+    again = measure(p.filter(1.0, 0.01), X1, U1, a.calls)["us"]  # the baseline again, at the end of the run
+    first = rows[0][2]["us"]
+    base = 0.5 * (first + again)
+    print(f"\nRatio to the pendulum call of this run ({base:.1f} us: the mean of {first:.1f} us first and "
+          f"{again:.1f} us last): "
           + "; ".join(f"{s} {q}: {r['us'] / base:.1f}x" for s, q, r in rows[1:]))
     if batch:
         print(f"\nBatched (simulate_batch over {a.batch_trials} closed loops x 50 steps; sim.batch_mode): "

@@ -313,3 +313,23 @@ def test_one_input_rows_fold_into_intervals_and_a_broken_pattern_falls_back(pair
             np.testing.assert_allclose(u, info.u_backup, atol=1e-12)
             seen["solver"] += 1
     assert seen["box ok"] >= 10 and seen["solver"] >= 20, seen
+
+
+def test_calls_compiled_as_one_kernel_equal_the_pure_step(pairs):
+    """Filters that store rows for an in-JAX QP compile their call as one loop body (base.as_one_kernel; fewer
+    kernels on XLA CPU): the call returns what the pure ``step`` returns, to rounding, status for status."""
+    from safefilter.apps import pendulum
+
+    assert pendulum.make().filter(1.0, 0.01).one_kernel is False  # the one-input fold: few kernels, left as is
+    for k in (2, 3):
+        fe, fd = pairs[k]
+        assert fe.one_kernel and not fd.one_kernel  # DAQP solves on the host
+        step = jax.jit(fe.step)
+        rng = np.random.default_rng(11 + k)
+        for _ in range(20):
+            x, ud = np.r_[rng.uniform(-1.2, 1.2, k), rng.uniform(-0.7, 0.7, k)], rng.uniform(-1, 1, k)
+            u, info = fe(x, ud)
+            u2, info2 = step(jnp.asarray(x), jnp.asarray(ud))
+            assert int(info.status) == int(info2.status)
+            np.testing.assert_allclose(u, np.asarray(u2), atol=1e-12)
+            np.testing.assert_allclose(info.h_min, float(info2.h_min), atol=1e-12)

@@ -42,6 +42,16 @@ def test_cave_seeded_with_entrance_and_narrowings(cave):
     assert cave.height == 3.0
 
 
+def test_every_seed_starts_in_free_space_at_the_entrance():
+    """The start is 1 m into the box on the entrance's line, or on the route where its wiggle moves it (the full
+    cave of seed 1 had its start 1.5 m into rock): free with 1 m clearance for every seed, seed 0 unchanged."""
+    assert np.array_equal(generate(0).start, [1.0, 12.0, 1.5])
+    for small, seeds in ((False, range(4)), (True, range(8))):
+        for s in seeds:
+            c = generate(s, small=small)
+            assert c.sdf(c.start[None])[0] >= 1.0 and c.start[0] <= 6.0 + 1e-9, (small, s, c.start)
+
+
 def test_sdf_is_a_lower_bound_on_the_distance_to_solid(cave):
     """sdf(p) > 0 in free space and no solid point lies within sdf(p) of p (sampled)."""
     rng = np.random.default_rng(0)

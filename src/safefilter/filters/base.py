@@ -238,6 +238,23 @@ def _finish(xp, prep: Prepared, z, qp_status, m, relaxed=None, max_slack=np.inf)
     return u, status, slack, n_active, z_out
 
 
+def as_one_kernel(fn: Callable):
+    """fn() computed as the body of a two-trip scan whose second trip keeps the first's result.
+
+    XLA CPU runs every fusion at a program's top level as a kernel of its own,
+    ~1 us each, while a small loop body becomes one kernel (the loop option of
+    _config.py). The 2-input implicit filter's call has ~100 fusions: 135.7 ->
+    102.0 us this way, the 3-input one 166.4 -> 139.3 us, the 5000-point one
+    0.86x; but the one-input folds, with few kernels, 1.6-2.7 % slower (one
+    process, BENCHMARKS.md), hence ``CompiledFilter.one_kernel``, set by the
+    filters that store rows for a QP. The same results up to rounding.
+    """
+    shape = jax.eval_shape(fn)
+    zero = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), shape)
+    out, _ = jax.lax.scan(lambda c, i: (jax.lax.cond(i == 0, fn, lambda: c), None), zero, jnp.arange(2))
+    return out
+
+
 class Packer:
     """Flatten a pytree of float/int arrays into one float64 vector and back.
 
@@ -277,6 +294,7 @@ class CompiledFilter:
 
     system: ControlAffine
     param_spec: ParamSpec | None = None  # the example's structure (params.py); None: no per-call parameters
+    one_kernel: bool = False  # compile the call as one loop body (as_one_kernel): for calls of many small kernels
 
     def _compile(self, host_stage=None):
         ensure_x64()
@@ -290,7 +308,7 @@ class CompiledFilter:
         outputs = []
 
         def packed(xu, p):  # packed outputs, then a flag for non-finite input (cheaper inside the call than in NumPy)
-            out = stage(xu[:n], xu[n:], p)
+            out = as_one_kernel(lambda: stage(xu[:n], xu[n:], p)) if self.one_kernel else stage(xu[:n], xu[n:], p)
             outputs.append(jax.tree.map(lambda l: jax.ShapeDtypeStruct(jnp.shape(l), jnp.result_type(l)), out))
             return jnp.concatenate([Packer.pack(out), jnp.where(jnp.all(jnp.isfinite(xu)), 0.0, 1.0)[None]])
 

@@ -309,6 +309,9 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
         self._set_rows_per_step(rows_per_step, qp, system.m)
         self._separable = None
         self._separable = self._find_separable(qp, system.m)
+        # rows stored for an in-JAX QP: many small kernels after the rollout, so the call is one (base.as_one_kernel)
+        self.one_kernel = (not self._fold and get_backend(qp, system.m).in_jax
+                           and (self._separable is None or self._separable[2].size > 0))
         self._init_qp(qp, system.m)
 
     def _find_separable(self, qp, m: int):

@@ -163,7 +163,9 @@ def generate(seed: int = 0, small: bool = False) -> Cave:
     Main route: entrance at x = 0, exit at x = Lx, radius varying smoothly in
     [r_min, r_max] (narrowest 0.6 m radius on the route); side pockets every
     ~40 m of route (~25 m on the small cave), tapering to width 0.5 m at their dead ends; rocks
-    on the walls leave at least 1.2 m of passage.
+    on the walls leave at least 1.2 m of passage. The start: 1 m into the box on
+    the entrance's line, or, where the route's wiggle already moves it there
+    (seed 1 of the full cave: 1.5 m into rock), the route's first point 1 m in.
     """
     rng = np.random.default_rng(seed)
     if small:
@@ -219,4 +221,7 @@ def generate(seed: int = 0, small: bool = False) -> Cave:
     if len(rocks_arr):
         d = np.linalg.norm(path[None, :, :] - rocks_arr[:, None, :2], axis=-1).min(axis=1)
         cave = Cave(a, b, r, rocks_arr[d > rocks_arr[:, 2] + 0.6], 3.0, cave.size, cave.start, cave.exit, seed)
+    if cave.sdf(cave.start[None])[0] < 1.0:  # the route already wiggles at the entrance: start on its centreline
+        i = int(np.argmax(path[:, 0] >= 1.0))
+        cave = Cave(a, b, r, cave.rocks, 3.0, cave.size, np.array([path[i, 0], path[i, 1], 1.5]), cave.exit, seed)
     return cave
