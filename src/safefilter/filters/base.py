@@ -242,7 +242,7 @@ def as_one_kernel(fn: Callable):
     """fn() computed as the body of a two-trip scan whose second trip keeps the first's result.
 
     XLA CPU runs every fusion at a program's top level as a kernel of its own,
-    ~1 us each, while a small loop body becomes one kernel (the loop option of
+    1-3 us each, while a small loop body becomes one kernel (the loop option of
     _config.py). The 2-input implicit filter's call has ~100 fusions: 135.7 ->
     102.0 us this way, the 3-input one 166.4 -> 139.3 us, the 5000-point one
     0.86x; but the one-input folds, with few kernels, 1.6-2.7 % slower (one

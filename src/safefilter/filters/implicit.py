@@ -95,6 +95,16 @@ def _min_fold(acc, h):
     return h if acc is None else jnp.minimum(acc, h)
 
 
+def _bounds_as_rows(lo, hi, bad, lb, ub):
+    """Intervals lo_j <= u_j <= hi_j per input (``(m,)`` each) and a mark ``bad`` as rows (A, l):
+    e_j u >= max(lo_j, lb_j), -e_j u >= -min(hi_j, ub_j), then 0 u >= (bad > 0 or NaN ? bad : -1)
+    (rows no input can satisfy, or non-finite ones: the QP is infeasible or its data are)."""
+    m = lb.shape[0]
+    A = jnp.asarray(np.concatenate([np.kron(np.eye(m), [[1.0], [-1.0]]), np.zeros((1, m))]))
+    l = jnp.stack([jnp.maximum(lo, lb), -jnp.minimum(hi, ub)], 1).reshape(-1)
+    return A, jnp.concatenate([l, jnp.where((bad > 0) | jnp.isnan(bad), bad, -1.0)[None]])
+
+
 def _interval_total(acc):
     """(min h, lo, hi, bad) over every row of an accumulator."""
     return tuple(jnp.min(v) if op is jnp.minimum else jnp.max(v) for op, v in zip(_FOLD_OPS, acc))
@@ -307,12 +317,16 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
         self._selector = _selector(self.problem.samples()[0].safety)
         self._set_working_set(working_set, working_set_rounds, qp, system.m)
         self._set_rows_per_step(rows_per_step, qp, system.m)
-        self._separable = None
+        self._separable = None  # what _find_separable's own rollouts assemble with: every row
         self._separable = self._find_separable(qp, system.m)
         # rows stored for an in-JAX QP: many small kernels after the rollout, so the call is one (base.as_one_kernel)
-        self.one_kernel = (not self._fold and get_backend(qp, system.m).in_jax
-                           and (self._separable is None or self._separable[2].size > 0))
+        self.one_kernel = self._stores_rows and get_backend(qp, system.m).in_jax
         self._init_qp(qp, system.m)
+
+    @property
+    def _stores_rows(self) -> bool:
+        """Whether the rollout stores rows of (21b) for the QP (else all of them fold into intervals)."""
+        return not self._fold and (self._separable is None or self._separable[2].size > 0)
 
     def _find_separable(self, qp, m: int):
         """Components of S whose rows of (21b) depend on one input only: (components, their inputs, the
@@ -324,8 +338,8 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
         row bounds one input: those rows fold into an interval per input inside the rollout, as the
         one-input filter folds all of its rows, and the QP sees 2 m rows for them (plus one for rows no
         input can satisfy). The pattern is taken from rollouts at 16 states sampled in the domain (in the
-        safety set, with finite rows); a call whose rows break it (an entry nonzero where every sample had 0) is not
-        solved: FALLBACK_SOLVER (``Assembly.exact``), never a wrong answer.
+        safety set, with finite rows); a call whose rows break it (an entry nonzero where every sample had
+        0) is not solved: FALLBACK_SOLVER (``Assembly.exact``), never a wrong answer.
         """
         if self._fold or m == 1 or self.relax is not None or self.rows_per_step is not None \
                 or not get_backend(qp, m).in_jax:
@@ -532,7 +546,7 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
             folded = h, lo, hi, bad, off
             return (jnp.concatenate([a[rest], l[rest, None]], -1), folded) if keep else folded
         sep = self._separable
-        keep = not self._fold and (sep is None or sep[2].size > 0)  # rows stored for the QP (else all folded)
+        keep = self._stores_rows
         reduce = _interval_fold if self._fold else _min_fold if sep is None else _separable_fold
 
         def roll(f_cl):  # rows of (21b) along the rollout of f_cl, and of (21a) at its end
@@ -549,24 +563,18 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
             folded = [_interval_total(obs), _interval_total(_interval_rows(term))]
             h = folded[0][0]
             _, lo, hi, bad = (op(v, w) for op, v, w in zip(_FOLD_OPS, *folded))
-            # the whole of (21) as the equivalent rows u >= lo, -u >= -hi, 0 u >= (infeasible ? bad : -1)
-            A = jnp.array([[1.0], [-1.0], [0.0]])
-            l = jnp.stack([jnp.maximum(lo, lb[0]), -jnp.minimum(hi, ub[0]),
-                           jnp.where((bad > 0) | jnp.isnan(bad), bad, -1.0)])
+            A, l = _bounds_as_rows(lo[None], hi[None], bad, lb, ub)  # the whole of (21) as three equivalent rows
         else:
             al, h = obs if keep else (jnp.zeros((0, s.m + 1)), obs)
             A = jnp.concatenate([al[..., :-1].reshape(-1, s.m), term[1].reshape(-1, s.m)], 0)
             l = jnp.concatenate([al[..., -1].reshape(-1), term[2].reshape(-1)])
-            if sep is not None:  # + e_j u >= lo_j, -e_j u >= -hi_j per input j, 0 u >= (infeasible ? bad : -1)
+            if sep is not None:  # + the one-input components' rows as an interval per input
                 h, lo, hi, bad, off = h
                 cols = [np.nonzero(sep[1] == j)[0] for j in range(s.m)]
-                lo_j = [jnp.max(lo[..., c], initial=-jnp.inf) for c in cols]
-                hi_j = [jnp.min(hi[..., c], initial=jnp.inf) for c in cols]
-                l_int = jnp.stack([v for j in range(s.m) for v in (jnp.maximum(lo_j[j], lb[j]),
-                                                                    -jnp.minimum(hi_j[j], ub[j]))])
-                bad = jnp.max(bad)
-                A = jnp.concatenate([A, np.kron(np.eye(s.m), [[1.0], [-1.0]]), np.zeros((1, s.m))], 0)
-                l = jnp.concatenate([l, l_int, jnp.where((bad > 0) | jnp.isnan(bad), bad, -1.0)[None]])
+                A_i, l_i = _bounds_as_rows(jnp.stack([jnp.max(lo[..., c], initial=-jnp.inf) for c in cols]),
+                                           jnp.stack([jnp.min(hi[..., c], initial=jnp.inf) for c in cols]),
+                                           jnp.max(bad), lb, ub)
+                A, l = jnp.concatenate([A, A_i], 0), jnp.concatenate([l, l_i])
                 exact = ~(jnp.max(off) > 0)
         # NaN/inf in a state persists to x_T (each RK step adds to it), so the end of the rollout tells
         finite = jnp.all(jnp.isfinite(xT)) & jnp.all(jnp.isfinite(VT)) & jnp.all(jnp.isfinite(ub0))
