@@ -289,6 +289,11 @@ def test_one_input_rows_fold_into_intervals_and_a_broken_pattern_falls_back(pair
                              check_backup_set=False) for qp in ("auto", "daqp")]
     assert box[0]._separable[2].size == 0 and jax.eval_shape(box[0]._assemble, x, ud).A.shape[0] == 1 + 4 + 1
 
+    kept = _filter(2, "auto", fold_one_input_rows=False)  # every row stored: the same answers
+    assert kept._separable is None and jax.eval_shape(kept._assemble, x, ud).A.shape[0] == 10 * 51 + 1
+    with pytest.raises(ValueError, match="fold_one_input_rows"):
+        _filter(2, "auto", fold_one_input_rows="yes")
+
     wrong = _filter(2, "auto")
     one, inputs, rest, others = wrong._separable
     wrong._separable = (np.r_[one, rest[0]], np.r_[inputs, 0], rest[1:], np.vstack([others, [0.0, 1.0]]))
@@ -304,6 +309,9 @@ def test_one_input_rows_fold_into_intervals_and_a_broken_pattern_falls_back(pair
         assert int(info.status) == int(i2.status)
         np.testing.assert_allclose(u, u2, atol=1e-6)
         seen["box ok"] += info.status == sf.FilterStatus.OK
+        u_k, i_k = kept(x, ud)
+        assert int(i_k.status) == int(i_ref.status)
+        np.testing.assert_allclose(u_k, u_ref, atol=1e-6)
         u, info = wrong(x, ud)
         if info.status == sf.FilterStatus.OK:
             np.testing.assert_allclose(u, u_ref, atol=1e-6)

@@ -261,6 +261,9 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
         tightening_profile (array_like | None): Extra tightening of (21b) per constraint time, shape
             ``(N_b + 1, N_s)``, finite and >= 0, added to eps at t_k (robust.py builds it from a declared
             disturbance bound). Default None: none. Not combined with ``rows_per_step``.
+        fold_one_input_rows: With m > 1 and an in-JAX QP, fold the rows that depend on one input only into
+            an interval per input (see above and ``_find_separable``). Default True; False keeps every row
+            (e.g. for a backup law whose coupling of the inputs only shows in states the samples miss).
 
     Raises:
         ValueError: Invalid ``stride``, ``interpolate``, ``relax``, ``max_slack``, ``alpha``, ``integrator``,
@@ -276,7 +279,7 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
                  domain=None, check_backup_set: bool = True, params=None, param_range=None,
                  rollout: NominalRollout | None = None, working_set="auto", working_set_rounds: int = 3,
                  rows_per_step="auto", initial_rows: str = "shifted", fallback: str = "backup",
-                 tightening_profile=None):
+                 tightening_profile=None, fold_one_input_rows: bool = True):
         if initial_rows not in ("shifted", "paper"):
             raise ValueError(f"initial_rows must be 'shifted' or 'paper', got {initial_rows!r}")
         if fallback not in ("verified", "backup"):
@@ -317,8 +320,11 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
         self._selector = _selector(self.problem.samples()[0].safety)
         self._set_working_set(working_set, working_set_rounds, qp, system.m)
         self._set_rows_per_step(rows_per_step, qp, system.m)
+        if not isinstance(fold_one_input_rows, bool):
+            raise ValueError(f"fold_one_input_rows must be True or False, got {fold_one_input_rows!r}")
         self._separable = None  # what _find_separable's own rollouts assemble with: every row
-        self._separable = self._find_separable(qp, system.m)
+        if fold_one_input_rows:
+            self._separable = self._find_separable(qp, system.m)
         # rows stored for an in-JAX QP: many small kernels after the rollout, so the call is one (base.as_one_kernel)
         self.one_kernel = self._stores_rows and get_backend(qp, system.m).in_jax
         self._init_qp(qp, system.m)
@@ -331,27 +337,28 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
     def _find_separable(self, qp, m: int):
         """Components of S whose rows of (21b) depend on one input only: (components, their inputs, the
         other components, mask of the other inputs), or None (one input, a host QP, relax, rows_per_step,
-        or no such component).
+        per-call params, or no such component).
 
         A box on a decoupled system (each input drives its own coordinates: the chain of integrators, the
         double integrators' position and velocity bounds) has rows a u >= l with one nonzero in a. Such a
         row bounds one input: those rows fold into an interval per input inside the rollout, as the
         one-input filter folds all of its rows, and the QP sees 2 m rows for them (plus one for rows no
-        input can satisfy). The pattern is taken from rollouts at 16 states sampled in the domain (in the
+        input can satisfy). The pattern is taken from rollouts at 64 states sampled in the domain (in the
         safety set, with finite rows); a call whose rows break it (an entry nonzero where every sample had
-        0) is not solved: FALLBACK_SOLVER (``Assembly.exact``), never a wrong answer.
+        0) is not solved: FALLBACK_SOLVER (``Assembly.exact``), never a wrong answer. A backup law whose
+        inputs couple only where no sample goes would make such calls fall back: ``fold_one_input_rows=False``.
+        Not with per-call params (the pattern could change with them).
         """
         if self._fold or m == 1 or self.relax is not None or self.rows_per_step is not None \
-                or not get_backend(qp, m).in_jax:
-            return None
+                or self.param_spec is not None or not get_backend(qp, m).in_jax:
+            return None  # (with params the pattern could change with them: not sampled, every row kept)
         b = self.problem.samples()[0]
         n_s, n_t = b.safety.num_constraints, self.steps // self.stride + 1
         n_v = 1 if b.vertices is None else b.vertices.shape[0]
-        X = sample_set(b.safety, 64, domain=self.problem.domain, seed=7)[:16]
+        X = sample_set(b.safety, 256, domain=self.problem.domain, seed=7)[:64]
         if X.shape[0] == 0:
             return None
-        p = None if self.param_spec is None else self.param_spec.example
-        A = np.asarray(jax.jit(jax.vmap(lambda x: self._assemble(x, jnp.zeros(m), p).A))(jnp.asarray(X)))
+        A = np.asarray(jax.jit(jax.vmap(lambda x: self._assemble(x, jnp.zeros(m)).A))(jnp.asarray(X)))
         A = A[np.all(np.isfinite(A), axis=(1, 2))][:, :n_v * n_t * n_s].reshape(-1, n_s, m)
         if A.shape[0] == 0:
             return None
