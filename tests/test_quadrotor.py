@@ -318,6 +318,30 @@ def test_a_last_resort_frontier_just_short_of_the_vehicle_is_looked_at_first_and
     assert wall.plan(p) and wall.goal[1] > 14.0 and wall.radius == cfg.reached
 
 
+def test_a_narrow_frontier_where_the_lidar_ran_out_of_range_is_not_a_pocket_tip():
+    """The third cave's 1.1 m stretch of main route looked like a pocket tip from 15 m (a 3-4 cell frontier,
+    clearance 0.56 m) and was left for good. A frontier where the sensor's last look ended at max range is
+    an ordinary goal; once a longer ray has passed through it, a last-resort one again."""
+    from dataclasses import replace
+
+    from safefilter.apps.quadrotor.planner import PlannerConfig
+
+    cfg = replace(PlannerConfig(), tiny_cluster=50, goal_pref=1.0, look_near=-1.0, narrow_goal_cost=0.0)
+    p = np.array([8.0, 3.0, 1.5])
+    pl = _bend_map(cfg)
+    assert pl.plan(p) and pl.goal[1] > 14.0  # the bend's frontier is last-resort: the hall's, 13 m away
+    end = np.array([[12.0, 3.75, 2.0]])  # a max-range ray ends at the bend's frontier
+    pl.observe(p, end, np.array([False]))
+    assert pl.open.sum() == 1
+    pl.goal = pl.path = None
+    assert pl.plan(p) and pl.goal[0] > 11.0 and pl.goal[1] < 5.0 and pl.radius == cfg.reached
+    # a later ray through that cell hits the wall behind it: the cell was looked past, the tip rule again
+    pl.observe(p, np.array([[14.0, 4.125, 1.5]]), np.array([True]))  # 1.5 times as far, same azimuth
+    assert pl.open.sum() == 0
+    pl.goal = pl.path = None
+    assert pl.plan(p) and pl.goal[1] > 14.0
+
+
 def test_planner_prefers_a_wide_frontier_to_a_closer_narrow_pocket_and_slows_in_narrow_passages():
     """The full-cave stall: goals in a narrow pocket cost up to ``narrow_goal_cost`` m more, so a wider frontier
     further away wins; the look-ahead speed is capped by the least clearance along the path."""

@@ -22,6 +22,12 @@
   else is left. A failed plan first retries the abandoned goals
   (each once), then lifts the blocked bottlenecks (each once); the cave
   counts as explored only after ``patience`` failed plans in a row.
+* Open frontiers: a frontier cell where the sensor's last look ended at its
+  maximum range (``observe``) borders space nobody has looked into, not the
+  unseen tip of a tapering pocket: its cluster is never a last-resort goal,
+  however small and narrow (a 1.1 m stretch of the main route, 15 m of lidar
+  range ahead of the vehicle, looked like a pocket tip: the third cave's top
+  fifth was never reached).
 * Local plan: a smoothing spline through the path; the look-ahead point
   ``lookahead`` m ahead of the vehicle's closest point on it gives
   V_des = (target - p) / t_lookahead, capped at V_MAX (5 m/s, the paper's cap),
@@ -102,6 +108,7 @@ class Planner:
         self.clear = None  # (clearance grid (m), its first cell) of the last plan's window: the speed cap
         self.blocked: list = []  # bottlenecks where the vehicle got stuck: not walkable any more
         self.lifted: list = []  # blocks lifted once because nothing else could be planned
+        self.open = np.zeros(self.grid.shape, bool)  # cells where the last ray through them ended at max range
         self.rejected: dict = {}  # the last failed plan: why its frontier clusters were not goals (reason: count)
         self._why: dict = {}  # the same, counted during the plan in progress
 
@@ -120,6 +127,33 @@ class Planner:
         i1 = np.minimum(i0 + g2.shape, self.grid.shape)
         i0c = np.maximum(i0, 0)
         self.grid[i0c[0]:i1[0], i0c[1]:i1[1]] = g2[i0c[0] - i0[0]:i1[0] - i0[0], i0c[1] - i0[1]:i1[1] - i0[1]]
+
+    def observe(self, p: np.ndarray, points: np.ndarray, hit: np.ndarray) -> None:
+        """Record a scan from p (points (N, 3), hit (N,): False at max range) in plan view: the cells each
+        azimuth's longest ray passes through (to 0.5 m short of its end) are not open any more, the end cell of
+        one that ended at max range is."""
+        res = self.cfg.res
+        d = np.asarray(points, float)[:, :2] - np.asarray(p, float)[:2]
+        L = np.linalg.norm(d, axis=1)
+        keep = L > 1e-6
+        d, L, hit = d[keep], L[keep], np.asarray(hit, bool)[keep]
+        if len(L) == 0:
+            return
+        az = np.round(np.arctan2(d[:, 1], d[:, 0]) / np.deg2rad(0.25)).astype(int)
+        order = np.lexsort((-L, az))  # per azimuth bin, the longest ray first
+        first = order[np.r_[True, az[order][1:] != az[order][:-1]]]
+        d, L, hit = d[first], L[first], hit[first]
+        n = int(np.ceil(L.max() / (0.5 * res)))
+        s = np.arange(n) * 0.5 * res
+        along = s[None, :] < (L - 0.5)[:, None]
+        xy = np.asarray(p, float)[:2] + (d / L[:, None])[:, None, :] * s[None, :, None]
+        self._mark(xy[along], False)
+        self._mark(np.asarray(p, float)[:2] + d[~hit], True)
+
+    def _mark(self, xy: np.ndarray, value: bool) -> None:
+        ij = self.cell(xy)
+        ok = np.all((ij >= 0) & (ij < self.grid.shape), axis=1)
+        self.open[ij[ok, 0], ij[ok, 1]] = value
 
     def cell(self, xy: np.ndarray) -> np.ndarray:
         return np.floor((np.asarray(xy) - self.origin) / self.cfg.res).astype(int)
@@ -296,6 +330,8 @@ class Planner:
         dist, pred = dijkstra(A, directed=False, indices=s, return_predecessors=True)
         best, best_key, best_last = None, (True, np.inf), False
         lab_reach = ndimage.grey_dilation(labels, size=(5, 5)) * fr_reach
+        opened = self.open[w0[0]:w0[0] + sub.shape[0], w0[1]:w0[1] + sub.shape[1]]
+        open_labels = set(np.unique(ndimage.grey_dilation(labels, size=(3, 3))[opened]).tolist()) - {0}
         for lab in range(1, k + 1):
             size = int((labels == lab).sum())
             small = size < c.min_cluster
@@ -324,7 +360,7 @@ class Planner:
             narrow = c.narrow_goal_cost * np.clip((c.goal_pref - cl) / (c.goal_pref - c.goal_clearance), 0, 1)
             d = dist[idx[cells[:, 0], cells[:, 1]]] + narrow
             j = int(np.argmin(d))
-            last = small or (size < c.tiny_cluster and cl.max() < c.goal_pref)
+            last = (small or (size < c.tiny_cluster and cl.max() < c.goal_pref)) and lab not in open_labels
             goal = self.centre(cells[j] + w0)
             # a last-resort goal right here comes first: within ``near`` m, and not behind a wall (path cost, its
             # length times the clearance penalty >= 1, at most 3 near; run 15 flip-flopped for ~20 minutes between

@@ -178,6 +178,7 @@ def run(cfg: RunConfig = RunConfig(), progress: bool = True, snapshot_times=()) 
             if counts["scans"] % cfg.map_every == 0 or cfg.fov:
                 seen = hit | (np.linalg.norm(pts - s.p, axis=1) >= sensor.max_range - 1e-6)
                 mapper.insert(pts[seen], s.p, sensor.max_range)  # rays that stopped short are left out
+                planner.observe(s.p, pts[seen], hit[seen])
             if cfg.fov:
                 reach = min(cfg.envelope_reach, sensor.max_range)
                 half = np.array([reach, reach, 3.0])
