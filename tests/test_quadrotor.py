@@ -319,9 +319,10 @@ def test_a_last_resort_frontier_just_short_of_the_vehicle_is_looked_at_first_and
 
 
 def test_a_narrow_frontier_where_the_lidar_ran_out_of_range_is_not_a_pocket_tip():
-    """The third cave's 1.1 m stretch of main route looked like a pocket tip from 15 m (a 3-4 cell frontier,
-    clearance 0.56 m) and was left for good. A frontier where the sensor's last look ended at max range is
-    an ordinary goal; once a longer ray has passed through it, a last-resort one again."""
+    """The third cave's 1.1 m stretch of main route looked like a pocket tip (a 3-4 cell frontier, clearance
+    0.56 m) and was left for good. A frontier past which the sensor's last look saw free space go on (a ray
+    ending there at max range, or leaving the plan-view band there and going on) is an ordinary goal; once
+    a longer ray in the band has passed through it, a last-resort one again."""
     from dataclasses import replace
 
     from safefilter.apps.quadrotor.planner import PlannerConfig
@@ -340,6 +341,15 @@ def test_a_narrow_frontier_where_the_lidar_ran_out_of_range_is_not_a_pocket_tip(
     assert pl.open.sum() == 0
     pl.goal = pl.path = None
     assert pl.plan(p) and pl.goal[1] > 14.0
+    # a flat ray that leaves the plan-view band (z_fly +- 0.5 m) at that frontier and goes on 4 m (hitting
+    # a wall above the band): free space past it, open again (the lidar's +-5 degree rays leave at 5.7 m)
+    r = np.array([12.0, 3.75]) - p[:2]
+    d_exit = np.linalg.norm(r)
+    far = p[:2] + r * (d_exit + 4.0) / d_exit
+    pl.observe(p, np.array([[*far, 1.5 + 0.5 * (d_exit + 4.0) / d_exit]]), np.array([True]))
+    assert pl.open.sum() == 1 and pl.open[tuple(pl.cell(np.array([12.0, 3.75])))]
+    pl.goal = pl.path = None
+    assert pl.plan(p) and pl.goal[0] > 11.0 and pl.goal[1] < 5.0
 
 
 def test_planner_prefers_a_wide_frontier_to_a_closer_narrow_pocket_and_slows_in_narrow_passages():

@@ -22,12 +22,12 @@
   else is left. A failed plan first retries the abandoned goals
   (each once), then lifts the blocked bottlenecks (each once); the cave
   counts as explored only after ``patience`` failed plans in a row.
-* Open frontiers: a frontier cell where the sensor's last look ended at its
-  maximum range (``observe``) borders space nobody has looked into, not the
-  unseen tip of a tapering pocket: its cluster is never a last-resort goal,
-  however small and narrow (a 1.1 m stretch of the main route, 15 m of lidar
-  range ahead of the vehicle, looked like a pocket tip: the third cave's top
-  fifth was never reached).
+* Open frontiers: a frontier cell past which the sensor's last look saw free
+  space go on (``observe``: rays that left the plan-view band there and went
+  ``open_beyond`` m further, or ended at max range) is not the unseen tip of
+  a tapering pocket: its cluster is never a last-resort goal, however small
+  and narrow (a 1.1 m stretch of the main route looked like a pocket tip from
+  6 m: the third cave's top fifth was never reached).
 * Local plan: a smoothing spline through the path; the look-ahead point
   ``lookahead`` m ahead of the vehicle's closest point on it gives
   V_des = (target - p) / t_lookahead, capped at V_MAX (5 m/s, the paper's cap),
@@ -85,6 +85,7 @@ class PlannerConfig:
     hysteresis: float = 8.0
     frontier_at_vehicle: bool = False  # depth camera: a cluster touching the vehicle is a goal through its far cells
     small_clusters_last: bool = False  # depth camera: clusters under min_cluster are goals when nothing else is left
+    open_beyond: float = 3.0  # a frontier is open (never last-resort) where rays went on this far past it (m)
 
 
 class Planner:
@@ -129,31 +130,50 @@ class Planner:
         self.grid[i0c[0]:i1[0], i0c[1]:i1[1]] = g2[i0c[0] - i0[0]:i1[0] - i0[0], i0c[1] - i0[1]:i1[1] - i0[1]]
 
     def observe(self, p: np.ndarray, points: np.ndarray, hit: np.ndarray) -> None:
-        """Record a scan from p (points (N, 3), hit (N,): False at max range) in plan view: the cells each
-        azimuth's longest ray passes through (to 0.5 m short of its end) are not open any more, the end cell of
-        one that ended at max range is."""
-        res = self.cfg.res
-        d = np.asarray(points, float)[:, :2] - np.asarray(p, float)[:2]
+        """Record a scan from p (points (N, 3), hit (N,): False at max range) in plan view.
+
+        The map's plan view is the band z_fly +- 0.5 m: a ray leaves it (above or below) at the plan
+        distance d_exit, and the lidar's flattest rays (+-5 degrees) do so 5.7 m out, where the frontier of
+        a straight corridor then lies. Per azimuth, the cells to 0.5 m short of the farthest d_exit are not
+        open any more; the cell at d_exit is open when that azimuth's rays reached ``open_beyond`` m further
+        in plan, or ended at max range inside the band: free space goes on past that frontier."""
+        c = self.cfg
+        p = np.asarray(p, float)
+        q = np.asarray(points, float)
+        d = q[:, :2] - p[:2]
         L = np.linalg.norm(d, axis=1)
         keep = L > 1e-6
-        d, L, hit = d[keep], L[keep], np.asarray(hit, bool)[keep]
+        d, L, dz, hit = d[keep], L[keep], q[keep, 2] - p[2], np.asarray(hit, bool)[keep]
         if len(L) == 0:
             return
+        band = c.z_fly + np.where(dz >= 0, 0.5, -0.5) - p[2]  # height to the band's edge along each ray
+        with np.errstate(divide="ignore", invalid="ignore"):
+            frac = np.where(np.abs(dz) > 1e-12, band / dz, np.inf)
+        d_exit = L * np.clip(frac, 0.0, 1.0)
         az = np.round(np.arctan2(d[:, 1], d[:, 0]) / np.deg2rad(0.25)).astype(int)
-        order = np.lexsort((-L, az))  # per azimuth bin, the longest ray first
-        first = order[np.r_[True, az[order][1:] != az[order][:-1]]]
-        d, L, hit = d[first], L[first], hit[first]
-        n = int(np.ceil(L.max() / (0.5 * res)))
-        s = np.arange(n) * 0.5 * res
-        along = s[None, :] < (L - 0.5)[:, None]
-        xy = np.asarray(p, float)[:2] + (d / L[:, None])[:, None, :] * s[None, :, None]
-        self._mark(xy[along], False)
-        self._mark(np.asarray(p, float)[:2] + d[~hit], True)
+        bins, inv = np.unique(az, return_inverse=True)
+        D = np.zeros(len(bins))
+        np.maximum.at(D, inv, d_exit)
+        reach = np.zeros(len(bins))
+        np.maximum.at(reach, inv, L)
+        at_max = np.zeros(len(bins), bool)
+        np.logical_or.at(at_max, inv, ~hit & (d_exit >= L - 1e-9))  # max range inside the band
+        u = np.zeros((len(bins), 2))
+        u[inv] = d / L[:, None]
+        n = int(np.ceil(D.max() / (0.5 * c.res))) + 1
+        s = np.arange(n) * 0.5 * c.res
+        xy = p[:2] + u[:, None, :] * s[None, :, None]
+        cleared = self._flat(xy[s[None, :] < (D - 0.5)[:, None]])
+        goes_on = at_max | (reach >= D + c.open_beyond)
+        opened = self._flat(p[:2] + u[goes_on] * D[goes_on, None])
+        self.open.flat[cleared] = False
+        self.open.flat[np.setdiff1d(opened, cleared)] = True
 
-    def _mark(self, xy: np.ndarray, value: bool) -> None:
+    def _flat(self, xy: np.ndarray) -> np.ndarray:
+        """Flat indices of the grid cells of the points xy (those inside the grid)."""
         ij = self.cell(xy)
         ok = np.all((ij >= 0) & (ij < self.grid.shape), axis=1)
-        self.open[ij[ok, 0], ij[ok, 1]] = value
+        return np.ravel_multi_index((ij[ok, 0], ij[ok, 1]), self.grid.shape)
 
     def cell(self, xy: np.ndarray) -> np.ndarray:
         return np.floor((np.asarray(xy) - self.origin) / self.cfg.res).astype(int)
