@@ -323,6 +323,65 @@ def test_one_input_rows_fold_into_intervals_and_a_broken_pattern_falls_back(pair
     assert seen["box ok"] >= 10 and seen["solver"] >= 20, seen
 
 
+def test_decoupled_directions_propagate_as_one_and_a_hidden_coupling_falls_back(pairs):
+    """Each input of the 4-input integrator drives its own position and velocity, so the 4 sensitivity
+    directions never share a state and one direction carries them all (ImplicitFilter._find_colouring), plus
+    one that checks it: the same answers and statuses as every direction propagated, with the in-JAX QP and
+    with DAQP. With 2 or 3 inputs (one group and the check save at most one direction) and with
+    interpolation every direction is kept. A backup law that couples two inputs only in a small ball no
+    sample reached (the pattern says decoupled) is caught at a call that starts there: FALLBACK_SOLVER with
+    the backup input, never its rows; the filter with every direction solves that call (the one-input row
+    fold, off here, would catch it too: its rows then depend on both inputs)."""
+    k = 4
+    s = _integrator(k)
+    lo = np.r_[-1.5 * np.ones(k), -np.ones(k)]
+    bset = sf.FunctionSet(lambda x: jnp.array([0.02 - jnp.sum(x[k:] ** 2)]), 2 * k, bounds=(lo, -lo))
+    x_c = jnp.array([0.5, -0.4, 0.2, 0.1, 0.3, -0.2, 0.1, 0.2])
+
+    def make(backup, **kw):
+        return sf.ImplicitFilter(s, sf.Box(lo, -lo), sf.saturate(backup, s), bset, 1.0, 0.02, epsilon=1e-3,
+                                 check_backup_set=False, fold_one_input_rows=False, **kw)
+
+    plain = lambda x: -3.0 * x[k:]  # noqa: E731
+    grouped, full, dq = make(plain), make(plain, compress_sensitivity=False), make(plain, qp="daqp")
+    S, P, r = grouped._colouring
+    np.testing.assert_array_equal(S, np.ones((k, 1)))
+    np.testing.assert_array_equal(P, np.vstack([np.eye(k), np.eye(k)]))  # input j: p_j and v_j
+    assert full._colouring is None and dq._colouring is not None and np.all(r >= 1.0) and len(np.unique(r)) == k
+    assert make(plain, interpolate=5)._colouring is None
+    assert pairs[2][0]._colouring is None and pairs[3][0]._colouring is None
+    with pytest.raises(ValueError, match="compress_sensitivity"):
+        _filter(2, "auto", compress_sensitivity=1)
+    rng = np.random.default_rng(5)
+    statuses = set()
+    for _ in range(30):
+        x, ud = np.r_[rng.uniform(-1.2, 1.2, k), rng.uniform(-0.8, 0.8, k)], rng.uniform(-1, 1, k)
+        u_ref, i_ref = full(x, ud)
+        statuses.add(int(i_ref.status))
+        for f in (grouped, dq):
+            u, info = f(x, ud)
+            assert int(info.status) == int(i_ref.status)
+            np.testing.assert_allclose(u, u_ref, atol=1e-6)
+    assert int(sf.FilterStatus.OK) in statuses
+
+    def coupled(x):  # -3 v, plus a cross term 3 (v_1, v_0) inside the ball |x - x_c| < 0.15 (smooth bump)
+        bump = jnp.maximum(1.0 - jnp.sum((x - x_c) ** 2) / 0.15 ** 2, 0.0) ** 3
+        return -3.0 * x[k:] + 3.0 * bump * jnp.r_[x[k + 1], x[k], 0.0, 0.0]
+
+    hidden = [make(coupled), make(coupled, compress_sensitivity=False)]
+    assert hidden[0]._colouring is not None and hidden[0]._colouring[0].shape == (k, 1)  # the samples missed it
+    x, ud = np.asarray(x_c), np.ones(k)
+    u, info = hidden[0](x, ud)
+    u_all, i_all = hidden[1](x, ud)
+    assert info.status == sf.FilterStatus.FALLBACK_SOLVER, info.status_name
+    np.testing.assert_allclose(u, info.u_backup, atol=1e-12)
+    assert i_all.status == sf.FilterStatus.OK
+    far = -np.asarray(x_c)  # away from the ball: the same answer
+    (u1, i1), (u2, i2) = hidden[0](far, ud), hidden[1](far, ud)
+    assert i1.status == i2.status == sf.FilterStatus.OK
+    np.testing.assert_allclose(u1, u2, atol=1e-9)
+
+
 def test_calls_compiled_as_one_kernel_equal_the_pure_step(pairs):
     """Filters that store rows for an in-JAX QP compile their call as one loop body (base.as_one_kernel; fewer
     kernels on XLA CPU): the call returns what the pure ``step`` returns, to rounding, status for status."""

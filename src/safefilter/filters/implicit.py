@@ -135,6 +135,18 @@ def _box_pairs(safety: Set, eps: np.ndarray):
     return safety._ilo, safety.lower[safety._ilo], safety.upper[safety._ilo], eps[:k], eps[k:]
 
 
+COLOURING_TOL = 1e-9  # relative residual of the grouped directions' check (rounding is ~1e-15)
+
+
+def _decompress(W, S, P, r):
+    """V = (W[:, :c] S^T) * P from c grouped directions, and the check's relative residual
+    |W[:, c] - V r| / (|V| r) (scalar; 0 where V r is exact, as when V keeps to the pattern P)."""
+    c = S.shape[1]
+    V = (W[:, :c] @ S.T) * P
+    res = jnp.max(jnp.abs(W[:, c] - V @ r)) / (jnp.max(jnp.abs(V) @ r) + 1e-300)
+    return V, res
+
+
 class ImplicitFilter(UsesBackupProblem, QPFilter):
     """Implicit safety filter: QP (10) over the sub-regulation map of the SBI S_T.
 
@@ -264,6 +276,9 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
         fold_one_input_rows: With m > 1 and an in-JAX QP, fold the rows that depend on one input only into
             an interval per input (see above and ``_find_separable``). Default True; False keeps every row
             (e.g. for a backup law whose coupling of the inputs only shows in states the samples miss).
+        compress_sensitivity: With m >= 4 and no interpolation, propagate one sensitivity direction per
+            group of inputs whose directions Q(t) g_j(x0) never share a state (``_find_colouring``), plus one
+            to check that, where that halves the directions or better. Default True; False propagates all m.
 
     Raises:
         ValueError: Invalid ``stride``, ``interpolate``, ``relax``, ``max_slack``, ``alpha``, ``integrator``,
@@ -279,7 +294,7 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
                  domain=None, check_backup_set: bool = True, params=None, param_range=None,
                  rollout: NominalRollout | None = None, working_set="auto", working_set_rounds: int = 3,
                  rows_per_step="auto", initial_rows: str = "shifted", fallback: str = "backup",
-                 tightening_profile=None, fold_one_input_rows: bool = True):
+                 tightening_profile=None, fold_one_input_rows: bool = True, compress_sensitivity: bool = True):
         if initial_rows not in ("shifted", "paper"):
             raise ValueError(f"initial_rows must be 'shifted' or 'paper', got {initial_rows!r}")
         if fallback not in ("verified", "backup"):
@@ -322,9 +337,16 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
         self._set_rows_per_step(rows_per_step, qp, system.m)
         if not isinstance(fold_one_input_rows, bool):
             raise ValueError(f"fold_one_input_rows must be True or False, got {fold_one_input_rows!r}")
-        self._separable = None  # what _find_separable's own rollouts assemble with: every row
-        if fold_one_input_rows:
-            self._separable = self._find_separable(qp, system.m)
+        if not isinstance(compress_sensitivity, bool):
+            raise ValueError(f"compress_sensitivity must be True or False, got {compress_sensitivity!r}")
+        # the structure both finders read comes from one compiled pass over 64 sampled states, every
+        # direction propagated and every row assembled (neither found yet)
+        self._colouring = self._separable = None
+        want_col = compress_sensitivity and self._colouring_applies(system.m)
+        want_sep = fold_one_input_rows and self._separable_applies(qp, system.m)
+        A, V = self._sample_structure(want_sep, want_col) if want_col or want_sep else (None, None)
+        self._colouring = self._find_colouring(V) if want_col else None
+        self._separable = self._find_separable(A) if want_sep else None
         # rows stored for an in-JAX QP: many small kernels after the rollout, so the call is one (base.as_one_kernel)
         self.one_kernel = self._stores_rows and get_backend(qp, system.m).in_jax
         self._init_qp(qp, system.m)
@@ -334,10 +356,72 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
         """Whether the rollout stores rows of (21b) for the QP (else all of them fold into intervals)."""
         return not self._fold and (self._separable is None or self._separable[2].size > 0)
 
-    def _find_separable(self, qp, m: int):
+    def _colouring_applies(self, m: int) -> bool:
+        """Grouped directions: m >= 4 (with fewer, one group and the check save at most one direction), no
+        interpolation (its observations between steps each decompress V: measured slower), no per-call params
+        (the pattern could change with them), not rows_per_step."""
+        return m >= 4 and self.interpolate == 1 and self.param_spec is None and self.rows_per_step is None
+
+    def _separable_applies(self, qp, m: int) -> bool:
+        """The one-input row fold: m > 1 with an in-JAX QP, no relax, rows_per_step or per-call params."""
+        return not (self._fold or m == 1 or self.relax is not None or self.rows_per_step is not None
+                    or self.param_spec is not None or not get_backend(qp, m).in_jax)
+
+    def _sample_structure(self, rows: bool, directions: bool):
+        """(A, V) at 64 states sampled in S (samples with a non-finite value dropped): the rows A of (21)
+        (``rows``) and the directions V(t_k) = Q(t_k) g(x0) along each rollout (``directions``), None for
+        what is not asked; one compiled pass."""
+        X = sample_set(self.problem.samples()[0].safety, 256, domain=self.problem.domain, seed=7)[:64]
+        if X.shape[0] == 0:
+            return None, None
+        m = self.system.m
+
+        def sample(x):
+            pb = self.problem.bind(None)
+            g0 = pb.system.g(x)
+            A = self._assemble(x, jnp.zeros(m)).A if rows else jnp.zeros((0, m))
+            V = pb.over_vertices(lambda f_cl: rollout(f_cl, x, g0, self.dt, self.steps, self.integrator).Vs) \
+                if directions else jnp.zeros((0, m))
+            return A, V
+
+        A, V = (np.asarray(v) for v in jax.jit(jax.vmap(sample))(jnp.asarray(X)))
+        ok = lambda a: a[np.all(np.isfinite(a), axis=tuple(range(1, a.ndim)))]  # noqa: E731
+        return (ok(A) if rows else None), (ok(V) if directions else None)
+
+    def _find_colouring(self, V):
+        """(S, P, r): inputs grouped so that the directions Q(t) g_j(x0) of a group never share a state, or None
+        (the groups and the check would not halve the directions).
+
+        The sensitivity is linear in its initial directions, so W(t) = Q(t) g(x0) S (S: m x c, one 1 per
+        row, in the column of the input's group) is propagated instead of V(t) = Q(t) g(x0), with c < m
+        directions, and V(t) = (W(t) S^T) * P exactly wherever V(t) is zero off the pattern P (n x m): the
+        column compression of a sparse Jacobian (Curtis, Powell and Reid 1974). A decoupled closed loop (the
+        13-state chain, a point mass per axis: every input drives its own coordinates) needs one direction
+        for all m inputs. The pattern is taken from rollouts at 64 states sampled in S; every call also
+        propagates Q(t) g(x0) r (r fixed, entries in [1, 2]) and compares it with V(t) r at every constraint
+        time: a call whose V leaves the pattern differs there (for all but a measure-zero set of such
+        V) and is not solved (``Assembly.exact`` False: FALLBACK_SOLVER), never a wrong answer.
+        """
+        if V is None or V.shape[0] == 0:
+            return None
+        m = V.shape[-1]
+        P = np.any(V != 0.0, axis=tuple(range(V.ndim - 2)))  # (n, m): the states each direction ever reaches
+        group = -np.ones(m, int)
+        for j in range(m):  # greedy: the first group none of whose states direction j reaches
+            g = 0
+            while np.any(P[:, j] & np.any(P[:, group == g], axis=1)):
+                g += 1
+            group[j] = g
+        c = int(group.max()) + 1
+        if 2 * (c + 1) > m:  # c directions and the check: worth it only for half of m or fewer (BENCHMARKS.md)
+            return None
+        S = np.eye(c)[group]  # (m, c)
+        r = np.random.default_rng(11).uniform(1.0, 2.0, m)
+        return S, P.astype(np.float64), r
+
+    def _find_separable(self, A):
         """Components of S whose rows of (21b) depend on one input only: (components, their inputs, the
-        other components, mask of the other inputs), or None (one input, a host QP, relax, rows_per_step,
-        per-call params, or no such component).
+        other components, mask of the other inputs), or None (no such component).
 
         A box on a decoupled system (each input drives its own coordinates: the chain of integrators, the
         double integrators' position and velocity bounds) has rows a u >= l with one nonzero in a. Such a
@@ -349,19 +433,13 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
         inputs couple only where no sample goes would make such calls fall back: ``fold_one_input_rows=False``.
         Not with per-call params (the pattern could change with them).
         """
-        if self._fold or m == 1 or self.relax is not None or self.rows_per_step is not None \
-                or self.param_spec is not None or not get_backend(qp, m).in_jax:
-            return None  # (with params the pattern could change with them: not sampled, every row kept)
+        if A is None or A.shape[0] == 0:
+            return None
         b = self.problem.samples()[0]
         n_s, n_t = b.safety.num_constraints, self.steps // self.stride + 1
         n_v = 1 if b.vertices is None else b.vertices.shape[0]
-        X = sample_set(b.safety, 256, domain=self.problem.domain, seed=7)[:64]
-        if X.shape[0] == 0:
-            return None
-        A = np.asarray(jax.jit(jax.vmap(lambda x: self._assemble(x, jnp.zeros(m)).A))(jnp.asarray(X)))
-        A = A[np.all(np.isfinite(A), axis=(1, 2))][:, :n_v * n_t * n_s].reshape(-1, n_s, m)
-        if A.shape[0] == 0:
-            return None
+        m = self.system.m
+        A = A[:, :n_v * n_t * n_s].reshape(-1, n_s, m)
         nz = np.any(A != 0.0, axis=0)  # (n_s, m): which inputs each component's rows ever depend on
         one = np.sum(nz, axis=1) <= 1
         if not np.any(one):
@@ -556,14 +634,41 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
         keep = self._stores_rows
         reduce = _interval_fold if self._fold else _min_fold if sep is None else _separable_fold
 
+        col = self._colouring
+        if col is None:
+            D, observe_c, reduce_c = g0, observe, reduce
+        else:  # c grouped directions and a check direction (_find_colouring); V decompressed at each time
+            S, P, r = (jnp.asarray(v) for v in col)
+            D = jnp.concatenate([g0 @ S, (g0 @ r)[:, None]], 1)
+
+            def observe_c(x, W, dx, k):
+                V, res = _decompress(W, S, P, r)
+                o = observe(x, V, dx, k)
+                return (o[0], (o[1], res)) if keep else (o, res)
+
+            def reduce_c(acc, o):
+                folded, res = o
+                if acc is None:
+                    return reduce(None, folded), jnp.max(res)
+                return reduce(acc[0], folded), jnp.maximum(acc[1], jnp.max(res))
+
         def roll(f_cl):  # rows of (21b) along the rollout of f_cl, and of (21a) at its end
             obs, (xT, VT) = rollout_observe(
-                f_cl, x0, g0, self.dt, self.steps, observe, self.stride, self.integrator, reduce, self.interpolate,
-                indexed=True, keep=keep)
+                f_cl, x0, D, self.dt, self.steps, observe_c, self.stride, self.integrator, reduce_c,
+                self.interpolate, indexed=True, keep=keep)
+            res = jnp.zeros(())
+            if col is not None:  # the check's largest residual over the constraint times and T
+                if keep:
+                    kept, (acc, res) = obs
+                    obs = kept, acc
+                else:
+                    obs, res = obs
+                VT, res_T = _decompress(VT, S, P, r)
+                res = jnp.maximum(res, res_T)
             hb = pb.backup_set.h(xT)
-            return obs, xT, VT, hb, rows(hb, pb.backup_set.jacobian(xT), f_cl(xT), VT, self.alpha_b(hb))
+            return obs, xT, VT, hb, rows(hb, pb.backup_set.jacobian(xT), f_cl(xT), VT, self.alpha_b(hb)), res
 
-        obs, xT, VT, hb, term = pb.over_vertices(roll)  # vertices on a leading axis
+        obs, xT, VT, hb, term, res = pb.over_vertices(roll)  # vertices on a leading axis
         lb, ub = jnp.asarray(s.u_min), jnp.asarray(s.u_max)
         exact = True
         if self._fold:
@@ -583,6 +688,8 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
                                            jnp.max(bad), lb, ub)
                 A, l = jnp.concatenate([A, A_i], 0), jnp.concatenate([l, l_i])
                 exact = ~(jnp.max(off) > 0)
+        if col is not None:  # V left the pattern of the grouped directions somewhere (_find_colouring)
+            exact = exact & ~(jnp.max(res) > COLOURING_TOL)
         # NaN/inf in a state persists to x_T (each RK step adds to it), so the end of the rollout tells
         finite = jnp.all(jnp.isfinite(xT)) & jnp.all(jnp.isfinite(VT)) & jnp.all(jnp.isfinite(ub0))
         return Assembly(
