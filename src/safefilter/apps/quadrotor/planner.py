@@ -109,7 +109,7 @@ class Planner:
         self.clear = None  # (clearance grid (m), its first cell) of the last plan's window: the speed cap
         self.blocked: list = []  # bottlenecks where the vehicle got stuck: not walkable any more
         self.lifted: list = []  # blocks lifted once because nothing else could be planned
-        self.open = np.zeros(self.grid.shape, bool)  # cells where the last ray through them ended at max range
+        self.open = np.zeros(self.grid.shape, bool)  # cells past which the last look saw free space go on (observe)
         self.rejected: dict = {}  # the last failed plan: why its frontier clusters were not goals (reason: count)
         self._why: dict = {}  # the same, counted during the plan in progress
 
