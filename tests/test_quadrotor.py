@@ -321,8 +321,9 @@ def test_a_last_resort_frontier_just_short_of_the_vehicle_is_looked_at_first_and
 def test_a_narrow_frontier_where_the_lidar_ran_out_of_range_is_not_a_pocket_tip():
     """The third cave's 1.1 m stretch of main route looked like a pocket tip (a 3-4 cell frontier, clearance
     0.56 m) and was left for good. A frontier past which the sensor's last look saw free space go on (a ray
-    ending there at max range, or leaving the plan-view band there and going on) is an ordinary goal; once
-    a longer ray in the band has passed through it, a last-resort one again."""
+    ending there at max range, or leaving the plan-view band there and going on) is a goal before the
+    last-resort ones (still reached within reached_last); once a longer ray in the band has passed through
+    it, a last-resort one again."""
     from dataclasses import replace
 
     from safefilter.apps.quadrotor.planner import PlannerConfig
@@ -335,7 +336,8 @@ def test_a_narrow_frontier_where_the_lidar_ran_out_of_range_is_not_a_pocket_tip(
     pl.observe(p, end, np.array([False]))
     assert pl.open.sum() == 1
     pl.goal = pl.path = None
-    assert pl.plan(p) and pl.goal[0] > 11.0 and pl.goal[1] < 5.0 and pl.radius == cfg.reached
+    assert pl.plan(p) and pl.goal[0] > 11.0 and pl.goal[1] < 5.0
+    assert pl.radius == cfg.reached_last  # still reached closely: a narrow bend's frontier (run Q)
     # a later ray through that cell hits the wall behind it: the cell was looked past, the tip rule again
     pl.observe(p, np.array([[14.0, 4.125, 1.5]]), np.array([True]))  # 1.5 times as far, same azimuth
     assert pl.open.sum() == 0

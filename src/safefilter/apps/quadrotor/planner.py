@@ -25,9 +25,11 @@
 * Open frontiers: a frontier cell past which the sensor's last look saw free
   space go on (``observe``: rays that left the plan-view band there and went
   ``open_beyond`` m further, or ended at max range) is not the unseen tip of
-  a tapering pocket: its cluster is never a last-resort goal, however small
-  and narrow (a 1.1 m stretch of the main route looked like a pocket tip from
-  6 m: the third cave's top fifth was never reached).
+  a tapering pocket: its cluster is a goal before the last-resort ones,
+  however small and narrow (a 1.1 m stretch of the main route looked like a
+  pocket tip from 6 m: the third cave's top fifth was never reached), and
+  like them is reached within ``reached_last`` and looked at first when just
+  short of it (a narrow bend's frontier: run Q's fix).
 * Local plan: a smoothing spline through the path; the look-ahead point
   ``lookahead`` m ahead of the vehicle's closest point on it gives
   V_des = (target - p) / t_lookahead, capped at V_MAX (5 m/s, the paper's cap),
@@ -85,7 +87,7 @@ class PlannerConfig:
     hysteresis: float = 8.0
     frontier_at_vehicle: bool = False  # depth camera: a cluster touching the vehicle is a goal through its far cells
     small_clusters_last: bool = False  # depth camera: clusters under min_cluster are goals when nothing else is left
-    open_beyond: float = 3.0  # a frontier is open (never last-resort) where rays went on this far past it (m)
+    open_beyond: float = 3.0  # rays went on this far (m) past a frontier: open, a goal before the last-resort ones
 
 
 class Planner:
@@ -380,13 +382,13 @@ class Planner:
             narrow = c.narrow_goal_cost * np.clip((c.goal_pref - cl) / (c.goal_pref - c.goal_clearance), 0, 1)
             d = dist[idx[cells[:, 0], cells[:, 1]]] + narrow
             j = int(np.argmin(d))
-            last = (small or (size < c.tiny_cluster and cl.max() < c.goal_pref)) and lab not in open_labels
+            last = small or (size < c.tiny_cluster and cl.max() < c.goal_pref)
             goal = self.centre(cells[j] + w0)
             # a last-resort goal right here comes first: within ``near`` m, and not behind a wall (path cost, its
             # length times the clearance penalty >= 1, at most 3 near; run 15 flip-flopped for ~20 minutes between
             # a frontier ahead and a pocket tip 3 m away through the wall, 52 m by path)
             first = last and np.linalg.norm(goal - p[:2]) <= near and d[j] - narrow[j] <= 3.0 * near
-            if last and tier < 1 and not first:
+            if last and tier < 1 and not first and lab not in open_labels:  # (open: a goal now, reached closely)
                 self._reject("tiny and narrow (pocket tip)")
                 continue  # a small frontier in a narrow place: the tip of a pocket, seen from its mouth
             if not np.isfinite(d[j]):
