@@ -381,6 +381,23 @@ def test_decoupled_directions_propagate_as_one_and_a_hidden_coupling_falls_back(
     assert i1.status == i2.status == sf.FilterStatus.OK
     np.testing.assert_allclose(u1, u2, atol=1e-9)
 
+    # the grouped path keeps the other checks: NaN rows -> FALLBACK_NONFINITE; relaxed answers as without it
+    nan_set = sf.FunctionSet(lambda x: jnp.where(x[0] > 1.4, jnp.nan, jnp.concatenate([x - lo, -lo - x])), 2 * k,
+                             bounds=(lo, -lo))
+    faulty = sf.ImplicitFilter(s, nan_set, sf.saturate(plain, s), bset, 1.0, 0.02, epsilon=1e-3,
+                               check_backup_set=False, fold_one_input_rows=False)
+    assert faulty._colouring is not None
+    u, info = faulty(np.r_[1.3, np.zeros(k - 1), 0.9, np.zeros(k - 1)], np.r_[1.0, np.zeros(k - 1)])
+    assert info.status == sf.FilterStatus.FALLBACK_NONFINITE, info.status_name
+    np.testing.assert_allclose(u, info.u_backup, atol=1e-12)
+    relaxed = [make(plain, relax=1e3, compress_sensitivity=c) for c in (True, False)]
+    assert relaxed[0]._colouring is not None
+    for _ in range(10):
+        x, ud = np.r_[rng.uniform(-1.4, 1.4, k), rng.uniform(-1, 1, k)], rng.uniform(-1, 1, k)
+        (u1, i1), (u2, i2) = relaxed[0](x, ud), relaxed[1](x, ud)
+        assert int(i1.status) == int(i2.status)
+        np.testing.assert_allclose(u1, u2, atol=1e-6)
+
 
 def test_calls_compiled_as_one_kernel_equal_the_pure_step(pairs):
     """Filters that store rows for an in-JAX QP compile their call as one loop body (base.as_one_kernel; fewer
