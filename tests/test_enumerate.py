@@ -399,8 +399,73 @@ def test_decoupled_directions_propagate_as_one_and_a_hidden_coupling_falls_back(
         np.testing.assert_allclose(u1, u2, atol=1e-6)
 
 
+def test_grouped_box_rows_read_from_the_grouped_directions_keep_every_check():
+    """With the one-input row fold as well (the default) and a box as the safety set, every row's one entry of
+    V(t_k) is an entry of the grouped directions W(t_k) (ImplicitFilter._direct_applies): V is never formed
+    and the fold's off-pattern check is left to the grouped directions' check. Same answers and statuses as
+    every direction propagated (with and without the fold), also with interpolation (where grouping is used
+    only on this path); the hidden coupling is caught (FALLBACK_SOLVER) and a NaN backup law gives
+    FALLBACK_NONFINITE; a safety set with a component that is not a one-input box row keeps V."""
+    k = 4
+    s = _integrator(k)
+    lo = np.r_[-1.5 * np.ones(k), -np.ones(k)]
+    bset = sf.FunctionSet(lambda x: jnp.array([0.02 - jnp.sum(x[k:] ** 2)]), 2 * k, bounds=(lo, -lo))
+    x_c = jnp.array([0.5, -0.4, 0.2, 0.1, 0.3, -0.2, 0.1, 0.2])
+
+    def make(backup, safety=None, **kw):
+        return sf.ImplicitFilter(s, sf.Box(lo, -lo) if safety is None else safety, sf.saturate(backup, s), bset,
+                                 1.0, 0.02, epsilon=1e-3, check_backup_set=False, **kw)
+
+    plain = lambda x: -3.0 * x[k:]  # noqa: E731
+    for interp in (1, 5):
+        direct, folded, rows = (make(plain, interpolate=interp), make(plain, interpolate=interp,
+                                compress_sensitivity=False), make(plain, interpolate=interp,
+                                compress_sensitivity=False, fold_one_input_rows=False))
+        assert direct._direct and direct._colouring is not None and direct._separable is not None
+        assert not folded._direct and folded._colouring is None and rows._separable is None
+        assert direct.one_kernel and not direct._stores_rows  # every row folded, still one kernel (in-JAX QP)
+        step = jax.jit(direct.step)
+        rng = np.random.default_rng(8 + interp)
+        statuses = set()
+        for _ in range(30):
+            x, ud = np.r_[rng.uniform(-1.4, 1.4, k), rng.uniform(-0.9, 0.9, k)], rng.uniform(-1, 1, k)
+            u_ref, i_ref = rows(x, ud)
+            statuses.add(int(i_ref.status))
+            for f in (direct, folded):
+                u, info = f(x, ud)
+                assert int(info.status) == int(i_ref.status)
+                np.testing.assert_allclose(u, u_ref, atol=1e-6)
+                np.testing.assert_allclose(info.h_min, i_ref.h_min, atol=1e-12)
+            u_s, i_s = step(jnp.asarray(x), jnp.asarray(ud))  # the one-kernel call is the pure step
+            assert int(i_s.status) == int(i_ref.status)
+            np.testing.assert_allclose(np.asarray(u_s), direct(x, ud)[0], atol=1e-12)
+        assert {int(sf.FilterStatus.OK), int(sf.FilterStatus.FALLBACK_INFEASIBLE)} <= statuses, statuses
+
+    def coupled(x):  # as in the test above: a cross term inside a ball no sample reaches
+        bump = jnp.maximum(1.0 - jnp.sum((x - x_c) ** 2) / 0.15 ** 2, 0.0) ** 3
+        return -3.0 * x[k:] + 3.0 * bump * jnp.r_[x[k + 1], x[k], 0.0, 0.0]
+
+    hidden, hidden_all = make(coupled), make(coupled, compress_sensitivity=False, fold_one_input_rows=False)
+    assert hidden._direct
+    u, info = hidden(np.asarray(x_c), np.ones(k))
+    assert info.status == sf.FilterStatus.FALLBACK_SOLVER, info.status_name
+    np.testing.assert_allclose(u, info.u_backup, atol=1e-12)
+    assert hidden_all(np.asarray(x_c), np.ones(k))[1].status == sf.FilterStatus.OK
+
+    nan_backup = make(lambda x: jnp.where(x[0] > 1.52, jnp.nan, -3.0 * x[k:]))  # NaN once a rollout leaves S there
+    assert nan_backup._direct
+    u, info = nan_backup(np.r_[1.45, np.zeros(k - 1), 0.9, np.zeros(k - 1)], np.r_[1.0, np.zeros(k - 1)])
+    assert info.status == sf.FilterStatus.FALLBACK_NONFINITE, info.status_name
+    assert np.all(np.isfinite(u)) and np.all(np.abs(u) <= 1.0)
+
+    obstacle = sf.FunctionSet(lambda x: jnp.concatenate([x - lo, -lo - x, jnp.sum((x[:2] - 1.2) ** 2)[None] - 0.09]),
+                              2 * k, bounds=(lo, -lo))
+    mixed = make(plain, obstacle)
+    assert not mixed._direct and mixed._colouring is not None and mixed._separable is not None
+
+
 def test_calls_compiled_as_one_kernel_equal_the_pure_step(pairs):
-    """Filters that store rows for an in-JAX QP compile their call as one loop body (base.as_one_kernel; fewer
+    """Filters with an in-JAX QP for m > 1 compile their call as one loop body (base.as_one_kernel; fewer
     kernels on XLA CPU): the call returns what the pure ``step`` returns, to rounding, status for status."""
     from safefilter.apps import pendulum
 

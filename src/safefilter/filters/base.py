@@ -247,7 +247,8 @@ def as_one_kernel(fn: Callable):
     102.0 us this way, the 3-input one 166.4 -> 139.3 us, the 5000-point one
     0.86x; but the one-input folds, with few kernels, 1.6-2.7 % slower (one
     process, BENCHMARKS.md), hence ``CompiledFilter.one_kernel``, set by the
-    filters that store rows for a QP. The same results up to rounding.
+    filters with an in-JAX QP for m > 1 (the 13-state chain, its rows all
+    folded: 288 -> 250 us). The same results up to rounding.
     """
     shape = jax.eval_shape(fn)
     zero = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), shape)

@@ -138,13 +138,24 @@ def _box_pairs(safety: Set, eps: np.ndarray):
 COLOURING_TOL = 1e-9  # relative residual of the grouped directions' check (rounding is ~1e-15)
 
 
+def _grouped(S, P, r):
+    """Constants of the grouped directions (S, P, r): each input's group (m,) and R = (P diag r) S (n, c), with
+    which V r = sum_g W_g R_g and |V| r = sum_g |W_g| R_g for V = (W S^T) * P (P in {0, 1}, r > 0)."""
+    return np.argmax(S, axis=1), (P * r) @ S
+
+
+def _check_residual(W, R):
+    """The grouped directions' check: |W[:, c] - V r| / (|V| r) from the c grouped directions W[:, :c] (scalar;
+    0 where V keeps to the pattern P), without forming V."""
+    Wc = W[:, :R.shape[1]]
+    return jnp.max(jnp.abs(W[:, -1] - jnp.sum(Wc * R, axis=1))) / (jnp.max(jnp.sum(jnp.abs(Wc) * R, axis=1)) + 1e-300)
+
+
 def _decompress(W, S, P, r):
-    """V = (W[:, :c] S^T) * P from c grouped directions, and the check's relative residual
-    |W[:, c] - V r| / (|V| r) (scalar; 0 where V r is exact, as when V keeps to the pattern P)."""
-    c = S.shape[1]
-    V = (W[:, :c] @ S.T) * P
-    res = jnp.max(jnp.abs(W[:, c] - V @ r)) / (jnp.max(jnp.abs(V) @ r) + 1e-300)
-    return V, res
+    """V = (W[:, :c] S^T) * P from c grouped directions (a gather: V_j = W_group(j) P_j) and the check's
+    residual (_check_residual)."""
+    group, R = _grouped(S, P, r)
+    return W[:, group] * P, _check_residual(W, R)
 
 
 class ImplicitFilter(UsesBackupProblem, QPFilter):
@@ -276,9 +287,10 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
         fold_one_input_rows: With m > 1 and an in-JAX QP, fold the rows that depend on one input only into
             an interval per input (see above and ``_find_separable``). Default True; False keeps every row
             (e.g. for a backup law whose coupling of the inputs only shows in states the samples miss).
-        compress_sensitivity: With m >= 4 and no interpolation, propagate one sensitivity direction per
-            group of inputs whose directions Q(t) g_j(x0) never share a state (``_find_colouring``), plus one
-            to check that, where that halves the directions or better. Default True; False propagates all m.
+        compress_sensitivity: With m >= 4, propagate one sensitivity direction per group of inputs whose
+            directions Q(t) g_j(x0) never share a state (``_find_colouring``), plus one to check that, where
+            that halves the directions or better (with interpolation only where every row is a one-input box
+            row: ``_direct_applies``). Default True; False propagates all m.
 
     Raises:
         ValueError: Invalid ``stride``, ``interpolate``, ``relax``, ``max_slack``, ``alpha``, ``integrator``,
@@ -342,13 +354,18 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
         # the structure both finders read comes from one compiled pass over 64 sampled states, every
         # direction propagated and every row assembled (neither found yet)
         self._colouring = self._separable = None
+        self._direct = False
         want_col = compress_sensitivity and self._colouring_applies(system.m)
         want_sep = fold_one_input_rows and self._separable_applies(qp, system.m)
         A, V = self._sample_structure(want_sep, want_col) if want_col or want_sep else (None, None)
         self._colouring = self._find_colouring(V) if want_col else None
         self._separable = self._find_separable(A) if want_sep else None
-        # rows stored for an in-JAX QP: many small kernels after the rollout, so the call is one (base.as_one_kernel)
-        self.one_kernel = self._stores_rows and get_backend(qp, system.m).in_jax
+        self._direct = self._direct_applies()
+        if self.interpolate > 1 and not self._direct:  # decompressing V at each interpolated time: measured slower
+            self._colouring = None
+        # an in-JAX QP (m > 1): many small kernels after the rollout, so the call is one (base.as_one_kernel; the
+        # 13-state chain, all rows folded: 288 -> 250 us, interpolate 10: 213 -> 166 us, one process)
+        self.one_kernel = not self._fold and get_backend(qp, system.m).in_jax
         self._init_qp(qp, system.m)
 
     @property
@@ -358,9 +375,21 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
 
     def _colouring_applies(self, m: int) -> bool:
         """Grouped directions: m >= 4 (with fewer, one group and the check save at most one direction), no
-        interpolation (its observations between steps each decompress V: measured slower), no per-call params
-        (the pattern could change with them), not rows_per_step."""
-        return m >= 4 and self.interpolate == 1 and self.param_spec is None and self.rows_per_step is None
+        per-call params (the pattern could change with them), not rows_per_step. With interpolation only where
+        V is never formed (_direct_applies): decompressing it at each interpolated time was measured slower."""
+        return m >= 4 and self.param_spec is None and self.rows_per_step is None
+
+    def _direct_applies(self) -> bool:
+        """Grouped directions whose rows are all one-input box rows (the 13-state chain): each row's one entry
+        of V(t_k) is an entry of W(t_k), so V is never formed. Needs the pattern P to give those rows no other
+        input (then the separable fold's off-pattern check is the grouped directions' check)."""
+        sel, sep, col = self._selector, self._separable, self._colouring
+        if sel is None or sep is None or col is None or sep[2].size > 0:
+            return False
+        one, inputs = sep[0], sep[1]
+        P = col[1][sel[0][one]].copy()
+        P[np.arange(one.size), inputs] = 0.0
+        return not np.any(P)
 
     def _separable_applies(self, qp, m: int) -> bool:
         """The one-input row fold: m > 1 with an in-JAX QP, no relax, rows_per_step or per-call params."""
@@ -638,13 +667,28 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
         if col is None:
             D, observe_c, reduce_c = g0, observe, reduce
         else:  # c grouped directions and a check direction (_find_colouring); V decompressed at each time
-            S, P, r = (jnp.asarray(v) for v in col)
+            S, P, r = col
+            group, R = _grouped(S, P, r)
             D = jnp.concatenate([g0 @ S, (g0 @ r)[:, None]], 1)
 
             def observe_c(x, W, dx, k):
                 V, res = _decompress(W, S, P, r)
                 o = observe(x, V, dx, k)
                 return (o[0], (o[1], res)) if keep else (o, res)
+
+            if self._direct:  # every row is a one-input box row: its entry of V read from W, V never formed
+                reduce = _interval_fold
+                cols, coef, offset = self._selector
+                one, inputs = sep[0], sep[1]
+                c_one, k_one, g_one = cols[one], coef[one], group[inputs]
+
+                def observe_c(x, W, dx, k):
+                    h = coef * x[cols] + offset
+                    a = k_one * W[c_one, g_one]  # = coef V[cols, inputs], the row's one nonzero
+                    l = -(k_one * dx[c_one] - a * ub0[inputs] + self.alpha(h[one] - self._eps_at(k)[one]))
+                    if shifted and isinstance(k, int) and k == 0:
+                        l = _drop_input_free((h[one], a[:, None], l), False)[2]
+                    return _interval_rows((h[one], a[:, None], l)), _check_residual(W, R)
 
             def reduce_c(acc, o):
                 folded, res = o
@@ -681,7 +725,7 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
             A = jnp.concatenate([al[..., :-1].reshape(-1, s.m), term[1].reshape(-1, s.m)], 0)
             l = jnp.concatenate([al[..., -1].reshape(-1), term[2].reshape(-1)])
             if sep is not None:  # + the one-input components' rows as an interval per input
-                h, lo, hi, bad, off = h
+                h, lo, hi, bad, off = h if len(h) == 5 else h + (jnp.zeros(()),)  # (no `off` when direct)
                 cols = [np.nonzero(sep[1] == j)[0] for j in range(s.m)]
                 A_i, l_i = _bounds_as_rows(jnp.stack([jnp.max(lo[..., c], initial=-jnp.inf) for c in cols]),
                                            jnp.stack([jnp.min(hi[..., c], initial=jnp.inf) for c in cols]),
