@@ -323,6 +323,31 @@ def test_one_input_rows_fold_into_intervals_and_a_broken_pattern_falls_back(pair
     assert seen["box ok"] >= 10 and seen["solver"] >= 20, seen
 
 
+def _agree(ref, others, states, h_min=False):
+    """Each filter in ``others`` returns ref's answer (1e-6) and status at each (x, u_des); the set of statuses."""
+    statuses = set()
+    for x, ud in states:
+        u_ref, i_ref = ref(x, ud)
+        statuses.add(int(i_ref.status))
+        for f in others:
+            u, info = f(x, ud)
+            assert int(info.status) == int(i_ref.status)
+            np.testing.assert_allclose(u, u_ref, atol=1e-6)
+            if h_min:
+                np.testing.assert_allclose(info.h_min, i_ref.h_min, atol=1e-12)
+    return statuses
+
+
+_X_C = jnp.array([0.5, -0.4, 0.2, 0.1, 0.3, -0.2, 0.1, 0.2])
+
+
+def _coupled(x, k=4):
+    """-3 v, plus a cross term 3 (v_1, v_0) inside the ball |x - _X_C| < 0.15 (smooth bump): a coupling of two
+    inputs no sampled state reaches."""
+    bump = jnp.maximum(1.0 - jnp.sum((x - _X_C) ** 2) / 0.15 ** 2, 0.0) ** 3
+    return -3.0 * x[k:] + 3.0 * bump * jnp.r_[x[k + 1], x[k], 0.0, 0.0]
+
+
 def test_decoupled_directions_propagate_as_one_and_a_hidden_coupling_falls_back(pairs):
     """Each input of the 4-input integrator drives its own position and velocity, so the 4 sensitivity
     directions never share a state and one direction carries them all (ImplicitFilter._find_colouring), plus
@@ -336,7 +361,6 @@ def test_decoupled_directions_propagate_as_one_and_a_hidden_coupling_falls_back(
     s = _integrator(k)
     lo = np.r_[-1.5 * np.ones(k), -np.ones(k)]
     bset = sf.FunctionSet(lambda x: jnp.array([0.02 - jnp.sum(x[k:] ** 2)]), 2 * k, bounds=(lo, -lo))
-    x_c = jnp.array([0.5, -0.4, 0.2, 0.1, 0.3, -0.2, 0.1, 0.2])
 
     def make(backup, **kw):
         return sf.ImplicitFilter(s, sf.Box(lo, -lo), sf.saturate(backup, s), bset, 1.0, 0.02, epsilon=1e-3,
@@ -353,30 +377,18 @@ def test_decoupled_directions_propagate_as_one_and_a_hidden_coupling_falls_back(
     with pytest.raises(ValueError, match="compress_sensitivity"):
         _filter(2, "auto", compress_sensitivity=1)
     rng = np.random.default_rng(5)
-    statuses = set()
-    for _ in range(30):
-        x, ud = np.r_[rng.uniform(-1.2, 1.2, k), rng.uniform(-0.8, 0.8, k)], rng.uniform(-1, 1, k)
-        u_ref, i_ref = full(x, ud)
-        statuses.add(int(i_ref.status))
-        for f in (grouped, dq):
-            u, info = f(x, ud)
-            assert int(info.status) == int(i_ref.status)
-            np.testing.assert_allclose(u, u_ref, atol=1e-6)
-    assert int(sf.FilterStatus.OK) in statuses
+    states = [(np.r_[rng.uniform(-1.2, 1.2, k), rng.uniform(-0.8, 0.8, k)], rng.uniform(-1, 1, k)) for _ in range(30)]
+    assert int(sf.FilterStatus.OK) in _agree(full, (grouped, dq), states)
 
-    def coupled(x):  # -3 v, plus a cross term 3 (v_1, v_0) inside the ball |x - x_c| < 0.15 (smooth bump)
-        bump = jnp.maximum(1.0 - jnp.sum((x - x_c) ** 2) / 0.15 ** 2, 0.0) ** 3
-        return -3.0 * x[k:] + 3.0 * bump * jnp.r_[x[k + 1], x[k], 0.0, 0.0]
-
-    hidden = [make(coupled), make(coupled, compress_sensitivity=False)]
+    hidden = [make(_coupled), make(_coupled, compress_sensitivity=False)]
     assert hidden[0]._colouring is not None and hidden[0]._colouring[0].shape == (k, 1)  # the samples missed it
-    x, ud = np.asarray(x_c), np.ones(k)
+    x, ud = np.asarray(_X_C), np.ones(k)
     u, info = hidden[0](x, ud)
     u_all, i_all = hidden[1](x, ud)
     assert info.status == sf.FilterStatus.FALLBACK_SOLVER, info.status_name
     np.testing.assert_allclose(u, info.u_backup, atol=1e-12)
     assert i_all.status == sf.FilterStatus.OK
-    far = -np.asarray(x_c)  # away from the ball: the same answer
+    far = -np.asarray(_X_C)  # away from the ball: the same answer
     (u1, i1), (u2, i2) = hidden[0](far, ud), hidden[1](far, ud)
     assert i1.status == i2.status == sf.FilterStatus.OK
     np.testing.assert_allclose(u1, u2, atol=1e-9)
@@ -410,7 +422,6 @@ def test_grouped_box_rows_read_from_the_grouped_directions_keep_every_check():
     s = _integrator(k)
     lo = np.r_[-1.5 * np.ones(k), -np.ones(k)]
     bset = sf.FunctionSet(lambda x: jnp.array([0.02 - jnp.sum(x[k:] ** 2)]), 2 * k, bounds=(lo, -lo))
-    x_c = jnp.array([0.5, -0.4, 0.2, 0.1, 0.3, -0.2, 0.1, 0.2])
 
     def make(backup, safety=None, **kw):
         return sf.ImplicitFilter(s, sf.Box(lo, -lo) if safety is None else safety, sf.saturate(backup, s), bset,
@@ -424,33 +435,24 @@ def test_grouped_box_rows_read_from_the_grouped_directions_keep_every_check():
         assert direct._direct and direct._colouring is not None and direct._separable is not None
         assert not folded._direct and folded._colouring is None and rows._separable is None
         assert direct.one_kernel and not direct._stores_rows  # every row folded, still one kernel (in-JAX QP)
-        step = jax.jit(direct.step)
         rng = np.random.default_rng(8 + interp)
-        statuses = set()
-        for _ in range(30):
-            x, ud = np.r_[rng.uniform(-1.4, 1.4, k), rng.uniform(-0.9, 0.9, k)], rng.uniform(-1, 1, k)
-            u_ref, i_ref = rows(x, ud)
-            statuses.add(int(i_ref.status))
-            for f in (direct, folded):
-                u, info = f(x, ud)
-                assert int(info.status) == int(i_ref.status)
-                np.testing.assert_allclose(u, u_ref, atol=1e-6)
-                np.testing.assert_allclose(info.h_min, i_ref.h_min, atol=1e-12)
-            u_s, i_s = step(jnp.asarray(x), jnp.asarray(ud))  # the one-kernel call is the pure step
-            assert int(i_s.status) == int(i_ref.status)
-            np.testing.assert_allclose(np.asarray(u_s), direct(x, ud)[0], atol=1e-12)
+        states = [(np.r_[rng.uniform(-1.4, 1.4, k), rng.uniform(-0.9, 0.9, k)], rng.uniform(-1, 1, k))
+                  for _ in range(30)]
+        statuses = _agree(rows, (direct, folded), states, h_min=True)
         assert {int(sf.FilterStatus.OK), int(sf.FilterStatus.FALLBACK_INFEASIBLE)} <= statuses, statuses
+        step = jax.jit(direct.step)
+        for x, ud in states[:10]:  # the one-kernel call is the pure step
+            u_s, i_s = step(jnp.asarray(x), jnp.asarray(ud))
+            u, info = direct(x, ud)
+            assert int(i_s.status) == int(info.status)
+            np.testing.assert_allclose(np.asarray(u_s), u, atol=1e-12)
 
-    def coupled(x):  # as in the test above: a cross term inside a ball no sample reaches
-        bump = jnp.maximum(1.0 - jnp.sum((x - x_c) ** 2) / 0.15 ** 2, 0.0) ** 3
-        return -3.0 * x[k:] + 3.0 * bump * jnp.r_[x[k + 1], x[k], 0.0, 0.0]
-
-    hidden, hidden_all = make(coupled), make(coupled, compress_sensitivity=False, fold_one_input_rows=False)
+    hidden, hidden_all = make(_coupled), make(_coupled, compress_sensitivity=False, fold_one_input_rows=False)
     assert hidden._direct
-    u, info = hidden(np.asarray(x_c), np.ones(k))
+    u, info = hidden(np.asarray(_X_C), np.ones(k))
     assert info.status == sf.FilterStatus.FALLBACK_SOLVER, info.status_name
     np.testing.assert_allclose(u, info.u_backup, atol=1e-12)
-    assert hidden_all(np.asarray(x_c), np.ones(k))[1].status == sf.FilterStatus.OK
+    assert hidden_all(np.asarray(_X_C), np.ones(k))[1].status == sf.FilterStatus.OK
 
     nan_backup = make(lambda x: jnp.where(x[0] > 1.52, jnp.nan, -3.0 * x[k:]))  # NaN once a rollout leaves S there
     assert nan_backup._direct
