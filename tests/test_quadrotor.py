@@ -352,16 +352,6 @@ def test_a_narrow_frontier_where_the_lidar_ran_out_of_range_is_not_a_pocket_tip(
     assert pl.open.sum() == 1 and pl.open[tuple(pl.cell(np.array([12.0, 3.75])))]
     pl.goal = pl.path = None
     assert pl.plan(p) and pl.goal[0] > 11.0 and pl.goal[1] < 5.0
-    # where the vehicle gave up a goal (or was blocked) within open_void m, an open frontier is a pocket's
-    # receding tip again (seed 1 toured such pockets for 1100 s): last-resort, the hall's frontier first
-    pl.given_up.append(np.array([8.5, 3.0]))  # 3.6 m from it: outside the given-up goal's own 3 m exclusion
-    pl.cfg = replace(cfg, open_void=3.0)
-    pl.goal = pl.path = None
-    assert pl.plan(p) and pl.goal[0] > 11.0 and pl.goal[1] < 5.0  # further than open_void: still open
-    pl.cfg = cfg
-    pl.goal = pl.path = None
-    assert pl.plan(p) and pl.goal[1] > 14.0
-    assert pl.open.sum() == 1  # the cell stays open: only its exemption is void near the failure
 
 
 def test_planner_prefers_a_wide_frontier_to_a_closer_narrow_pocket_and_slows_in_narrow_passages():

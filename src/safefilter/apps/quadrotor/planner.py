@@ -29,12 +29,7 @@
   however small and narrow (a 1.1 m stretch of the main route looked like a
   pocket tip from 6 m: the third cave's top fifth was never reached), and
   like them is reached within ``reached_last`` and looked at first when just
-  short of it (a narrow bend's frontier: run Q's fix). Not within
-  ``open_void`` m of a goal given up or a bottleneck blocked: a long narrow
-  pocket the lidar sees far into keeps a receding open frontier the vehicle
-  cannot reach (the first cave's 0.4-1.1 m branch at (105-121, 287) m), so
-  such goals never ran out and the blocks on the main route were never
-  lifted (seed 1 stalled at 65 % from 840 s).
+  short of it (a narrow bend's frontier: run Q's fix).
 * Local plan: a smoothing spline through the path; the look-ahead point
   ``lookahead`` m ahead of the vehicle's closest point on it gives
   V_des = (target - p) / t_lookahead, capped at V_MAX (5 m/s, the paper's cap),
@@ -93,7 +88,6 @@ class PlannerConfig:
     frontier_at_vehicle: bool = False  # depth camera: a cluster touching the vehicle is a goal through its far cells
     small_clusters_last: bool = False  # depth camera: clusters under min_cluster are goals when nothing else is left
     open_beyond: float = 3.0  # rays went on this far (m) past a frontier: open, a goal before the last-resort ones
-    open_void: float = 10.0  # ... unless within this many m of a goal given up or a bottleneck blocked (a pocket)
 
 
 class Planner:
@@ -358,12 +352,7 @@ class Planner:
         dist, pred = dijkstra(A, directed=False, indices=s, return_predecessors=True)
         best, best_key, best_last = None, (True, np.inf), False
         lab_reach = ndimage.grey_dilation(labels, size=(5, 5)) * fr_reach
-        opened = self.open[w0[0]:w0[0] + sub.shape[0], w0[1]:w0[1] + sub.shape[1]].copy()
-        failed = self.given_up + self.blocked + self.lifted
-        if failed and opened.any():  # where the vehicle failed before, an open frontier is a pocket's receding tip
-            oc = np.argwhere(opened)
-            d = np.min(np.linalg.norm(self.centre(oc + w0)[:, None] - np.array(failed)[None], axis=2), axis=1)
-            opened[tuple(oc[d < c.open_void].T)] = False
+        opened = self.open[w0[0]:w0[0] + sub.shape[0], w0[1]:w0[1] + sub.shape[1]]
         open_labels = set(np.unique(ndimage.grey_dilation(labels, size=(3, 3))[opened]).tolist()) - {0}
         for lab in range(1, k + 1):
             size = int((labels == lab).sum())
