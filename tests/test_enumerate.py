@@ -12,7 +12,7 @@ from test_qp import infeasible_qp
 
 import safefilter as sf
 from safefilter.qp import QPResult, QPStatus, get_backend
-from safefilter.qp.base import EnumerationBackend
+from safefilter.qp.base import ActiveSetBackend, EnumerationBackend
 from safefilter.qp.enumerate import enumeration_solve
 
 AGREE_TOL = 1e-7  # |z - z_oracle|_inf (issue #12 asks 1e-6)
@@ -459,6 +459,25 @@ def test_grouped_box_rows_read_from_the_grouped_directions_keep_every_check():
     u, info = nan_backup(np.r_[1.45, np.zeros(k - 1), 0.9, np.zeros(k - 1)], np.r_[1.0, np.zeros(k - 1)])
     assert info.status == sf.FilterStatus.FALLBACK_NONFINITE, info.status_name
     assert np.all(np.isfinite(u)) and np.all(np.abs(u) <= 1.0)
+
+    class Liar(ActiveSetBackend):  # "SOLVED" with the box-clipped target, whatever the rows
+        def solve(self, H, c, A, l, lb, ub, warm=None):
+            return QPResult(jnp.clip(-c, lb, ub), jnp.int32(QPStatus.SOLVED), jnp.int32(1))
+
+    liar, ref = make(plain, qp=Liar()), make(plain)
+    assert liar._direct
+    rng = np.random.default_rng(21)
+    caught = 0
+    for _ in range(30):
+        x, ud = np.r_[rng.uniform(-1.4, 1.4, k), rng.uniform(-0.9, 0.9, k)], rng.uniform(-1, 1, k)
+        (u, info), (u_ref, i_ref) = liar(x, ud), ref(x, ud)
+        if info.status == sf.FilterStatus.OK:  # only where the clipped target is the exact answer
+            np.testing.assert_allclose(u, u_ref, atol=1e-6)
+        else:
+            np.testing.assert_allclose(u, info.u_backup, atol=1e-12)
+            caught += i_ref.status == sf.FilterStatus.OK and info.status == sf.FilterStatus.FALLBACK_SOLVER
+    assert caught >= 3, caught
+    assert not make(plain, relax=1e3)._direct  # relaxed filters keep every row (the fold needs relax=None)
 
     obstacle = sf.FunctionSet(lambda x: jnp.concatenate([x - lo, -lo - x, jnp.sum((x[:2] - 1.2) ** 2)[None] - 0.09]),
                               2 * k, bounds=(lo, -lo))

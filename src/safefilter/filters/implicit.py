@@ -661,7 +661,8 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
             return (jnp.concatenate([a[rest], l[rest, None]], -1), folded) if keep else folded
         sep = self._separable
         keep = self._stores_rows
-        reduce = _interval_fold if self._fold else _min_fold if sep is None else _separable_fold
+        # (the direct path folds no `off`: its pattern is the grouped directions' check)
+        reduce = _interval_fold if self._fold or self._direct else _min_fold if sep is None else _separable_fold
 
         col = self._colouring
         if col is None:
@@ -671,13 +672,12 @@ class ImplicitFilter(UsesBackupProblem, QPFilter):
             group, R = _grouped(S, P, r)
             D = jnp.concatenate([g0 @ S, (g0 @ r)[:, None]], 1)
 
-            def observe_c(x, W, dx, k):
-                V, res = _decompress(W, S, P, r)
-                o = observe(x, V, dx, k)
-                return (o[0], (o[1], res)) if keep else (o, res)
-
-            if self._direct:  # every row is a one-input box row: its entry of V read from W, V never formed
-                reduce = _interval_fold
+            if not self._direct:
+                def observe_c(x, W, dx, k):
+                    V, res = _decompress(W, S, P, r)
+                    o = observe(x, V, dx, k)
+                    return (o[0], (o[1], res)) if keep else (o, res)
+            else:  # every row is a one-input box row: its entry of V read from W, V never formed
                 cols, coef, offset = self._selector
                 one, inputs = sep[0], sep[1]
                 c_one, k_one, g_one = cols[one], coef[one], group[inputs]
