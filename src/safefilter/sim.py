@@ -319,7 +319,9 @@ def batch_mode(filt) -> str:
     steps/s vmapped and 19k steps/s mapped (benchmarks/multi_input.py). The
     fixed-cost KKT enumeration (qp/enumerate.py, m = 2, 3) has no such loop,
     yet on XLA CPU it too ran far slower vmapped: its enumeration of 22 rows
-    took 47 us per problem vmapped over 256 and 2.7 us mapped (loaded core).
+    took 47 us per problem vmapped over 256 and 2.7 us mapped (loaded core):
+    the batched small products go to YNNPACK fusions, and even with those
+    off the vmapped step is no faster than mapping (benchmarks/batch_layout.py).
     So on the CPU every multi-input QP filter is mapped; everything else
     (one-input folds, blending, other devices) is vmapped.
 
