@@ -22,13 +22,11 @@
   else is left. A failed plan first retries the abandoned goals
   (each once), then lifts the blocked bottlenecks (each once); the cave
   counts as explored only after ``patience`` failed plans in a row. The
-  blocks more than ``stall_keep`` m from the vehicle are also lifted when
-  the map stops growing (under ``stall_area`` m^2 of new free plan-view
-  area in ``stall_time`` s): the goals left are not paying off, and a block
-  may be what closes the way on (the second cave's main route was blocked
-  at a 1.2 m corridor where a side branch leaves it, and the vehicle toured
-  pockets for 1100 s at 65 % explored); the blocks near the vehicle are
-  what just stopped it (lifting them too sent it back into its stall).
+  blocks are also lifted when the map stops growing (under ``stall_area`` m^2 of new
+  free plan-view area in ``stall_time`` s): the goals left are not paying
+  off, and a block may be what closes the way on (the second cave's main
+  route was blocked at a 1.2 m corridor where a side branch leaves it, and
+  the vehicle toured pockets for 1100 s at 65 % explored).
 * Open frontiers: a frontier cell past which the sensor's last look saw free
   space go on (``observe``: rays that left the plan-view band there and went
   ``open_beyond`` m further, or ended at max range) is not the unseen tip of
@@ -97,7 +95,6 @@ class PlannerConfig:
     open_beyond: float = 3.0  # rays went on this far (m) past a frontier: open, a goal before the last-resort ones
     stall_time: float = 120.0  # the map grew by under stall_area (m^2) in this long (s): lift the blocks
     stall_area: float = 30.0
-    stall_keep: float = 15.0  # blocks this near the vehicle (m) stay at a stall: they are what just stopped it
 
 
 class Planner:
@@ -217,8 +214,8 @@ class Planner:
         With the time t (s), a map that stopped growing first lifts the blocks (``_stalled``)."""
         c = self.cfg
         g = self.grid
-        if t is not None and self._stalled(t):  # lift the blocks away from the vehicle (those near it just stopped it)
-            self._lift(p[:2], c.stall_keep)  # (abandoned goals stay so: they led into the stalls)
+        if t is not None and self._stalled(t):
+            self._lift()  # (abandoned goals stay so: the second cave's lay in the side branch whose mouth was blocked)
         w0 = np.maximum(self.cell(p[:2] - c.window), 0)
         w1 = np.minimum(self.cell(p[:2] + c.window) + 1, g.shape)
         # the window, then the whole map; with a depth camera last clusters whose best cell is at the vehicle,
@@ -263,12 +260,10 @@ class Planner:
         self.given_up = [q for q in self.given_up if not any(q is a for a in again)]
         return bool(again)
 
-    def _lift(self, p: np.ndarray | None = None, keep: float = 0.0) -> bool:
+    def _lift(self) -> bool:
         """Lift each block once (a blocked bottleneck may cut off the rest of the cave: the full run declared 67 %
-        "explored" so), with p those at least ``keep`` m from p; one set again at the same place stays for good.
-        False if none was lifted."""
-        lift = [q for q in self.blocked if not any(np.linalg.norm(q - r) < 1.5 for r in self.lifted)
-                and (p is None or np.linalg.norm(q - p) >= keep)]
+        "explored" so); one set again at the same place stays for good. False if none is left to lift."""
+        lift = [q for q in self.blocked if not any(np.linalg.norm(q - r) < 1.5 for r in self.lifted)]
         self.lifted += lift
         self.blocked = [q for q in self.blocked if not any(q is a for a in lift)]
         return bool(lift)
