@@ -488,32 +488,6 @@ def test_planner_blocks_the_bottleneck_where_the_vehicle_got_stuck():
     assert not pl.plan(p) and len(pl.blocked) == 1  # the second block at the same place stays
 
 
-def test_planner_lifts_the_blocks_when_the_map_stops_growing():
-    """A block that closes the only way on while other goals remain (the second cave: its main route blocked at a
-    1.2 m corridor, 1100 s touring pockets at 65 %): once the map's free area grew by under ``stall_area`` in
-    ``stall_time`` s of timed plans, the blocks are lifted (once each); a map that keeps growing keeps them."""
-    from dataclasses import replace
-
-    from safefilter.apps.quadrotor.planner import Planner
-
-    pl = _narrowing_map()
-    p = np.array([5.0, 3.0, 1.5])
-    assert pl.plan(p) and pl.goal[0] > 12.0
-    pl.give_up(p)
-    assert len(pl.blocked) == 1
-    ij = np.argwhere(np.ones(pl.grid.shape, bool))
-    x, y = (v.reshape(pl.grid.shape) for v in pl.centre(ij).T)
-    pl.grid[(x > 1) & (x < 2.5) & (y > 1) & (y < 2.5)] = UNKNOWN  # a pocket left in room A
-    grower = Planner(None, pl.size, replace(pl.cfg, stall_area=2.0))
-    grower.grid[:], grower.blocked = pl.grid, list(pl.blocked)
-    for t in (0.0, 60.0, 119.0):
-        assert pl.plan(p, t) and pl.goal[0] < 6.0 and len(pl.blocked) == 1 and pl.stalls == 0  # room A's pocket
-    assert pl.plan(p, 121.0) and pl.stalls == 1 and not pl.blocked and len(pl.lifted) == 1
-    for t in (0.0, 60.0, 121.0):
-        grower.grid[(x > 13) & (x < 13.5 + t / 60) & (y > 0.5) & (y < 5.5)] = FREE  # 5 m^2 a minute
-        assert grower.plan(p, t) and len(grower.blocked) == 1 and grower.stalls == 0
-
-
 def test_max_wall_ends_the_flight_with_metrics():
     """RunConfig.max_wall (`--max-wall`): past the wall-time limit the flight ends early and still reports."""
     r = run(RunConfig(small=True, max_time=30.0, max_wall=1e-9, filter_rate=100.0), progress=False)

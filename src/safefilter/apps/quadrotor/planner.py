@@ -21,12 +21,7 @@
   tapering pocket's tip, seen from its mouth) are goals only when nothing
   else is left. A failed plan first retries the abandoned goals
   (each once), then lifts the blocked bottlenecks (each once); the cave
-  counts as explored only after ``patience`` failed plans in a row. The
-  blocks are also lifted when the map stops growing (under ``stall_area`` m^2 of new
-  free plan-view area in ``stall_time`` s): the goals left are not paying
-  off, and a block may be what closes the way on (the second cave's main
-  route was blocked at a 1.2 m corridor where a side branch leaves it, and
-  the vehicle toured pockets for 1100 s at 65 % explored).
+  counts as explored only after ``patience`` failed plans in a row.
 * Open frontiers: a frontier cell past which the sensor's last look saw free
   space go on (``observe``: rays that left the plan-view band there and went
   ``open_beyond`` m further, or ended at max range) is not the unseen tip of
@@ -93,8 +88,6 @@ class PlannerConfig:
     frontier_at_vehicle: bool = False  # depth camera: a cluster touching the vehicle is a goal through its far cells
     small_clusters_last: bool = False  # depth camera: clusters under min_cluster are goals when nothing else is left
     open_beyond: float = 3.0  # rays went on this far (m) past a frontier: open, a goal before the last-resort ones
-    stall_time: float = 120.0  # the map grew by under stall_area (m^2) in this long (s): lift the blocks
-    stall_area: float = 30.0
 
 
 class Planner:
@@ -120,8 +113,6 @@ class Planner:
         self.lifted: list = []  # blocks lifted once because nothing else could be planned
         self.open = np.zeros(self.grid.shape, bool)  # cells past which the last look saw free space go on (observe)
         self.rejected: dict = {}  # the last failed plan: why its frontier clusters were not goals (reason: count)
-        self.growth: list = []  # (t, free plan-view area m^2) at each timed plan since the last stall (plan(p, t))
-        self.stalls = 0  # times the map stopped growing (the blocks then lifted)
         self._why: dict = {}  # the same, counted during the plan in progress
 
     # ------------------------------------------------------------------ map
@@ -209,13 +200,10 @@ class Planner:
 
     # ------------------------------------------------------------------ global plan
 
-    def plan(self, p: np.ndarray, t: float | None = None) -> bool:
-        """Choose a frontier cluster and the path to it; False when none is reachable (exploration done).
-        With the time t (s), a map that stopped growing first lifts the blocks (``_stalled``)."""
+    def plan(self, p: np.ndarray) -> bool:
+        """Choose a frontier cluster and the path to it; False when none is reachable (exploration done)."""
         c = self.cfg
         g = self.grid
-        if t is not None and self._stalled(t):
-            self._lift()  # (abandoned goals stay so: the second cave's lay in the side branch whose mouth was blocked)
         w0 = np.maximum(self.cell(p[:2] - c.window), 0)
         w1 = np.minimum(self.cell(p[:2] + c.window) + 1, g.shape)
         # the window, then the whole map; with a depth camera last clusters whose best cell is at the vehicle,
@@ -246,43 +234,23 @@ class Planner:
                 self.fails = 0
                 return True
         self.path, self.goal = None, None
-        if self._retry() or self._lift():
+        # abandoned goals may be reachable now (map grown, vehicle elsewhere): try each of them once more
+        again = [q for q in self.given_up if not any(np.linalg.norm(q - r) < 3.0 for r in self.retried)]
+        if again:
+            self.retried += again
+            self.given_up = [q for q in self.given_up if not any(q is a for a in again)]
+            return self.plan(p)
+        # a blocked bottleneck may cut off the rest of the cave (the full run declared 67 % "explored" so): lift
+        # each block once before a failure counts; one set again at the same place stays for good
+        lift = [q for q in self.blocked if not any(np.linalg.norm(q - r) < 1.5 for r in self.lifted)]
+        if lift:
+            self.lifted += lift
+            self.blocked = [q for q in self.blocked if not any(q is a for a in lift)]
             return self.plan(p)
         self.rejected = dict(self._why)
         self.fails += 1
         self.done = self.fails >= c.patience  # nothing reachable, repeatedly: explored
         return False
-
-    def _retry(self) -> bool:
-        """Try each abandoned goal once more (map grown, vehicle elsewhere: reachable now?); False if none is left."""
-        again = [q for q in self.given_up if not any(np.linalg.norm(q - r) < 3.0 for r in self.retried)]
-        self.retried += again
-        self.given_up = [q for q in self.given_up if not any(q is a for a in again)]
-        return bool(again)
-
-    def _lift(self) -> bool:
-        """Lift each block once (a blocked bottleneck may cut off the rest of the cave: the full run declared 67 %
-        "explored" so); one set again at the same place stays for good. False if none is left to lift."""
-        lift = [q for q in self.blocked if not any(np.linalg.norm(q - r) < 1.5 for r in self.lifted)]
-        self.lifted += lift
-        self.blocked = [q for q in self.blocked if not any(q is a for a in lift)]
-        return bool(lift)
-
-    def _stalled(self, t: float) -> bool:
-        """Whether the map's free plan-view area grew by under ``stall_area`` in the last ``stall_time`` s (then
-        the record starts over: one stall per ``stall_time``)."""
-        c = self.cfg
-        area = float(np.count_nonzero(self.grid == FREE)) * c.res ** 2
-        self.growth.append((t, area))
-        old = [a for s, a in self.growth if s <= t - c.stall_time]
-        if not old:
-            return False
-        self.growth = [(t - c.stall_time, old[-1])] + [(s, a) for s, a in self.growth if s > t - c.stall_time]
-        if area - old[-1] >= c.stall_area:
-            return False
-        self.stalls += 1
-        self.growth = [(t, area)]
-        return True
 
     def give_up(self, p: np.ndarray) -> None:
         """The vehicle at p made no progress towards the goal: abandon it, and block the bottleneck that stopped

@@ -84,7 +84,7 @@ def planner_state(planner: Planner, v_des: np.ndarray, v_safe: np.ndarray) -> di
             float(np.sum(np.linalg.norm(np.diff(planner.path, axis=0), axis=1))),
             "v_des": as_list(v_des), "v_safe": as_list(v_safe), "fails": planner.fails,
             "given up": [as_list(q) for q in planner.given_up], "blocked": [as_list(q) for q in planner.blocked],
-            "lifted": len(planner.lifted), "stalls": planner.stalls, "visited": len(planner.visited),
+            "lifted": len(planner.lifted), "visited": len(planner.visited),
             "last failed plan": planner.rejected}
 
 
@@ -201,7 +201,7 @@ def run(cfg: RunConfig = RunConfig(), progress: bool = True, snapshot_times=()) 
         if due and not planner.done:
             last_plan = k
             planner.refresh(s.p)
-            planner.plan(s.p, t)
+            planner.plan(s.p)
             counts["plans"] += 1
             if planner.done and done_time is None:
                 done_time = t
