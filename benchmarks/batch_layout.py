@@ -1,6 +1,6 @@
 """Why batches of multi-input filters do not speed up on XLA CPU (issue #12's batched target), measured.
 
-    taskset -c 1 .venv/bin/python benchmarks/batch_layout.py [--trials 256] [--rounds 5]
+    taskset -c 1 .venv/bin/python benchmarks/batch_layout.py [--trials 256] [--rounds 5] [--profile]
 
 Two measurements, all in one process, rounds interleaved, medians in us per state:
 
@@ -13,13 +13,21 @@ Two measurements, all in one process, rounds interleaved, medians in us per stat
    steps, the three obstacle rows at each step stored): mapped, vmapped (the batch
    axis leading, as vmap puts it) and written with the batch axis *last* (every op
    elementwise over contiguous trials): the layout a batched filter core would need.
+
+``--profile`` also traces three calls of the vmapped step (XLA defaults, ``jax.profiler``) and prints
+where their time goes, per op (the ``ynn_fusion*`` entries are YNNPACK library calls).
 """
 
 from __future__ import annotations
 
 import argparse
+import glob
+import gzip
+import json
 import platform
+import tempfile
 import time
+from collections import defaultdict
 
 import safefilter as sf  # first: applies the XLA CPU option before JAX initialises
 
@@ -74,10 +82,29 @@ def median_us(fn, args, per: int, rounds: int) -> list[float]:
     return out
 
 
+def profile(fn, args, calls: int = 3, top: int = 12) -> None:
+    """Trace ``calls`` calls of fn and print the ops that took the most time (us per call, times per call)."""
+    jax.block_until_ready(fn(*args))
+    with tempfile.TemporaryDirectory() as d:
+        with jax.profiler.trace(d):
+            for _ in range(calls):
+                jax.block_until_ready(fn(*args))
+        events = json.load(gzip.open(glob.glob(f"{d}/**/*.trace.json.gz", recursive=True)[0]))["traceEvents"]
+    total, count = defaultdict(float), defaultdict(int)
+    for e in events:
+        if e.get("ph") == "X" and not e["name"].startswith(("$", "Thunk", "Pjit", "Common")):
+            total[e["name"]] += e.get("dur", 0)
+            count[e["name"]] += 1
+    print(f"\nProfile of the vmapped step (XLA defaults), per call:\n\n| op | us | times |\n|---|---|---|")
+    for name, t in sorted(total.items(), key=lambda kv: -kv[1])[:top]:
+        print(f"| {name} | {t / calls:.0f} | {count[name] // calls} |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--trials", type=int, default=256)
     ap.add_argument("--rounds", type=int, default=5)
+    ap.add_argument("--profile", action="store_true")
     a = ap.parse_args()
     B = a.trials
     step = di_filter("enumerate").step  # (turns float64 on)
@@ -106,6 +133,8 @@ def main() -> None:
     print("| variant | us per state (median) | min |\n|---|---|---|")
     for k, v in times.items():
         print(f"| {k} | {np.median(v):.1f} | {np.min(v):.1f} |")
+    if a.profile:
+        profile(*variants["filter step, vmapped (XLA defaults)"])
 
 
 if __name__ == "__main__":
