@@ -29,7 +29,7 @@ import tempfile
 import time
 from collections import defaultdict
 
-import safefilter as sf  # first: applies the XLA CPU option before JAX initialises
+import safefilter  # noqa: F401  (first: applies the XLA CPU option before JAX initialises)
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -72,10 +72,11 @@ def rollout_rows(x0, steps: int = 100, dt: float = 0.01):
     return jax.lax.scan(body, z0, None, length=steps)
 
 
-def median_us(fn, args, per: int, rounds: int) -> list[float]:
+def times_us(fn, args, per: int, calls: int) -> list[float]:
+    """Wall time of each of ``calls`` calls of fn(*args) after a warm-up, in us per ``per`` states."""
     jax.block_until_ready(fn(*args))
     out = []
-    for _ in range(rounds):
+    for _ in range(calls):
         t0 = time.perf_counter()
         jax.block_until_ready(fn(*args))
         out.append(1e6 * (time.perf_counter() - t0) / per)
@@ -127,7 +128,7 @@ def main() -> None:
     times = {k: [] for k in variants}
     for _ in range(a.rounds):
         for k, (fn, args) in variants.items():
-            times[k] += median_us(fn, args, B, 1)
+            times[k] += times_us(fn, args, B, 1)
     print(f"{B} states, {a.rounds} interleaved rounds; {platform.processor() or platform.machine()}, "
           f"jax {jax.__version__}\n")
     print("| variant | us per state (median) | min |\n|---|---|---|")
