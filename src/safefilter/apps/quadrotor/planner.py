@@ -88,6 +88,7 @@ class PlannerConfig:
     frontier_at_vehicle: bool = False  # depth camera: a cluster touching the vehicle is a goal through its far cells
     small_clusters_last: bool = False  # depth camera: clusters under min_cluster are goals when nothing else is left
     open_beyond: float = 3.0  # rays went on this far (m) past a frontier: open, a goal before the last-resort ones
+    last_in_window: bool = True  # last-resort clusters in the window come before ordinary goals outside it
 
 
 class Planner:
@@ -218,7 +219,10 @@ class Planner:
         # run's lidar stopped 2 m short of the frontier at the 1.3 m main route's 95-degree bend at (14, 286.3)
         # m, left for larger clusters elsewhere, and never came back (one of ~40 last-resort clusters).
         whole = (np.zeros(2, int), np.array(g.shape))
-        tries = [(w0, w1, False, 0, c.look_near), (*whole, False, 0, -1.0)]
+        tries = [(w0, w1, False, 0, c.look_near)]
+        if c.last_in_window:  # nothing ordinary in the window: its last-resort clusters before a trip across the map
+            tries.append((w0, w1, False, 1, -1.0))
+        tries.append((*whole, False, 0, -1.0))
         if c.frontier_at_vehicle:
             tries.append((*whole, True, 0, -1.0))
         tries.append((*whole, c.frontier_at_vehicle, 1, -1.0))
