@@ -350,6 +350,25 @@ def test_a_last_resort_frontier_in_the_window_comes_before_a_trip_across_the_map
     assert near.plan(np.array([75.0, 3.0, 1.5])) and near.goal[0] > 100.0
 
 
+def test_the_current_goal_stays_a_goal_when_its_frontier_shrinks_to_look_like_a_pocket_tip():
+    """The second cave's way north: the goal's cluster, 8 cells of clearance 0.79 m, was 4 cells of 0.5 m one scan
+    later, 5 m short of it; skipped as a pocket tip, the plan turned back and the rest of the cave was lost. The
+    current goal's cluster is not skipped so (it is reached closely, as a last-resort goal); a fresh plan still
+    skips it."""
+    from dataclasses import replace
+
+    from safefilter.apps.quadrotor.planner import PlannerConfig
+
+    cfg = replace(PlannerConfig(), tiny_cluster=50, goal_pref=1.0, look_near=-1.0, narrow_goal_cost=0.0)
+    p = np.array([8.0, 3.0, 1.5])
+    fresh = _bend_map(cfg)
+    assert fresh.plan(p) and fresh.goal[1] > 14.0  # the bend's frontier looks like a pocket tip: the hall's
+    pl = _bend_map(cfg)
+    pl.goal = np.array([12.0, 4.0])  # the bend's frontier was the goal before it shrank
+    assert pl.plan(p) and pl.goal[0] > 11.0 and pl.goal[1] < 5.0
+    assert pl.radius == cfg.reached_last
+
+
 def test_a_narrow_frontier_where_the_lidar_ran_out_of_range_is_not_a_pocket_tip():
     """The third cave's 1.1 m stretch of main route looked like a pocket tip (a 3-4 cell frontier, clearance
     0.56 m) and was left for good. A frontier past which the sensor's last look saw free space go on (a ray

@@ -18,8 +18,10 @@
   grid, wall voxels inflated) stays open; a goal cell needs
   ``goal_clearance``. A start cell inside the inflated walls is replaced by
   the nearest walkable cell. Small frontier clusters in narrow places (a
-  tapering pocket's tip, seen from its mouth) are goals only when nothing
-  else is left. A failed plan first retries the abandoned goals
+  tapering pocket's tip, seen from its mouth) are last-resort goals: only
+  when the window holds no other goal (they come before a trip across the
+  map: the second cave's only way on was such a cluster 7 m ahead, and the
+  plan chose a frontier 1025 m away), or the whole map none. A failed plan first retries the abandoned goals
   (each once), then lifts the blocked bottlenecks (each once); the cave
   counts as explored only after ``patience`` failed plans in a row.
 * Open frontiers: a frontier cell past which the sensor's last look saw free
@@ -392,14 +394,19 @@ class Planner:
             # length times the clearance penalty >= 1, at most 3 near; run 15 flip-flopped for ~20 minutes between
             # a frontier ahead and a pocket tip 3 m away through the wall, 52 m by path)
             first = last and np.linalg.norm(goal - p[:2]) <= near and d[j] - narrow[j] <= 3.0 * near
-            if last and tier < 1 and not first and lab not in open_labels:  # (open: a goal now, reached closely)
+            # the current goal's cluster: one that shrinks as the vehicle comes near is being seen past, not a pocket
+            # tip seen from its mouth (the second cave's way north, 8 cells of clearance 0.79 m, was 4 of 0.5 m one
+            # scan later, 5 m short of it; the plan turned back to a side branch and the rest of the cave was lost)
+            current = self.goal is not None and \
+                np.min(np.linalg.norm(self.centre(cells + w0) - self.goal, axis=1)) < 2.0
+            if last and tier < 1 and not (first or current) and lab not in open_labels:  # (open: a goal, reached closely)
                 self._reject("tiny and narrow (pocket tip)")
                 continue  # a small frontier in a narrow place: the tip of a pocket, seen from its mouth
             if not np.isfinite(d[j]):
                 self._reject("unreachable")
                 continue
             cost = d[j] - c.w_size * np.sqrt(size * c.res ** 2)
-            if self.goal is not None and np.min(np.linalg.norm(self.centre(cells + w0) - self.goal, axis=1)) < 2.0:
+            if current:
                 cost -= c.hysteresis  # keep the current goal unless another is clearly better
             if np.linalg.norm(goal - p[:2]) < 0.5 * (c.reached_last if last else c.reached):
                 self._reject("at the vehicle")
