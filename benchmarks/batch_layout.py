@@ -14,6 +14,8 @@ Two measurements, all in one process, rounds interleaved, medians in us per stat
    axis leading, as vmap puts it) and written with the batch axis *last* (every op
    elementwise over contiguous trials): the layout a batched filter core would need.
 
+``--input-layout`` adds the vmapped step and rollout compiled with their inputs laid out trials-minor
+(``jax.experimental.layout``: does XLA then carry that layout inside? No, measured).
 ``--profile`` also traces three calls of the vmapped step (XLA defaults, ``jax.profiler``) and prints
 where their time goes, per op (the ``ynn_fusion*`` entries are YNNPACK library calls).
 """
@@ -106,6 +108,7 @@ def main() -> None:
     ap.add_argument("--trials", type=int, default=256)
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--profile", action="store_true")
+    ap.add_argument("--input-layout", action="store_true", help="also vmap with trials-minor input layouts")
     a = ap.parse_args()
     B = a.trials
     step = di_filter("enumerate").step  # (turns float64 on)
@@ -122,6 +125,15 @@ def main() -> None:
         "rollout + rows, vmapped (trials leading)": (jax.jit(jax.vmap(lambda x: rollout_rows(x)[1])), (X,)),
         "rollout + rows, trials last (elementwise)": (jax.jit(lambda X: rollout_rows(X.T)[1]), (X,)),
     }
+    if a.input_layout:
+        from jax.experimental.layout import Format, Layout
+
+        minor = Format(Layout((1, 0)), jax.sharding.SingleDeviceSharding(jax.devices()[0]))  # trials minor
+        Xm, Um = jax.device_put(X, minor), jax.device_put(U, minor)
+        variants["filter step, vmapped, YNNPACK off, inputs trials-minor"] = (
+            jax.jit(jax.vmap(one), in_shardings=(minor, minor)).lower(Xm, Um).compile(YNN_OFF), (Xm, Um))
+        variants["rollout + rows, vmapped, input trials-minor"] = (
+            jax.jit(jax.vmap(lambda x: rollout_rows(x)[1]), in_shardings=minor), (Xm,))
     ref = np.asarray(variants["rollout + rows, vmapped (trials leading)"][0](X)[0])
     lane = np.asarray(variants["rollout + rows, trials last (elementwise)"][0](X)[0])
     assert np.allclose(np.moveaxis(lane, -1, 0), ref, atol=1e-12), "the two layouts disagree"
