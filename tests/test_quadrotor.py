@@ -353,8 +353,8 @@ def test_a_last_resort_frontier_in_the_window_comes_before_a_trip_across_the_map
 def test_the_current_goal_stays_a_goal_when_its_frontier_shrinks_to_look_like_a_pocket_tip():
     """The second cave's way north: the goal's cluster, 8 cells of clearance 0.79 m, was 4 cells of 0.5 m one scan
     later, 5 m short of it; skipped as a pocket tip, the plan turned back and the rest of the cave was lost. The
-    current goal's cluster is not skipped so (it is reached closely, as a last-resort goal); a fresh plan still
-    skips it."""
+    current goal's cluster is not skipped so (it is reached closely, as a last-resort goal), unless the vehicle
+    stalled near it before; a fresh plan still skips it."""
     from dataclasses import replace
 
     from safefilter.apps.quadrotor.planner import PlannerConfig
@@ -367,6 +367,11 @@ def test_the_current_goal_stays_a_goal_when_its_frontier_shrinks_to_look_like_a_
     pl.goal = np.array([12.0, 4.0])  # the bend's frontier was the goal before it shrank
     assert pl.plan(p) and pl.goal[0] > 11.0 and pl.goal[1] < 5.0
     assert pl.radius == cfg.reached_last
+    # once per place: where the vehicle stalled before (a block 8.4 m away), a shrinking goal is a pocket tip
+    # again (the first cave chased its tapering pockets' frontiers so and stalled at 21 %)
+    stalled = _bend_map(cfg)
+    stalled.goal, stalled.blocked = np.array([12.0, 4.0]), [np.array([4.0, 1.5])]
+    assert stalled.plan(p) and stalled.goal[1] > 14.0
 
 
 def test_a_narrow_frontier_where_the_lidar_ran_out_of_range_is_not_a_pocket_tip():

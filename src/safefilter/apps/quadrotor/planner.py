@@ -91,6 +91,7 @@ class PlannerConfig:
     small_clusters_last: bool = False  # depth camera: clusters under min_cluster are goals when nothing else is left
     open_beyond: float = 3.0  # rays went on this far (m) past a frontier: open, a goal before the last-resort ones
     last_in_window: bool = True  # last-resort clusters in the window come before ordinary goals outside it
+    stall_radius: float = 10.0  # a shrinking current goal stays a goal unless the vehicle stalled this near it
 
 
 class Planner:
@@ -394,12 +395,15 @@ class Planner:
             # length times the clearance penalty >= 1, at most 3 near; run 15 flip-flopped for ~20 minutes between
             # a frontier ahead and a pocket tip 3 m away through the wall, 52 m by path)
             first = last and np.linalg.norm(goal - p[:2]) <= near and d[j] - narrow[j] <= 3.0 * near
-            # the current goal's cluster: one that shrinks as the vehicle comes near is being seen past, not a pocket
-            # tip seen from its mouth (the second cave's way north, 8 cells of clearance 0.79 m, was 4 of 0.5 m one
-            # scan later, 5 m short of it; the plan turned back to a side branch and the rest of the cave was lost)
             current = self.goal is not None and \
                 np.min(np.linalg.norm(self.centre(cells + w0) - self.goal, axis=1)) < 2.0
-            if last and tier < 1 and not (first or current) and lab not in open_labels:  # (open: a goal, reached closely)
+            # the current goal's cluster, shrunk as the vehicle came near, stays a goal once per place: the second
+            # cave's way north (8 cells of clearance 0.79 m, 4 of 0.5 m one scan later, 5 m short of it) was left
+            # for a side branch and the rest of the cave was lost. Where the vehicle stalled before (a block or a
+            # give-up within ``stall_radius``) it is a pocket tip again: the first cave chased its tapering
+            # pockets' shrinking frontiers and stalled at 21 % (13 give-ups in 720 s)
+            keep = current and not self._stalled_near(goal)
+            if last and tier < 1 and not (first or keep) and lab not in open_labels:  # (open: a goal, reached closely)
                 self._reject("tiny and narrow (pocket tip)")
                 continue  # a small frontier in a narrow place: the tip of a pocket, seen from its mouth
             if not np.isfinite(d[j]):
@@ -427,6 +431,11 @@ class Planner:
         else:
             pts[0] = p[:2]
         return _smooth(pts), pts[-1], best_last
+
+    def _stalled_near(self, q: np.ndarray) -> bool:
+        """A block or give-up (lifted and retried ones too) within ``stall_radius`` m of q."""
+        past = self.blocked + self.lifted + self.given_up + self.retried
+        return bool(past) and float(np.min(np.linalg.norm(np.asarray(past) - q, axis=1))) < self.cfg.stall_radius
 
     def _reject(self, why: str) -> None:
         """Count a reason a plan found no goal (``rejected``: what a run reports when it declares the map explored)."""
