@@ -246,7 +246,7 @@ def test_planner_declares_explored_only_after_patience_and_retries_abandoned_goa
     for i in range(pl.cfg.patience - 1):
         assert not pl.done
         assert not pl.plan(p)
-    assert pl.done and pl.rejected == {"no frontier": 4}  # the window (ordinary, last-resort), the whole map (both)
+    assert pl.done and pl.rejected == {"no frontier": 3}  # the window, the whole map, its small narrow clusters
 
 
 def test_small_frontier_clusters_are_goals_last_with_the_depth_camera():
@@ -316,62 +316,6 @@ def test_a_last_resort_frontier_just_short_of_the_vehicle_is_looked_at_first_and
     # a pocket tip 2 m away through the wall (~10 m by path) is not "right here": run 15 flip-flopped so
     wall = _bend_map(cfg, seen_bend=True)
     assert wall.plan(p) and wall.goal[1] > 14.0 and wall.radius == cfg.reached
-
-
-def test_a_last_resort_frontier_in_the_window_comes_before_a_trip_across_the_map():
-    """The second cave's stall at 66 %: at the top of a 1.2 m link north, the only way on was a 4-cell frontier of
-    clearance 0.56 m 7 m ahead (what a pocket tip looks like), and the plan chose an ordinary frontier 1025 m
-    away by path. With nothing ordinary in the window, the window's last-resort clusters come first."""
-    from dataclasses import replace
-
-    from scipy import ndimage
-
-    from safefilter.apps.quadrotor.planner import Planner, PlannerConfig
-
-    def corridor(cfg):
-        # a 2 m corridor 100 m long, unknown past x = 105 m; at x = 4 m a 1 m slot north, unknown past y = 6 m
-        pl = Planner(None, np.array([110.0, 10.0]), cfg)
-        ij = np.argwhere(np.ones(pl.grid.shape, bool))
-        x, y = (v.reshape(pl.grid.shape) for v in pl.centre(ij).T)
-        free = ((x > 1) & (x < 107) & (y > 2) & (y < 4)) | ((np.abs(x - 4.0) < 0.5) & (y >= 4) & (y < 7))
-        wall = ndimage.binary_dilation(free) & ~free
-        pl.grid[:] = np.where(free, FREE, np.where(wall, OCCUPIED, UNKNOWN))
-        pl.grid[(x > 105) | (y > 6)] = UNKNOWN
-        return pl
-
-    p = np.array([8.0, 3.0, 1.5])  # 4 m from the slot's mouth, ~97 m from the corridor's end
-    pl = corridor(PlannerConfig())
-    assert pl.plan(p) and np.linalg.norm(pl.goal - [4.0, 6.0]) < 1.0  # the slot's frontier, ~7 m by path
-    assert pl.radius == pl.cfg.reached_last  # a last-resort goal: reached closely
-    old = corridor(replace(PlannerConfig(), last_in_window=False))
-    assert old.plan(p) and old.goal[0] > 100.0  # before: the far end first
-    # an ordinary frontier in the window still comes first: the corridor's end 30 m away
-    near = corridor(PlannerConfig())
-    assert near.plan(np.array([75.0, 3.0, 1.5])) and near.goal[0] > 100.0
-
-
-def test_the_current_goal_stays_a_goal_when_its_frontier_shrinks_to_look_like_a_pocket_tip():
-    """The second cave's way north: the goal's cluster, 8 cells of clearance 0.79 m, was 4 cells of 0.5 m one scan
-    later, 5 m short of it; skipped as a pocket tip, the plan turned back and the rest of the cave was lost. The
-    current goal's cluster is not skipped so (it is reached closely, as a last-resort goal), unless the vehicle
-    stalled near it before; a fresh plan still skips it."""
-    from dataclasses import replace
-
-    from safefilter.apps.quadrotor.planner import PlannerConfig
-
-    cfg = replace(PlannerConfig(), tiny_cluster=50, goal_pref=1.0, look_near=-1.0, narrow_goal_cost=0.0)
-    p = np.array([8.0, 3.0, 1.5])
-    fresh = _bend_map(cfg)
-    assert fresh.plan(p) and fresh.goal[1] > 14.0  # the bend's frontier looks like a pocket tip: the hall's
-    pl = _bend_map(cfg)
-    pl.goal = np.array([12.0, 4.0])  # the bend's frontier was the goal before it shrank
-    assert pl.plan(p) and pl.goal[0] > 11.0 and pl.goal[1] < 5.0
-    assert pl.radius == cfg.reached_last
-    # once per place: where the vehicle stalled before (a block 8.4 m away), a shrinking goal is a pocket tip
-    # again (the first cave chased its tapering pockets' frontiers so and stalled at 21 %)
-    stalled = _bend_map(cfg)
-    stalled.goal, stalled.blocked = np.array([12.0, 4.0]), [np.array([4.0, 1.5])]
-    assert stalled.plan(p) and stalled.goal[1] > 14.0
 
 
 def test_a_narrow_frontier_where_the_lidar_ran_out_of_range_is_not_a_pocket_tip():

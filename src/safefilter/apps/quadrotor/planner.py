@@ -18,10 +18,8 @@
   grid, wall voxels inflated) stays open; a goal cell needs
   ``goal_clearance``. A start cell inside the inflated walls is replaced by
   the nearest walkable cell. Small frontier clusters in narrow places (a
-  tapering pocket's tip, seen from its mouth) are last-resort goals: only
-  when the window holds no other goal (they come before a trip across the
-  map: the second cave's only way on was such a cluster 7 m ahead, and the
-  plan chose a frontier 1025 m away), or the whole map none. A failed plan first retries the abandoned goals
+  tapering pocket's tip, seen from its mouth) are goals only when nothing
+  else is left. A failed plan first retries the abandoned goals
   (each once), then lifts the blocked bottlenecks (each once); the cave
   counts as explored only after ``patience`` failed plans in a row.
 * Open frontiers: a frontier cell past which the sensor's last look saw free
@@ -90,8 +88,6 @@ class PlannerConfig:
     frontier_at_vehicle: bool = False  # depth camera: a cluster touching the vehicle is a goal through its far cells
     small_clusters_last: bool = False  # depth camera: clusters under min_cluster are goals when nothing else is left
     open_beyond: float = 3.0  # rays went on this far (m) past a frontier: open, a goal before the last-resort ones
-    last_in_window: bool = True  # last-resort clusters in the window come before ordinary goals outside it
-    stall_radius: float = 10.0  # a shrinking current goal stays a goal unless the vehicle stalled this near it
 
 
 class Planner:
@@ -222,10 +218,7 @@ class Planner:
         # run's lidar stopped 2 m short of the frontier at the 1.3 m main route's 95-degree bend at (14, 286.3)
         # m, left for larger clusters elsewhere, and never came back (one of ~40 last-resort clusters).
         whole = (np.zeros(2, int), np.array(g.shape))
-        tries = [(w0, w1, False, 0, c.look_near)]
-        if c.last_in_window:  # nothing ordinary in the window: its last-resort clusters before a trip across the map
-            tries.append((w0, w1, False, 1, -1.0))
-        tries.append((*whole, False, 0, -1.0))
+        tries = [(w0, w1, False, 0, c.look_near), (*whole, False, 0, -1.0)]
         if c.frontier_at_vehicle:
             tries.append((*whole, True, 0, -1.0))
         tries.append((*whole, c.frontier_at_vehicle, 1, -1.0))
@@ -395,22 +388,14 @@ class Planner:
             # length times the clearance penalty >= 1, at most 3 near; run 15 flip-flopped for ~20 minutes between
             # a frontier ahead and a pocket tip 3 m away through the wall, 52 m by path)
             first = last and np.linalg.norm(goal - p[:2]) <= near and d[j] - narrow[j] <= 3.0 * near
-            current = self.goal is not None and \
-                np.min(np.linalg.norm(self.centre(cells + w0) - self.goal, axis=1)) < 2.0
-            # the current goal's cluster, shrunk as the vehicle came near, stays a goal once per place: the second
-            # cave's way north (8 cells of clearance 0.79 m, 4 of 0.5 m one scan later, 5 m short of it) was left
-            # for a side branch and the rest of the cave was lost. Where the vehicle stalled before (a block or a
-            # give-up within ``stall_radius``) it is a pocket tip again: the first cave chased its tapering
-            # pockets' shrinking frontiers and stalled at 21 % (13 give-ups in 720 s)
-            keep = current and not self._stalled_near(goal)
-            if last and tier < 1 and not (first or keep) and lab not in open_labels:  # (open: a goal, reached closely)
+            if last and tier < 1 and not first and lab not in open_labels:  # (open: a goal now, reached closely)
                 self._reject("tiny and narrow (pocket tip)")
                 continue  # a small frontier in a narrow place: the tip of a pocket, seen from its mouth
             if not np.isfinite(d[j]):
                 self._reject("unreachable")
                 continue
             cost = d[j] - c.w_size * np.sqrt(size * c.res ** 2)
-            if current:
+            if self.goal is not None and np.min(np.linalg.norm(self.centre(cells + w0) - self.goal, axis=1)) < 2.0:
                 cost -= c.hysteresis  # keep the current goal unless another is clearly better
             if np.linalg.norm(goal - p[:2]) < 0.5 * (c.reached_last if last else c.reached):
                 self._reject("at the vehicle")
@@ -431,11 +416,6 @@ class Planner:
         else:
             pts[0] = p[:2]
         return _smooth(pts), pts[-1], best_last
-
-    def _stalled_near(self, q: np.ndarray) -> bool:
-        """A block or give-up (lifted and retried ones too) within ``stall_radius`` m of q."""
-        past = self.blocked + self.lifted + self.given_up + self.retried
-        return bool(past) and float(np.min(np.linalg.norm(np.asarray(past) - q, axis=1))) < self.cfg.stall_radius
 
     def _reject(self, why: str) -> None:
         """Count a reason a plan found no goal (``rejected``: what a run reports when it declares the map explored)."""
