@@ -28,7 +28,7 @@ from safefilter.apps.quadrotor import planner as P
 from safefilter.apps.quadrotor import scenario as S
 from safefilter.apps.quadrotor.mapping import OCCUPIED
 
-STATE = ("grid", "open", "blocked", "given_up", "visited", "retried", "lifted", "goal")
+STATE = ("size", "grid", "open", "blocked", "given_up", "visited", "retried", "lifted", "goal")
 
 
 def fly(a) -> None:
@@ -73,7 +73,7 @@ def fly(a) -> None:
 
 def replay(a) -> None:
     d = pickle.load(open(a.state, "rb"))
-    pl = P.Planner(None, np.array([240.0, 460.0]))
+    pl = P.Planner(None, d["size"])
     pl.grid[:] = d["grid"]
     pl.open[:] = d["open"]
     for k in ("blocked", "given_up", "visited", "retried", "lifted"):
