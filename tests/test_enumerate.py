@@ -260,7 +260,7 @@ def test_step_and_simulate_batch_adversarial_loops_stay_safe(pairs):
         assert np.all(np.abs(res.u) <= 1 + 1e-12) and np.all(np.isfinite(res.u))
         assert np.any(np.asarray(res.info.qp_iterations) > 0)  # the QP ran along the loops
         if k == 2:
-            assert sim.batch_mode(fe) == "map"  # measured faster on the CPU (sim.batch_mode)
+            assert sim.batch_mode(fe) == "last"  # measured faster on the CPU (sim.batch_mode)
             vm = jax.jit(jax.vmap(lambda x, u: fe.step(x, u)[0]))(jnp.asarray(res.x[:, 10]), jnp.asarray(u_des[:, 10]))
             np.testing.assert_allclose(np.asarray(vm), res.u[:, 10], atol=1e-10)
 

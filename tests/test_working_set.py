@@ -106,21 +106,22 @@ def test_step_and_batch_for_two_inputs(filters):
     assert np.all(np.abs(res.u) <= 1 + 1e-12)
 
 
-def test_batches_compile_once_and_map_where_faster(filters, monkeypatch, xla_compiles):
-    """simulate_batch reuses its program (it recompiled on every call); mapped and vmapped batches agree."""
+def test_batches_compile_once_and_every_mode_agrees(filters, xla_compiles):
+    """simulate_batch reuses its program (it recompiled on every call); trials-last, mapped and vmapped
+    batches agree (states, inputs, statuses)."""
     from safefilter import sim
 
     _, ws = filters
-    assert sim.batch_mode(ws) == "map"  # an iterative in-JAX QP on the CPU
+    assert sim.batch_mode(ws) == "last"  # an iterative in-JAX QP on the CPU: trials last
     x0 = np.array([[-1.2, 0.2, 0.3, 0.0], [0.0, -1.5, 0.0, 0.4], [1.0, 1.0, -0.3, -0.3]])
     u_des = np.stack([np.tile(s, (40, 1)) for s in ([1, 0], [0, 1], [-1, -1])])
-    mapped = sf.simulate_batch(ws.system, ws, x0, u_des, 0.01)
-    assert (id(ws.system), 0.01 / 4, 4) in sim._PROGRAMS[ws]
+    last = sf.simulate_batch(ws.system, ws, x0, u_des, 0.01)
+    assert (id(ws.system), 0.01 / 4, 4, "last") in sim._PROGRAMS[ws]
     with xla_compiles() as n:
         sf.simulate_batch(ws.system, ws, x0 + 0.01, u_des, 0.01)
     assert n[0] == 0  # same shapes, same program: no recompile
-    monkeypatch.setattr(sim, "batch_mode", lambda filt: "vmap")
-    sim._PROGRAMS.clear()
-    vmapped = sf.simulate_batch(ws.system, ws, x0, u_des, 0.01)
-    np.testing.assert_allclose(mapped.x, vmapped.x, atol=1e-10)
-    np.testing.assert_array_equal(mapped.info.status, vmapped.info.status)
+    for mode in ("map", "vmap"):
+        other = sf.simulate_batch(ws.system, ws, x0, u_des, 0.01, mode=mode)
+        np.testing.assert_allclose(last.x, other.x, atol=1e-10)
+        np.testing.assert_allclose(last.u, other.u, atol=1e-10)
+        np.testing.assert_array_equal(last.info.status, other.info.status)

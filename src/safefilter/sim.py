@@ -311,44 +311,79 @@ def simulate(system: ControlAffine, controller, x0, duration: float, dt: float, 
 
 
 def batch_mode(filt) -> str:
-    """'map' (one trial after another, in one program) or 'vmap' (all trials at once) for batches of ``filt``.
+    """How batches of ``filt`` run: 'last' (trials on the last axis), 'map' (one trial after another) or 'vmap'.
 
-    Under vmap a QP's data-dependent loop runs for every trial until the
-    slowest is done, and on XLA CPU the batched loop does not vectorise: for
-    the 2-input integrator with the in-JAX active-set QP, 64 trials ran 2.5k
-    steps/s vmapped and 19k steps/s mapped (benchmarks/multi_input.py). The
-    fixed-cost KKT enumeration (qp/enumerate.py, m = 2, 3) has no such loop,
-    yet on XLA CPU it too ran far slower vmapped: its enumeration of 22 rows
-    took 47 us per problem vmapped over 256 and 2.7 us mapped (loaded core):
-    the batched small products go to YNNPACK fusions, and even with those
-    off the vmapped step is no faster than mapping (benchmarks/batch_layout.py).
-    So on the CPU every multi-input QP filter is mapped; everything else
-    (one-input folds, blending, other devices) is vmapped.
+    Under ``jax.vmap`` the trials lead every loop carry, and on XLA CPU a
+    rollout's ops then run over a fast axis of 2-13 states or directions that
+    does not vectorise. With the trials on the *last* axis of every array
+    (:func:`safefilter.trials_last.vmap_last`: the program of one call, so the
+    same checks and statuses) each op runs over contiguous trials. Measured
+    (benchmarks/batch_modes.py, closed loops from inside the SBI): the 2-input
+    integrator 2.4x the mapped rate (vmap: 0.4x), the 6-input chain 2.1x, the
+    one-input folds 1.2x the vmapped rate. Under 'last' (as under vmap) a QP's
+    ``while`` loop runs until every trial's QP is done and a ``cond`` computes
+    both branches: filters that relax (the relaxed QP at every trial) and
+    3-input enumeration (C(r, 3) candidates at every trial of a round) ran
+    slower so than mapped (0.4x, 0.6x) and are mapped. Blending filters and
+    other devices: vmapped.
 
     Args:
         filt (Any): A safefilter filter.
 
     Returns:
-        ``'map'`` or ``'vmap'``.
+        ``'last'``, ``'map'`` or ``'vmap'``.
     """
+    if jax.default_backend() != "cpu":
+        return "vmap"
     qp = getattr(filt, "qp", None)
-    iterative = qp is not None and not getattr(filt, "_fold", False)
-    return "map" if iterative and jax.default_backend() == "cpu" else "vmap"
+    if qp is None:
+        return "vmap"
+    if getattr(filt, "_fold", False):
+        return "last"
+    m = getattr(getattr(filt, "system", None), "m", 0)
+    costly = getattr(filt, "relaxes", False) or (getattr(qp, "name", "") == "enumerate" and m >= 3)
+    return "map" if costly else "last"
 
 
-def batched(fn, filt, in_axes: tuple):
+# Per-compilation options of trials-last batches on the CPU (same results, measured on the 2-input integrator):
+# XLA CPU's YNNPACK fusions turn their elementwise ops into library calls (off: its step 17.3 -> 13.2 us per
+# state), and 512-bit vectors where the CPU has them (AVX-512 here: 1.25-1.3x more closed-loop steps/s)
+TRIALS_LAST_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "", "xla_cpu_prefer_vector_width": "512"}
+
+
+def batch_compiler_options(filt, mode: str | None = None) -> dict | None:
+    """The options for the top-level ``jax.jit`` of a batch of ``filt``: TRIALS_LAST_OPTIONS for 'last' on the CPU."""
+    mode = batch_mode(filt) if mode is None else mode
+    return dict(TRIALS_LAST_OPTIONS) if mode == "last" and jax.default_backend() == "cpu" else None
+
+
+def batched(fn, filt, in_axes: tuple, mode: str | None = None):
     """fn over a leading trial axis of the arguments whose ``in_axes`` entry is 0 (None: shared), by batch_mode.
 
     Args:
         fn (Callable): The per-trial function.
         filt (Any): The filter that decides ``batch_mode``.
         in_axes: One entry per argument of ``fn``: 0 (batched along axis 0) or None (shared).
+        mode: 'last', 'map' or 'vmap'; default None: ``batch_mode(filt)``.
 
     Returns:
-        (Callable): ``fn`` over the batch (``jax.vmap`` or ``jax.lax.map``), outputs stacked along axis 0.
+        (Callable): ``fn`` over the batch, outputs stacked along axis 0 (whatever the mode).
     """
-    if batch_mode(filt) == "vmap":
+    mode = batch_mode(filt) if mode is None else mode
+    if mode == "vmap":
         return jax.vmap(fn, in_axes=in_axes)
+    if mode == "last":
+        from .trials_last import vmap_last
+
+        last = vmap_last(fn, [-1 if ax == 0 else None for ax in in_axes])
+
+        def trials_last(*args):
+            args = [jax.tree.map(lambda a: jnp.moveaxis(a, 0, -1), a) if ax == 0 else a for a, ax in zip(args, in_axes)]
+            return jax.tree.map(lambda o: jnp.moveaxis(o, -1, 0), last(*args))
+
+        return trials_last
+    if mode != "map":
+        raise ValueError(f"batch mode must be 'last', 'map' or 'vmap', got {mode!r}")
 
     def mapped(*args):
         over = tuple(a for a, ax in zip(args, in_axes) if ax == 0)
@@ -365,14 +400,14 @@ def batched(fn, filt, in_axes: tuple):
 _PROGRAMS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
 
-def _batch_program(filt, plant: ControlAffine, h: float, substeps: int):
-    """The compiled batch simulation of ``filt`` with ``plant``, made once per (filter, plant, h, substeps).
+def _batch_program(filt, plant: ControlAffine, h: float, substeps: int, mode: str):
+    """The compiled batch simulation of ``filt`` with ``plant``, made once per (filter, plant, h, substeps, mode).
 
     A new jitted closure per call would recompile on every call (measured: 10 steps/s for one trial,
     all of it compile time); the parameters p are a traced argument, so a new p reuses the program.
     """
     cache = _PROGRAMS.setdefault(filt, {})
-    key = (id(plant), h, substeps)
+    key = (id(plant), h, substeps, mode)
     if key in cache and cache[key][0] is plant:
         return cache[key][1]
 
@@ -389,14 +424,14 @@ def _batch_program(filt, plant: ControlAffine, h: float, substeps: int):
         _, (xs, us, infos) = jax.lax.scan(body, x0, uds)
         return jnp.concatenate([x0[None], xs]), us, infos
 
-    run = jax.jit(batched(one, filt, (0, 0, None)))
+    run = jax.jit(batched(one, filt, (0, 0, None), mode), compiler_options=batch_compiler_options(filt, mode))
     cache[key] = (plant, run)  # the plant is kept: its id cannot be reused while the entry lives
     return run
 
 
 def simulate_batch(system: ControlAffine, filt, x0s, u_des, dt: float, *, plant: ControlAffine | None = None,
-                   substeps: int = 4, params=None) -> SimResult:
-    """Many closed loops at once: vmap over initial states of the scanned simulation.
+                   substeps: int = 4, params=None, mode: str | None = None) -> SimResult:
+    """Many closed loops at once: the scanned simulation batched over initial states (``batch_mode``).
 
     ``u_des``: (B, N, m) nominal input sequences (one per initial state).
     Needs a filter with an in-JAX QP backend (``filt.step`` is not None).
@@ -415,15 +450,19 @@ def simulate_batch(system: ControlAffine, filt, x0s, u_des, dt: float, *, plant:
         plant: The system integrated; default None: ``system``.
         substeps: RK4 steps per control period. Default 4.
         params (Any): The filter's per-call parameters, exactly when the filter takes them; default None.
+        mode: How the trials are batched: 'last', 'map' or 'vmap' (the same results; speed differs,
+            BENCHMARKS.md); default None: :func:`batch_mode`.
 
     Returns:
         The batched SimResult (shapes above).
 
     Raises:
         ValueError: ``filt.step`` is None; bad ``dt`` or ``substeps``; ``x0s``/``u_des`` of the wrong shape
-            or not finite; a mismatched plant; or ``params`` given without the filter taking them (or the
-            other way round) or malformed.
+            or not finite; a mismatched plant; ``params`` given without the filter taking them (or the
+            other way round) or malformed; or an unknown ``mode``.
     """
+    if mode not in (None, "last", "map", "vmap"):
+        raise ValueError(f"mode must be None, 'last', 'map' or 'vmap', got {mode!r}")
     if getattr(filt, "step", None) is None:
         raise ValueError("simulate_batch needs a filter with an in-JAX QP backend (qp='interval', 'active_set' or 'qpax')")
     dt = check_positive_float("dt", dt)
@@ -443,7 +482,7 @@ def simulate_batch(system: ControlAffine, filt, x0s, u_des, dt: float, *, plant:
         raise ValueError("params must be given exactly when the filter was built with params=...")
     p = None if params is None else filt._check_params(params)
 
-    run = _batch_program(filt, plant, h, substeps)
+    run = _batch_program(filt, plant, h, substeps, batch_mode(filt) if mode is None else mode)
     xs, us, infos = run(jnp.asarray(x0s), jnp.asarray(u_des), p)
     steps = u_des.shape[1]
     return SimResult(np.arange(steps + 1) * dt, np.asarray(xs), u_des, np.asarray(us),

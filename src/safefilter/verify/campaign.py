@@ -45,8 +45,8 @@ import numpy as np
 
 from ..filters.base import FilterStatus
 from ..flow import rk_step
-from ..sim import (batched, check_finite_float, check_nonnegative_float, check_positive_float, check_positive_int,
-                   check_steps)
+from ..sim import (batch_compiler_options, batched, check_finite_float, check_nonnegative_float,
+                   check_positive_float, check_positive_int, check_steps)
 from ..systems import ControlAffine
 from .runners import ChunkCache, LocalRunner, RayRunner, inputs_hash, setup_payload
 
@@ -285,10 +285,11 @@ class _Sim:
             counts = jnp.sum(jax.nn.one_hot(st, N_STATUS, dtype=jnp.int32), axis=0)
             return hmin, jnp.sum(du > 1e-6), jnp.sum(du), counts, jnp.sum(bad)
 
-        batch = jax.jit(batched(reduce, filt, (0, 0, 0, 0, 0, 0)))  # vmapped, or mapped where faster (sim.py)
-        self._batch = batch if scene is not None else jax.jit(
-            lambda x0s, uds, noise, theta: batch(x0s, uds, noise, theta, jnp.zeros(uds.shape[:2] + (0,)),
-                                                 jnp.zeros(uds.shape[:1])))
+        batch = batched(reduce, filt, (0, 0, 0, 0, 0, 0))  # vmapped, or trials-last where faster (sim.py)
+        if scene is None:
+            def unscened(x0s, uds, noise, theta):
+                return batch(x0s, uds, noise, theta, jnp.zeros(uds.shape[:2] + (0,)), jnp.zeros(uds.shape[:1]))
+        self._batch = jax.jit(batch if scene is not None else unscened, compiler_options=batch_compiler_options(filt))
         self._one = jax.jit(one)
 
     def batch(self, x0s, uds, noise, theta, *scene_in):
