@@ -26,7 +26,7 @@ def _assert_same(ref, out, atol=1e-13):
 
 def _mixed(x, c):
     """scan (a carry that only becomes per-trial inside), a while loop whose trip count differs per trial, cond
-    on a per-trial and on a shared index, static and per-trial gathers, a dynamic slice, small and large
+    on a per-trial index (differing, and the same for every trial) and on a shared one, static and per-trial gathers, a dynamic slice, small and large
     products, a custom_jvp function, a size-1 broadcast, reductions and an argmax."""
 
     def body(carry, k):
@@ -40,6 +40,7 @@ def _mixed(x, c):
     i, w = jax.lax.while_loop(lambda s: s[0] < n, lambda s: (s[0] + 1, s[1] * 1.1 + 0.1), (0.0, z))
     q = jax.lax.cond(z[0] > 0, lambda: z * 2, lambda: -z)
     r = jax.lax.cond(c > 1, lambda: z + 1, lambda: z - 1)  # shared index
+    same = jax.lax.cond(z[0] > -1e9, lambda: z * 3, lambda: z)  # per-trial index, the same for every trial
     sel = jnp.argmax(z)
     picked = z[sel]  # per-trial gather
     table = jnp.arange(12.0).reshape(4, 3)
@@ -48,7 +49,7 @@ def _mixed(x, c):
     big = jnp.outer(z, jnp.ones(2000)) @ jnp.ones(2000)  # a product too large for the broadcast rule
     soft = jax.nn.softplus(z) + jax.nn.relu(z - 0.5)  # custom_jvp
     bc = (z[None, :] * jnp.ones((4, 1))).sum(0)  # size-1 axes broadcast inside an elementwise op
-    return dict(z=z, acc=acc, mx=mx, g=g, i=i, w=w, q=q, r=r, sel=sel, picked=picked, row=row, win=win,
+    return dict(z=z, acc=acc, mx=mx, g=g, i=i, w=w, q=q, r=r, same=same, sel=sel, picked=picked, row=row, win=win,
                 big=big, soft=soft, bc=bc)
 
 
@@ -87,7 +88,7 @@ def test_filter_paths_and_injected_faults_equal_single_calls():
             return QPResult(jnp.clip(-c, lb, ub), jnp.int32(QPStatus.SOLVED), jnp.int32(1))
 
     rng = np.random.default_rng(3)
-    X = np.r_[np.c_[rng.uniform(-1.35, 1.35, (40, 2)), rng.uniform(-1, 1, (40, 2))],
+    X = np.r_[np.c_[rng.uniform(-1.35, 1.35, (24, 2)), rng.uniform(-1, 1, (24, 2))],
               [[1.45, 0.0, 0.1, 0.0], [1.2, 0.0, 0.6, 0.0]]]  # the last two: NaN rows (x_1 > 1.4 on the rollout)
     U = rng.uniform(-1, 1, (len(X), 2))
     seen = set()

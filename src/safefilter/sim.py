@@ -318,14 +318,13 @@ def batch_mode(filt) -> str:
     does not vectorise. With the trials on the *last* axis of every array
     (:func:`safefilter.trials_last.vmap_last`: the program of one call, so the
     same checks and statuses) each op runs over contiguous trials. Measured
-    (benchmarks/batch_modes.py, closed loops from inside the SBI): the 2-input
-    integrator 2.4x the mapped rate (vmap: 0.4x), the 6-input chain 2.1x, the
-    one-input folds 1.2x the vmapped rate. Under 'last' (as under vmap) a QP's
-    ``while`` loop runs until every trial's QP is done and a ``cond`` computes
-    both branches: filters that relax (the relaxed QP at every trial) and
-    3-input enumeration (C(r, 3) candidates at every trial of a round) ran
-    slower so than mapped (0.4x, 0.6x) and are mapped. Blending filters and
-    other devices: vmapped.
+    (benchmarks/batch_modes.py, closed loops from inside the SBI, BENCHMARKS.md):
+    the 2-input integrator 2.2-2.4x the mapped rate (vmap: 0.4x), the 6-input
+    chain 2.1x, relaxed 1.1x, the one-input folds 1.2x the vmapped rate. Under
+    'last' (as under vmap) a QP's ``while`` loop runs until every trial's QP is
+    done and a ``cond`` whose trials disagree computes both branches: 3-input
+    KKT enumeration (C(r, 3) candidates at every trial of a round) ran 0.9x the
+    mapped rate, so it is mapped. Blending filters and other devices: vmapped.
 
     Args:
         filt (Any): A safefilter filter.
@@ -341,8 +340,7 @@ def batch_mode(filt) -> str:
     if getattr(filt, "_fold", False):
         return "last"
     m = getattr(getattr(filt, "system", None), "m", 0)
-    costly = getattr(filt, "relaxes", False) or (getattr(qp, "name", "") == "enumerate" and m >= 3)
-    return "map" if costly else "last"
+    return "map" if getattr(qp, "name", "") == "enumerate" and m >= 3 else "last"
 
 
 # Per-compilation options of trials-last batches on the CPU (same results, measured on the 2-input integrator):

@@ -20,7 +20,8 @@ over the trials' own axes can differ.
 
 A ``while`` loop whose predicate differs between trials runs until every trial
 has stopped, stopped trials keeping their state (as under ``jax.vmap``); a
-``cond`` whose index differs between trials computes every branch and selects.
+``cond`` whose index differs between trials computes every branch and selects,
+unless every trial takes the same branch (checked when it runs): then only that one runs.
 """
 
 from __future__ import annotations
@@ -395,16 +396,25 @@ def _cond(eqn, vals, bs, B):
     abstract = [_abstract(v) for v in ops]
     flags = [_flags_of(br, abstract, ob, B) for br in branches]
     out_b = [any(f) for f in zip(*flags)]
-    if bs[0]:  # the trials take different branches: compute every branch, select per trial
-        outs = [_with_flags(*_eval(br.jaxpr, br.consts, list(ops), ob, B), [True] * len(out_b), B) for br in branches]
-        res = [lax.select_n(_to_full(index, True, o[0].shape, B), *o) for o in zip(*outs)]
-        return res, [True] * len(out_b)
 
-    def branch_fn(br):
-        return lambda *xs: _with_flags(*_eval(br.jaxpr, br.consts, list(xs), ob, B), out_b, B)
+    def branch_fn(br, want):
+        return lambda *xs: _with_flags(*_eval(br.jaxpr, br.consts, list(xs), ob, B), want, B)
 
-    res = lax.switch(index, [branch_fn(br) for br in branches], *ops)
-    return list(res), out_b
+    if not bs[0]:
+        return list(lax.switch(index, [branch_fn(br, out_b) for br in branches], *ops)), out_b
+    # per-trial index: when every trial takes the same branch (checked at run time) only that branch runs,
+    # else every branch is computed and each trial's selected (as under jax.vmap)
+    every = [True] * len(out_b)
+
+    def select_all(*xs):
+        outs = [branch_fn(br, every)(*xs) for br in branches]
+        return [lax.select_n(_to_full(index, True, o[0].shape, B), *o) for o in zip(*outs)]
+
+    def one_branch(*xs):
+        return lax.switch(index[0], [branch_fn(br, every) for br in branches], *xs)
+
+    res = lax.cond(jnp.all(index == index[0]), one_branch, select_all, *ops)
+    return list(res), every
 
 
 _RULES: dict[str, Callable] = {name: _elementwise for name in _ELEMENTWISE}
