@@ -106,3 +106,24 @@ def test_filter_paths_and_injected_faults_equal_single_calls():
     S = sf.FilterStatus
     assert {("enumerate", S.OK), ("enumerate", S.FALLBACK_NONFINITE), ("relaxed", S.RELAXED),
             ("stuck", S.FALLBACK_SOLVER), ("liar", S.FALLBACK_SOLVER), ("active_set", S.OK)} <= seen, seen
+
+
+def test_large_batches_run_in_padded_blocks(monkeypatch):
+    """sim.batched(mode='last') splits a batch into blocks of TRIALS_LAST_CHUNK trials (the last block padded
+    with copies of the last trial): the same results as one vmap, shared arguments passed to every block."""
+    from safefilter import sim
+
+    monkeypatch.setattr(sim, "TRIALS_LAST_CHUNK", 4)
+
+    class Filt:  # an in-JAX multi-input QP filter, as batch_mode sees it
+        qp = object()
+
+    def fn(x, y, c):
+        z = jax.lax.while_loop(lambda s: s[0] < jnp.abs(x[0]) * 3, lambda s: (s[0] + 1, s[1] * 0.9), (0.0, x))[1]
+        return jnp.sin(z) * c + jnp.sum(y), (x * 2, jnp.sum(y, axis=0))
+
+    X, Y = np.random.default_rng(0).normal(size=(11, 3)), np.random.default_rng(1).normal(size=(11, 2, 2))
+    ref = jax.vmap(fn, in_axes=(0, 0, None))(X, Y, 2.0)
+    for B in (3, 8, 11):  # one block, whole blocks, a padded last block
+        out = jax.jit(sim.batched(fn, Filt(), (0, 0, None), "last"))(X[:B], Y[:B], 2.0)
+        _assert_same(jax.tree.map(lambda r: r[:B], ref), out, atol=1e-12)

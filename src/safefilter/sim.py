@@ -315,32 +315,29 @@ def batch_mode(filt) -> str:
 
     Under ``jax.vmap`` the trials lead every loop carry, and on XLA CPU a
     rollout's ops then run over a fast axis of 2-13 states or directions that
-    does not vectorise. With the trials on the *last* axis of every array
-    (:func:`safefilter.trials_last.vmap_last`: the program of one call, so the
-    same checks and statuses) each op runs over contiguous trials. Measured
-    (benchmarks/batch_modes.py, closed loops from inside the SBI, BENCHMARKS.md):
-    the 2-input integrator 2.2-2.4x the mapped rate (vmap: 0.4x), the 6-input
-    chain 2.1x, relaxed 1.1x, the one-input folds 1.2x the vmapped rate. Under
-    'last' (as under vmap) a QP's ``while`` loop runs until every trial's QP is
-    done and a ``cond`` whose trials disagree computes both branches: 3-input
-    KKT enumeration (C(r, 3) candidates at every trial of a round) ran 0.9x the
-    mapped rate, so it is mapped. Blending filters and other devices: vmapped.
+    does not vectorise; mapping runs one trial after another. With the trials
+    on the *last* axis of every array (:func:`safefilter.trials_last.vmap_last`:
+    the program of one call, so the same checks and statuses) each op runs over
+    contiguous trials. Measured (benchmarks/batch_modes.py, closed loops from
+    inside the SBI, BENCHMARKS.md), against mapping: the 2-input integrator
+    2.1-2.8x (vmap 0.4-0.9x), the 6-input chain 2.3-2.7x, 3-input active set
+    2.1-2.4x, relaxed 1.2-1.5x, 3-input KKT enumeration 1.5-1.6x in batches of
+    32-128 (0.9x in 256). So multi-input QP filters on the CPU batch
+    trials-last. The one-input folds do not gain (the Segway 0.85x vmap in
+    batches of 32-128, 1.24x in 256) and stay vmapped, as do blending filters
+    and every filter on other devices. Under 'last', as under vmap, a QP's
+    ``while`` loop runs until every trial's QP is done; a ``cond`` runs each
+    branch that some trial takes.
 
     Args:
         filt (Any): A safefilter filter.
 
     Returns:
-        ``'last'``, ``'map'`` or ``'vmap'``.
+        ``'last'`` or ``'vmap'`` (``'map'`` is never picked; ``simulate_batch(mode='map')`` runs it).
     """
-    if jax.default_backend() != "cpu":
-        return "vmap"
     qp = getattr(filt, "qp", None)
-    if qp is None:
-        return "vmap"
-    if getattr(filt, "_fold", False):
-        return "last"
-    m = getattr(getattr(filt, "system", None), "m", 0)
-    return "map" if getattr(qp, "name", "") == "enumerate" and m >= 3 else "last"
+    iterative = qp is not None and not getattr(filt, "_fold", False)
+    return "last" if iterative and jax.default_backend() == "cpu" else "vmap"
 
 
 # Per-compilation options of trials-last batches on the CPU (same results, measured on the 2-input integrator):
@@ -371,15 +368,7 @@ def batched(fn, filt, in_axes: tuple, mode: str | None = None):
     if mode == "vmap":
         return jax.vmap(fn, in_axes=in_axes)
     if mode == "last":
-        from .trials_last import vmap_last
-
-        last = vmap_last(fn, [-1 if ax == 0 else None for ax in in_axes])
-
-        def trials_last(*args):
-            args = [jax.tree.map(lambda a: jnp.moveaxis(a, 0, -1), a) if ax == 0 else a for a, ax in zip(args, in_axes)]
-            return jax.tree.map(lambda o: jnp.moveaxis(o, -1, 0), last(*args))
-
-        return trials_last
+        return _trials_last(fn, in_axes)
     if mode != "map":
         raise ValueError(f"batch mode must be 'last', 'map' or 'vmap', got {mode!r}")
 
@@ -393,6 +382,47 @@ def batched(fn, filt, in_axes: tuple, mode: str | None = None):
         return jax.lax.map(one, over)
 
     return mapped
+
+
+TRIALS_LAST_CHUNK = 64  # trials per trials-last block: larger batches run block after block (lax.map), in cache
+
+
+def _trials_last(fn, in_axes: tuple):
+    """fn over a leading trial axis, computed trials-last (vmap_last) in blocks of TRIALS_LAST_CHUNK trials.
+
+    One block of 512 trials of the 2-input integrator ran 1.25-1.35x slower than eight blocks of 64
+    (its rows and QP candidates no longer in cache); a batch is padded with copies of its last trial.
+    """
+    from .trials_last import vmap_last
+
+    last = vmap_last(fn, [-1 if ax == 0 else None for ax in in_axes])
+
+    def block(args):
+        args = [jax.tree.map(lambda a: jnp.moveaxis(a, 0, -1), a) if ax == 0 else a for a, ax in zip(args, in_axes)]
+        return jax.tree.map(lambda o: jnp.moveaxis(o, -1, 0), last(*args))
+
+    def run(*args):
+        over = [a for a, ax in zip(args, in_axes) if ax == 0]
+        B = jax.tree.leaves(over)[0].shape[0]
+        c = TRIALS_LAST_CHUNK
+        if B <= c:
+            return block(args)
+        nb = -(-B // c)
+
+        def split(a):
+            a = jnp.concatenate([a, jnp.repeat(a[-1:], nb * c - B, axis=0)]) if nb * c > B else a
+            return a.reshape((nb, c) + a.shape[1:])
+
+        blocks = [jax.tree.map(split, a) if ax == 0 else None for a, ax in zip(args, in_axes)]
+
+        def one_block(bl):
+            it = iter(bl)
+            return block([next(it) if ax == 0 else a for a, ax in zip(args, in_axes)])
+
+        out = jax.lax.map(one_block, [b for b in blocks if b is not None])
+        return jax.tree.map(lambda o: o.reshape((nb * c,) + o.shape[2:])[:B], out)
+
+    return run
 
 
 _PROGRAMS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()

@@ -20,8 +20,8 @@ over the trials' own axes can differ.
 
 A ``while`` loop whose predicate differs between trials runs until every trial
 has stopped, stopped trials keeping their state (as under ``jax.vmap``); a
-``cond`` whose index differs between trials computes every branch and selects,
-unless every trial takes the same branch (checked when it runs): then only that one runs.
+``cond`` whose index differs between trials computes the branches some trial
+takes (checked when it runs: when all take one, only that one runs) and selects.
 """
 
 from __future__ import annotations
@@ -402,19 +402,18 @@ def _cond(eqn, vals, bs, B):
 
     if not bs[0]:
         return list(lax.switch(index, [branch_fn(br, out_b) for br in branches], *ops)), out_b
-    # per-trial index: when every trial takes the same branch (checked at run time) only that branch runs,
-    # else every branch is computed and each trial's selected (as under jax.vmap)
+    # per-trial index: each branch runs only if some trial takes it (a cond on "any", so each branch is
+    # compiled once), then every trial's own branch is selected (as under jax.vmap, which computes all)
     every = [True] * len(out_b)
-
-    def select_all(*xs):
-        outs = [branch_fn(br, every)(*xs) for br in branches]
-        return [lax.select_n(_to_full(index, True, o[0].shape, B), *o) for o in zip(*outs)]
-
-    def one_branch(*xs):
-        return lax.switch(index[0], [branch_fn(br, every) for br in branches], *xs)
-
-    res = lax.cond(jnp.all(index == index[0]), one_branch, select_all, *ops)
-    return list(res), every
+    shapes = [tuple(v.aval.shape) + (B,) for v in eqn.outvars]
+    dtypes = [v.aval.dtype for v in eqn.outvars]
+    outs = []
+    for i, br in enumerate(branches):
+        run = branch_fn(br, every)
+        skip = lambda *xs: [jnp.zeros(sh, dt) for sh, dt in zip(shapes, dtypes)]  # noqa: E731
+        outs.append(lax.cond(jnp.any(index == i), run, skip, *ops))
+    res = [lax.select_n(_to_full(index, True, sh, B), *o) for sh, o in zip(shapes, zip(*outs))]
+    return res, every
 
 
 _RULES: dict[str, Callable] = {name: _elementwise for name in _ELEMENTWISE}
