@@ -7,7 +7,7 @@ with the round obstacles of benchmarks/multi_input.py (three discs) or two
 spheres, T = 1 s, dt = 0.01; backup law: saturated PD to rest at the origin;
 backup set: its Lyapunov ellipsoid, verified at construction (inside the safety
 set, invariant). Initial states are drawn inside the SBI; commands are max, min
-and bang-bang of every input (``run_campaign``; the batch is mapped, see
+and bang-bang of every input (``run_campaign``; the batch is trials-last, see
 sim.batch_mode); a violation is h < -1e-6 anywhere on the closed loop. (A first
 run with the benchmark's "slow speeds anywhere" rest set, which is not inside
 the safety set near the obstacles, had 86 violations in 10200 trials, min h
