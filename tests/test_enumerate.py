@@ -245,7 +245,7 @@ def test_relaxed_two_input_filter_matches_daqp():
 
 def test_step_and_simulate_batch_adversarial_loops_stay_safe(pairs):
     """filt.step for m = 2, 3: simulate_batch runs adversarial closed loops (max, min, bang-bang of each input,
-    4 s) from states inside the SBI: no violation; the mapped batch (sim.batch_mode) equals a vmapped step."""
+    4 s) from states inside the SBI: no violation; the trials-last batch (sim.batch_mode) equals a vmapped step."""
     from safefilter import sim
 
     for k in (2, 3):

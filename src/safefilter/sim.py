@@ -320,10 +320,10 @@ def batch_mode(filt) -> str:
     the program of one call, so the same checks and statuses) each op runs over
     contiguous trials. Measured (benchmarks/batch_modes.py, closed loops from
     inside the SBI, BENCHMARKS.md), against mapping: the 2-input integrator
-    2.1-2.8x (vmap 0.4-0.9x), the 6-input chain 2.3-2.7x, 3-input active set
-    2.1-2.4x, relaxed 1.2-1.5x, 3-input KKT enumeration 1.5-1.6x in batches of
-    32-128 (0.9x in 256). So multi-input QP filters on the CPU batch
-    trials-last. The one-input folds do not gain (the Segway 0.85x vmap in
+    2.1-2.8x (vmap 0.4-0.9x), the 6-input chain 2.1-2.7x, 3-input active set
+    1.9-2.6x, 3-input KKT enumeration 1.5-1.7x in batches of 32-128 (0.9x in one
+    block of 256), relaxed 1.0-1.5x. So multi-input QP filters on the CPU batch
+    trials-last. The one-input folds do not gain (the Segway 0.85-0.93x vmap in
     batches of 32-128, 1.24x in 256) and stay vmapped, as do blending filters
     and every filter on other devices. Under 'last', as under vmap, a QP's
     ``while`` loop runs until every trial's QP is done; a ``cond`` runs each
@@ -342,7 +342,7 @@ def batch_mode(filt) -> str:
 
 # Per-compilation options of trials-last batches on the CPU (same results, measured on the 2-input integrator):
 # XLA CPU's YNNPACK fusions turn their elementwise ops into library calls (off: its step 17.3 -> 13.2 us per
-# state), and 512-bit vectors where the CPU has them (AVX-512 here: 1.25-1.3x more closed-loop steps/s)
+# state), and 512-bit vectors where the CPU has them (AVX-512 here: 1.15-1.3x more closed-loop steps/s)
 TRIALS_LAST_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "", "xla_cpu_prefer_vector_width": "512"}
 
 
@@ -390,7 +390,7 @@ TRIALS_LAST_CHUNK = 64  # trials per trials-last block: larger batches run block
 def _trials_last(fn, in_axes: tuple):
     """fn over a leading trial axis, computed trials-last (vmap_last) in blocks of TRIALS_LAST_CHUNK trials.
 
-    One block of 512 trials of the 2-input integrator ran 1.25-1.35x slower than eight blocks of 64
+    One block of 512 trials of the 2-input integrator ran 1.3x slower than eight blocks of 64
     (its rows and QP candidates no longer in cache); a batch is padded with copies of its last trial.
     """
     from .trials_last import vmap_last
