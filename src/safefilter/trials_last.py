@@ -148,23 +148,28 @@ def _fallback(eqn, vals, bs):
         out = eqn.primitive.bind(*xs, **params)
         return list(out) if multiple else out
 
-    out = jax.vmap(one, in_axes=[-1 if b else None for b in bs], out_axes=-1)(*vals)
-    return (out, [True] * len(out)) if multiple else ([out], [True])
+    return _result(eqn, jax.vmap(one, in_axes=[-1 if b else None for b in bs], out_axes=-1)(*vals))
+
+
+def _result(eqn, out):
+    """A batched primitive's (outputs, flags): every output per trial."""
+    return (list(out), [True] * len(out)) if eqn.primitive.multiple_results else ([out], [True])
+
+
+def _all_batched(vals, bs, B: int) -> list:
+    """The operands, the shared ones given a trailing trial axis."""
+    return [v if b else _bcast(v, B) for v, b in zip(vals, bs)]
 
 
 # --- rules: each returns (outputs, flags), or None to use the fallback --------------------------------------
 
 def _elementwise(eqn, vals, bs, B):
     full = tuple(np.broadcast_shapes(*(tuple(v.aval.shape) for v in eqn.invars))) + (B,)
-    ops = [_to_full(v, b, full, B) for v, b in zip(vals, bs)]
-    out = eqn.primitive.bind(*ops, **eqn.params)
-    return ([out], [True]) if not eqn.primitive.multiple_results else (list(out), [True] * len(out))
+    return _result(eqn, eqn.primitive.bind(*(_to_full(v, b, full, B) for v, b in zip(vals, bs)), **eqn.params))
 
 
 def _same_axes(eqn, vals, bs, B):
-    ops = [v if b else _bcast(v, B) for v, b in zip(vals, bs)]
-    out = eqn.primitive.bind(*ops, **eqn.params)
-    return (list(out), [True] * len(out)) if eqn.primitive.multiple_results else ([out], [True])
+    return _result(eqn, eqn.primitive.bind(*_all_batched(vals, bs, B), **eqn.params))
 
 
 def _broadcast_in_dim(eqn, vals, bs, B):
@@ -194,15 +199,13 @@ def _slice(eqn, vals, bs, B):
 
 
 def _concatenate(eqn, vals, bs, B):
-    ops = [v if b else _bcast(v, B) for v, b in zip(vals, bs)]
-    return [lax.concatenate(ops, eqn.params["dimension"])], [True]
+    return [lax.concatenate(_all_batched(vals, bs, B), eqn.params["dimension"])], [True]
 
 
 def _stack(eqn, vals, bs, B):
     if eqn.params.get("axis", 0) < 0:
         return None
-    ops = [v if b else _bcast(v, B) for v, b in zip(vals, bs)]
-    return [eqn.primitive.bind(*ops, **eqn.params)], [True]
+    return [eqn.primitive.bind(*_all_batched(vals, bs, B), **eqn.params)], [True]
 
 
 def _pad(eqn, vals, bs, B):
@@ -234,7 +237,7 @@ def _dynamic_slice(eqn, vals, bs, B):
 def _dynamic_update_slice(eqn, vals, bs, B):
     if any(bs[2:]):
         return None
-    op, upd = (v if b else _bcast(v, B) for v, b in zip(vals[:2], bs[:2]))
+    op, upd = _all_batched(vals[:2], bs[:2], B)
     zero = jnp.zeros((), jnp.asarray(vals[2]).dtype) if len(vals) > 2 else jnp.int32(0)
     return [lax.dynamic_update_slice(op, upd, list(vals[2:]) + [zero])], [True]
 
@@ -270,7 +273,7 @@ def _dot_general(eqn, vals, bs, B):
     if terms > _SMALL_DOT:
         return None
     out_dtype = eqn.params.get("preferred_element_type") or jnp.result_type(lhs.dtype, rhs.dtype)
-    lhs, rhs = (v if b else _bcast(v, B) for v, b in zip(vals, bs))
+    lhs, rhs = _all_batched(vals, bs, B)
     nb, nlf, nrf, nc = len(lb), len(lf), len(rf), len(lc)
     # both as (batch dims, lhs free, rhs free, contracting, trials), size-1 axes where one has none
     lt = lax.transpose(lhs, (*lb, *lf, *lc, len(ls)))
