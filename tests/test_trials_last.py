@@ -26,8 +26,9 @@ def _assert_same(ref, out, atol=1e-13):
 
 def _mixed(x, c):
     """scan (a carry that only becomes per-trial inside), a while loop whose trip count differs per trial, cond
-    on a per-trial index (differing, and the same for every trial) and on a shared one, static and per-trial gathers, a dynamic slice, small and large
-    products, a custom_jvp function, a size-1 broadcast, reductions and an argmax."""
+    on a per-trial index (differing, and the same for every trial) and on a shared one, static and per-trial
+    gathers, dynamic slices, small and large products, custom_jvp functions, a size-1 broadcast, reductions and
+    an argmax."""
 
     def body(carry, k):
         z, acc = carry
@@ -71,6 +72,11 @@ def test_shared_outputs_are_broadcast_and_bad_axes_raise():
         vmap_last(lambda x, y: x + y)(jnp.ones((3, 5)), jnp.ones((3, 4)))
     with pytest.raises(ValueError, match="entries"):
         vmap_last(lambda x, y: x, (-1,))(jnp.ones(3), jnp.ones(3))
+    from test_enumerate import _filter
+
+    f = _filter(2, "auto")
+    with pytest.raises(ValueError, match="mode must be"):
+        sf.simulate_batch(f.system, f, np.zeros((2, 4)), np.zeros((2, 3, 2)), 0.01, mode="trials")
 
 
 def test_filter_paths_and_injected_faults_equal_single_calls():
