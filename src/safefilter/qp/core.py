@@ -31,7 +31,7 @@ class QPBackend:
 
     name: str = "?"
     in_jax: bool = False
-    fixed_cost: bool = False  # in JAX without data-dependent loops: batches are vmapped (sim.batch_mode)
+    fixed_cost: bool = False  # in JAX without data-dependent loops: the same cost at every call
 
     def solve(self, H, c, A, l, lb, ub) -> QPResult:  # pragma: no cover - abstract
         """Solve min 1/2 z^T H z + c^T z s.t. A z >= l, lb <= z <= ub.

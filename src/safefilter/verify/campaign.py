@@ -9,7 +9,7 @@ drives the filtered closed loop with adversarial nominal commands:
   minimising min_t min_i h_i(x(t)) of the *filtered* closed loop.
 
 Every simulation is the scan of the filter's pure ``filt.step`` (zero-order
-hold, RK4 plant), vmapped (or mapped, sim.batch_mode) over trials and processed in fixed-size chunks
+hold, RK4 plant), vmapped (or trials-last, sim.batch_mode) over trials and processed in fixed-size chunks
 (one compiled shape, bounded memory). Optional stress: measurement noise (the
 filter sees x + w, the plant integrates the true x), a one-step actuation
 delay (the plant gets the previous step's filtered u) and plant/model
