@@ -318,6 +318,61 @@ def test_a_last_resort_frontier_just_short_of_the_vehicle_is_looked_at_first_and
     assert wall.plan(p) and wall.goal[1] > 14.0 and wall.radius == cfg.reached
 
 
+def test_an_ordinary_goal_that_shrinks_near_the_vehicle_is_peeked_at_once_and_never_blocks():
+    """The second cave's way north: an ordinary goal 5 m ahead shrank to a pocket tip's size one scan later
+    (the corridor turns a corner there) and the plan turned back; the top third was lost. The current goal's
+    cluster, within peek_near, is still approached (first, within reached_last) while it stays within
+    peek_reach of where the peek started, for peek_plans plans at most; only in sight with the preferred
+    clearance, once per place, never after a last-resort goal, and a peek that gets stuck just ends (no
+    give-up, no block)."""
+    from dataclasses import replace
+
+    from safefilter.apps.quadrotor.planner import PlannerConfig
+
+    cfg = replace(PlannerConfig(), tiny_cluster=50, goal_pref=1.0)  # the bend's frontier is last-resort here
+    corner_pl = _bend_map(cfg)
+    assert corner_pl.plan(np.array([10.0, 3.0, 1.5]))
+    corner = corner_pl.goal.copy()  # the bend's frontier (look_near: the vehicle 1.9 m short of it)
+    cfg = replace(cfg, look_near=-1.0)
+    p = np.array([8.0, 3.0, 1.5])  # 3.9 m short of the corner
+
+    def heading_for_the_corner(radius=cfg.reached):
+        pl = _bend_map(cfg)
+        pl.goal, pl.radius = corner.copy(), radius  # the goal chosen when the cluster was larger
+        return pl
+
+    fresh = _bend_map(cfg)
+    assert fresh.plan(p) and fresh.goal[1] > 14.0 and fresh.peek is None  # no current goal: the hall
+    pl = heading_for_the_corner()
+    assert pl.plan(p) and np.linalg.norm(pl.goal - corner) < 0.5 and pl.radius == cfg.reached_last
+    assert pl.peek is not None and len(pl.peeked) == 1
+    assert pl.plan(p) and np.linalg.norm(pl.goal - corner) < 0.5 and len(pl.peeked) == 1  # goes on, one peek
+    # stuck on the peek (2 m short, outside reached): the peek ends, nothing given up or blocked, the hall next
+    pl.give_up(np.r_[corner - [2.0, 0.0], 1.5])
+    assert pl.peek is None and not pl.blocked and not pl.given_up
+    assert pl.plan(p) and pl.goal[1] > 14.0
+    # a peek lasts peek_plans plans at most
+    timed = heading_for_the_corner()
+    for _ in range(cfg.peek_plans):
+        assert timed.plan(p) and np.linalg.norm(timed.goal - corner) < 0.5
+    assert timed.plan(p) and timed.goal[1] > 14.0 and timed.peek is None
+    # once per place: heading for the corner again after a peek there, it is a pocket tip
+    again = heading_for_the_corner()
+    again.peeked = [corner.copy()]
+    assert again.plan(p) and again.goal[1] > 14.0
+    # not after a last-resort goal, nor from further than peek_near, nor past peek_reach from its start
+    after_last = heading_for_the_corner(cfg.reached_last)
+    assert after_last.plan(p) and after_last.goal[1] > 14.0 and after_last.peek is None
+    far = heading_for_the_corner()
+    assert far.plan(np.array([4.0, 3.0, 1.5])) and far.goal[1] > 14.0 and far.peek is None  # 7.9 m short
+    narrow = _bend_map(replace(cfg, clearance=0.7))  # the passage (0.5-0.6 m of clearance) is too narrow now
+    narrow.goal, narrow.radius = corner.copy(), cfg.reached
+    assert narrow.plan(p) and narrow.goal[1] > 14.0 and narrow.peek is None
+    moved = heading_for_the_corner()
+    moved.peek, moved.peek_left = corner + [0.0, -3.5], cfg.peek_plans  # the frontier receded 3.5 m since
+    assert moved.plan(p) and moved.goal[1] > 14.0 and moved.peek is None
+
+
 def test_a_narrow_frontier_where_the_lidar_ran_out_of_range_is_not_a_pocket_tip():
     """The third cave's 1.1 m stretch of main route looked like a pocket tip (a 3-4 cell frontier, clearance
     0.56 m) and was left for good. A frontier past which the sensor's last look saw free space go on (a ray

@@ -88,6 +88,9 @@ class PlannerConfig:
     frontier_at_vehicle: bool = False  # depth camera: a cluster touching the vehicle is a goal through its far cells
     small_clusters_last: bool = False  # depth camera: clusters under min_cluster are goals when nothing else is left
     open_beyond: float = 3.0  # rays went on this far (m) past a frontier: open, a goal before the last-resort ones
+    peek_near: float = 6.0  # an ordinary goal this near (m) that shrinks to a pocket tip's size is looked at (a peek)
+    peek_reach: float = 3.0  # a peek follows its frontier this far (m) from where it started, no further
+    peek_plans: int = 6  # a peek lasts this many plans at most (plan_period 1 s: about 6 s)
 
 
 class Planner:
@@ -112,6 +115,9 @@ class Planner:
         self.blocked: list = []  # bottlenecks where the vehicle got stuck: not walkable any more
         self.lifted: list = []  # blocks lifted once because nothing else could be planned
         self.open = np.zeros(self.grid.shape, bool)  # cells past which the last look saw free space go on (observe)
+        self.peek = None  # where the peek in progress started (the goal then), or None
+        self.peek_left = 0  # plans the peek in progress may still take
+        self.peeked: list = []  # where peeks started: one per place
         self.rejected: dict = {}  # the last failed plan: why its frontier clusters were not goals (reason: count)
         self._why: dict = {}  # the same, counted during the plan in progress
 
@@ -229,11 +235,18 @@ class Planner:
             sub = g[w0[0]:w1[0], w0[1]:w1[1]]
             res = self._plan_window(p, sub, w0, near_ok, tier, near)
             if res is not None:
-                self.path, self.goal, last = res
+                self.path, self.goal, last, peek = res
                 self.radius = c.reached_last if last else c.reached
+                if peek and self.peek is None:
+                    self.peek, self.peek_left = self.goal.copy(), c.peek_plans - 1  # (this plan is the first)
+                    self.peeked.append(self.goal.copy())
+                elif peek:
+                    self.peek_left -= 1
+                else:
+                    self.peek = None
                 self.fails = 0
                 return True
-        self.path, self.goal = None, None
+        self.path, self.goal, self.peek = None, None, None
         # abandoned goals may be reachable now (map grown, vehicle elsewhere): try each of them once more
         again = [q for q in self.given_up if not any(np.linalg.norm(q - r) < 3.0 for r in self.retried)]
         if again:
@@ -264,6 +277,10 @@ class Planner:
             # a last-resort goal approached within the usual radius, as near as the filters let the vehicle:
             # arrived (as before reached_last), not stuck; a give-up would also block the passage on its way
             self.visited.append(self.goal.copy())
+            self.peek = None
+            return
+        if self.peek is not None:  # stuck on a peek (a pocket's taper): the peek ends, nothing given up or blocked
+            self.peek = None
             return
         block = self._bottleneck(p)
         # the block is what stopped the vehicle: its goal stays a goal, by another way if there is one (runs
@@ -350,7 +367,7 @@ class Planner:
                        shape=(len(nodes), len(nodes))).tocsr()
         s = idx[start[0], start[1]]
         dist, pred = dijkstra(A, directed=False, indices=s, return_predecessors=True)
-        best, best_key, best_last = None, (True, np.inf), False
+        best, best_key, best_last, best_peek = None, (True, np.inf), False, False
         lab_reach = ndimage.grey_dilation(labels, size=(5, 5)) * fr_reach
         opened = self.open[w0[0]:w0[0] + sub.shape[0], w0[1]:w0[1] + sub.shape[1]]
         open_labels = set(np.unique(ndimage.grey_dilation(labels, size=(3, 3))[opened]).tolist()) - {0}
@@ -388,6 +405,10 @@ class Planner:
             # length times the clearance penalty >= 1, at most 3 near; run 15 flip-flopped for ~20 minutes between
             # a frontier ahead and a pocket tip 3 m away through the wall, 52 m by path)
             first = last and np.linalg.norm(goal - p[:2]) <= near and d[j] - narrow[j] <= 3.0 * near
+            current = self.goal is not None and \
+                np.min(np.linalg.norm(self.centre(cells + w0) - self.goal, axis=1)) < 2.0
+            peek = last and tier < 1 and current and self._peek(p, goal)
+            first = first or peek
             if last and tier < 1 and not first and lab not in open_labels:  # (open: a goal now, reached closely)
                 self._reject("tiny and narrow (pocket tip)")
                 continue  # a small frontier in a narrow place: the tip of a pocket, seen from its mouth
@@ -395,13 +416,13 @@ class Planner:
                 self._reject("unreachable")
                 continue
             cost = d[j] - c.w_size * np.sqrt(size * c.res ** 2)
-            if self.goal is not None and np.min(np.linalg.norm(self.centre(cells + w0) - self.goal, axis=1)) < 2.0:
+            if current:
                 cost -= c.hysteresis  # keep the current goal unless another is clearly better
             if np.linalg.norm(goal - p[:2]) < 0.5 * (c.reached_last if last else c.reached):
                 self._reject("at the vehicle")
                 continue  # already there: the cluster is about to vanish
             if (not first, cost) < best_key:
-                best, best_key, best_last = cells[j], (not first, cost), last
+                best, best_key, best_last, best_peek = cells[j], (not first, cost), last, peek
         if best is None:
             return None
         node = idx[best[0], best[1]]
@@ -415,7 +436,31 @@ class Planner:
             pts = np.vstack([p[:2], pts])
         else:
             pts[0] = p[:2]
-        return _smooth(pts), pts[-1], best_last
+        return _smooth(pts), pts[-1], best_last, best_peek
+
+    def _peek(self, p: np.ndarray, goal: np.ndarray) -> bool:
+        """Whether the current goal's cluster, now a pocket tip's size, is looked at closely (a peek).
+
+        A frontier shrinks as the vehicle comes near both where a passage turns a corner and where a pocket
+        tapers: at a 0.25 m grid the two look the same (the second cave's way north, 8 cells of clearance
+        0.79 m, was 4 of 0.5 m one scan later, 5 m short of it; left for a side branch, it lost the top third).
+        A look from close by tells them apart. So an ordinary goal within ``peek_near`` m, in sight with the
+        preferred ``clearance`` all the way (a passage, not the taper, nor the first cave's 0.96 m gap between
+        two pockets' tips, where a look past lured the vehicle into 300 s of stalls), whose cluster shrinks is
+        still approached, within ``reached_last``, as long as its frontier
+        stays within ``peek_reach`` m of where the peek started, for at most ``peek_plans`` plans; once per
+        place and never chained (a goal that keeps receding into a pocket was the first cave's stall at 21 %).
+        A peek that gets stuck just ends (``give_up``): nothing is given up or blocked, so a pocket peeked at
+        is a last-resort cluster again, as before the peek.
+        """
+        c = self.cfg
+        if self.peek is not None:  # a peek in progress
+            return self.peek_left > 0 and bool(np.linalg.norm(goal - self.peek) <= c.peek_reach)
+        if self.radius < c.reached:  # the current goal is itself a last-resort one
+            return False
+        if np.linalg.norm(goal - p[:2]) > c.peek_near or not self._in_sight(p[:2], goal, c.clearance):
+            return False
+        return not any(np.linalg.norm(goal - q) < c.peek_reach for q in self.peeked)
 
     def _reject(self, why: str) -> None:
         """Count a reason a plan found no goal (``rejected``: what a run reports when it declares the map explored)."""
@@ -448,10 +493,10 @@ class Planner:
             v *= cap / n
         return np.r_[v, vz]
 
-    def _in_sight(self, a: np.ndarray, b: np.ndarray) -> bool:
-        """Whether the segment a-b crosses no wall cell and keeps ``clearance_min`` from the walls (or, from a
-        start closer than that, the start's clearance) on the last plan's clearance grid (True without a
-        grid; the part outside the grid is not checked)."""
+    def _in_sight(self, a: np.ndarray, b: np.ndarray, least: float | None = None) -> bool:
+        """Whether the segment a-b crosses no wall cell and keeps ``least`` (default ``clearance_min``) from the
+        walls (or, from a start closer than that, the start's clearance) on the last plan's clearance grid
+        (True without a grid; the part outside the grid is not checked)."""
         if self.clear is None:
             return True
         clear, w0 = self.clear
@@ -461,7 +506,8 @@ class Planner:
         if not ok.any():
             return True
         cl = clear[ij[ok, 0], ij[ok, 1]]
-        return bool(np.all(cl > 0) and np.all(cl >= min(self.cfg.clearance_min, cl[0])))
+        least = self.cfg.clearance_min if least is None else least
+        return bool(np.all(cl > 0) and np.all(cl >= min(least, cl[0])))
 
     def _width_factor(self, pts: np.ndarray) -> float:
         """Speed factor by passage width: a ramp from f0 at clearance c0 to 1 at c1 of the least map clearance

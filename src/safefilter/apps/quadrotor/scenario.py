@@ -84,7 +84,7 @@ def planner_state(planner: Planner, v_des: np.ndarray, v_safe: np.ndarray) -> di
             float(np.sum(np.linalg.norm(np.diff(planner.path, axis=0), axis=1))),
             "v_des": as_list(v_des), "v_safe": as_list(v_safe), "fails": planner.fails,
             "given up": [as_list(q) for q in planner.given_up], "blocked": [as_list(q) for q in planner.blocked],
-            "lifted": len(planner.lifted), "visited": len(planner.visited),
+            "lifted": len(planner.lifted), "visited": len(planner.visited), "peeks": len(planner.peeked),
             "last failed plan": planner.rejected}
 
 
@@ -203,6 +203,7 @@ def run(cfg: RunConfig = RunConfig(), progress: bool = True, snapshot_times=()) 
             planner.refresh(s.p)
             planner.plan(s.p)
             counts["plans"] += 1
+            counts["peeks"] = len(planner.peeked)
             if planner.done and done_time is None:
                 done_time = t
                 counts["declared explored at"] = f"({s.p[0]:.1f}, {s.p[1]:.1f}) m"
@@ -316,6 +317,7 @@ def _metrics(cfg, cave, logs, sdf, counts, flight, wall, done_time, coverage, ra
         "scans": counts["scans"],
         "plans": counts["plans"],
         "goals given up": counts.get("goals given up", 0),
+        "peeks": counts.get("peeks", 0),
         "declared explored at": counts.get("declared explored at"),
         "why no goal (clusters of the last plan)": counts.get("why no goal"),
         "wall s": float(wall),
