@@ -49,7 +49,7 @@ def fly(a) -> None:
         ok = plan(self, p)
         log.append(dict(p=np.round(p[:2], 2).tolist(), ok=bool(ok), by=found.get("by"),
                         goal=None if self.goal is None else np.round(self.goal, 2).tolist(),
-                        last=bool(self.radius < self.cfg.reached)))
+                        last=bool(self.radius < self.cfg.reached), peek=self.peek is not None))
         x0, x1, y0, y1 = a.box
         if x0 <= p[0] <= x1 and y0 <= p[1] <= y1:
             with open(out / f"plan_{len(log):05d}.pkl", "wb") as f:

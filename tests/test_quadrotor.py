@@ -323,13 +323,13 @@ def test_an_ordinary_goal_that_shrinks_near_the_vehicle_is_peeked_at_once_and_ne
     (the corridor turns a corner there) and the plan turned back; the top third was lost. The current goal's
     cluster, within peek_near, is still approached (first, within reached_last) while it stays within
     peek_reach of where the peek started, for peek_plans plans at most; only in sight with the preferred
-    clearance, once per place, never after a last-resort goal, and a peek that gets stuck just ends (no
+    clearance from every cell not known free, once per place, never after a last-resort goal, and a peek that gets stuck just ends (no
     give-up, no block)."""
     from dataclasses import replace
 
     from safefilter.apps.quadrotor.planner import PlannerConfig
 
-    cfg = replace(PlannerConfig(), tiny_cluster=50, goal_pref=1.0)  # the bend's frontier is last-resort here
+    cfg = replace(PlannerConfig(), tiny_cluster=50, goal_pref=1.0, peek_near=6.0)  # the bend's frontier: last-resort
     corner_pl = _bend_map(cfg)
     assert corner_pl.plan(np.array([10.0, 3.0, 1.5]))
     corner = corner_pl.goal.copy()  # the bend's frontier (look_near: the vehicle 1.9 m short of it)
@@ -341,6 +341,9 @@ def test_an_ordinary_goal_that_shrinks_near_the_vehicle_is_peeked_at_once_and_ne
         pl.goal, pl.radius = corner.copy(), radius  # the goal chosen when the cluster was larger
         return pl
 
+    off = _bend_map(replace(cfg, peek_near=PlannerConfig().peek_near))  # peeks are off by default
+    off.goal, off.radius = corner.copy(), cfg.reached
+    assert off.plan(p) and off.goal[1] > 14.0 and off.peek is None
     fresh = _bend_map(cfg)
     assert fresh.plan(p) and fresh.goal[1] > 14.0 and fresh.peek is None  # no current goal: the hall
     pl = heading_for_the_corner()
@@ -368,6 +371,10 @@ def test_an_ordinary_goal_that_shrinks_near_the_vehicle_is_peeked_at_once_and_ne
     narrow = _bend_map(replace(cfg, clearance=0.7))  # the passage (0.5-0.6 m of clearance) is too narrow now
     narrow.goal, narrow.radius = corner.copy(), cfg.reached
     assert narrow.plan(p) and narrow.goal[1] > 14.0 and narrow.peek is None
+    unseen = heading_for_the_corner()  # the passage's south half not seen yet: it may be narrower than it looks
+    cen = unseen.centre(np.argwhere(np.ones(unseen.grid.shape, bool))).reshape(unseen.grid.shape + (2,))
+    unseen.grid[(cen[..., 0] > 8.7) & (cen[..., 0] < 10.0) & (cen[..., 1] < 3.0) & (cen[..., 1] > 1.5)] = UNKNOWN
+    assert unseen.plan(p) and unseen.peek is None
     moved = heading_for_the_corner()
     moved.peek, moved.peek_left = corner + [0.0, -3.5], cfg.peek_plans  # the frontier receded 3.5 m since
     assert moved.plan(p) and moved.goal[1] > 14.0 and moved.peek is None

@@ -27,13 +27,15 @@ def cmd_quadrotor(args) -> int:
     """Cave exploration runs: with and without the performance filter (lidar), and restricted FOV."""
     from dataclasses import replace
 
+    from .planner import PlannerConfig
     from .scenario import RunConfig, run, summary_text
 
     out = out_dir(args.out)
     base = RunConfig(small=args.small, seed=args.seed, max_time=args.max_time,
                      filter_rate=args.filter_rate if args.filter_rate else (300.0 if args.small else 100.0),
                      map_every=1 if args.small else 5, checkpoint=str(out / "progress.json"),
-                     coverage_every=5.0 if args.small else 30.0, max_wall=args.max_wall)
+                     coverage_every=5.0 if args.small else 30.0, max_wall=args.max_wall,
+                     planner=PlannerConfig(peek_near=args.peek) if args.peek else PlannerConfig())
     runs = [("lidar", base), ("lidar_noperf", replace(base, performance=False)), ("fov", replace(base, fov=True))]
     keep = run_labels(args)
     labels = [label for label, _ in runs if label in keep]
@@ -71,6 +73,8 @@ def _configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--figures", action="store_true", help="write PNG figures of each run")
     p.add_argument("--figures-dir", default=None, help="folder of the figures (default: --out)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--peek", type=positive_float, default=None, metavar="M",
+                   help="planner peeks within M m (PlannerConfig.peek_near; default off, docs/quadrotor.md)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_quadrotor)
 

@@ -88,7 +88,8 @@ class PlannerConfig:
     frontier_at_vehicle: bool = False  # depth camera: a cluster touching the vehicle is a goal through its far cells
     small_clusters_last: bool = False  # depth camera: clusters under min_cluster are goals when nothing else is left
     open_beyond: float = 3.0  # rays went on this far (m) past a frontier: open, a goal before the last-resort ones
-    peek_near: float = 6.0  # an ordinary goal this near (m) that shrinks to a pocket tip's size is looked at (a peek)
+    peek_near: float = 0.0  # an ordinary goal this near (m) that shrinks to a pocket tip's size is looked at (a
+    # peek); 0: no peeks (the default: 6 m took the second cave from 66 to 96 % but stalled the third at 31 %)
     peek_reach: float = 3.0  # a peek follows its frontier this far (m) from where it started, no further
     peek_plans: int = 6  # a peek lasts this many plans at most (plan_period 1 s: about 6 s)
 
@@ -407,7 +408,7 @@ class Planner:
             first = last and np.linalg.norm(goal - p[:2]) <= near and d[j] - narrow[j] <= 3.0 * near
             current = self.goal is not None and \
                 np.min(np.linalg.norm(self.centre(cells + w0) - self.goal, axis=1)) < 2.0
-            peek = last and tier < 1 and current and self._peek(p, goal)
+            peek = last and tier < 1 and current and self._peek(p, goal, sub, w0)
             first = first or peek
             if last and tier < 1 and not first and lab not in open_labels:  # (open: a goal now, reached closely)
                 self._reject("tiny and narrow (pocket tip)")
@@ -438,29 +439,41 @@ class Planner:
             pts[0] = p[:2]
         return _smooth(pts), pts[-1], best_last, best_peek
 
-    def _peek(self, p: np.ndarray, goal: np.ndarray) -> bool:
+    def _peek(self, p: np.ndarray, goal: np.ndarray, sub: np.ndarray, w0: np.ndarray) -> bool:
         """Whether the current goal's cluster, now a pocket tip's size, is looked at closely (a peek).
 
         A frontier shrinks as the vehicle comes near both where a passage turns a corner and where a pocket
         tapers: at a 0.25 m grid the two look the same (the second cave's way north, 8 cells of clearance
         0.79 m, was 4 of 0.5 m one scan later, 5 m short of it; left for a side branch, it lost the top third).
         A look from close by tells them apart. So an ordinary goal within ``peek_near`` m, in sight with the
-        preferred ``clearance`` all the way (a passage, not the taper, nor the first cave's 0.96 m gap between
-        two pockets' tips, where a look past lured the vehicle into 300 s of stalls), whose cluster shrinks is
-        still approached, within ``reached_last``, as long as its frontier
+        preferred ``clearance`` from every cell not known free up to 1 m short of it (a passage seen on both
+        sides, not a taper, nor the first cave's 0.96 m gap between two pockets' tips, where a look past lured
+        the vehicle into 300 s of stalls; unknown cells count as walls: the third cave's 0.9 m connector, its
+        walls not yet seen, had map clearance), whose cluster shrinks is still approached, within ``reached_last``, as long as its frontier
         stays within ``peek_reach`` m of where the peek started, for at most ``peek_plans`` plans; once per
         place and never chained (a goal that keeps receding into a pocket was the first cave's stall at 21 %).
         A peek that gets stuck just ends (``give_up``): nothing is given up or blocked, so a pocket peeked at
         is a last-resort cluster again, as before the peek.
         """
         c = self.cfg
+        if c.peek_near <= 0:
+            return False
         if self.peek is not None:  # a peek in progress
             return self.peek_left > 0 and bool(np.linalg.norm(goal - self.peek) <= c.peek_reach)
         if self.radius < c.reached:  # the current goal is itself a last-resort one
             return False
-        if np.linalg.norm(goal - p[:2]) > c.peek_near or not self._in_sight(p[:2], goal, c.clearance):
+        L = float(np.linalg.norm(goal - p[:2]))
+        if L > c.peek_near or not self._in_sight(p[:2], goal, c.clearance) or \
+                any(np.linalg.norm(goal - q) < c.peek_reach for q in self.peeked):
             return False
-        return not any(np.linalg.norm(goal - q) < c.peek_reach for q in self.peeked)
+        if L <= 1.0:
+            return True
+        known = ndimage.distance_transform_edt(sub == FREE) * c.res  # distance to the nearest cell not known free
+        n = int(np.ceil((L - 1.0) / (0.5 * c.res))) + 1
+        ij = self.cell(p[:2] + np.linspace(0.0, 1.0 - 1.0 / L, n)[:, None] * (goal - p[:2])) - w0
+        ok = (ij[:, 0] >= 0) & (ij[:, 0] < sub.shape[0]) & (ij[:, 1] >= 0) & (ij[:, 1] < sub.shape[1])
+        cl = known[ij[ok, 0], ij[ok, 1]]
+        return bool(len(cl) == 0 or np.all(cl >= min(c.clearance, cl[0])))
 
     def _reject(self, why: str) -> None:
         """Count a reason a plan found no goal (``rejected``: what a run reports when it declares the map explored)."""
