@@ -323,8 +323,8 @@ def test_an_ordinary_goal_that_shrinks_near_the_vehicle_is_peeked_at_once_and_ne
     (the corridor turns a corner there) and the plan turned back; the top third was lost. The current goal's
     cluster, within peek_near, is still approached (first, within reached_last) while it stays within
     peek_reach of where the peek started, for peek_plans plans at most; only in sight with the preferred
-    clearance from every cell not known free, once per place, never after a last-resort goal, and a peek that gets stuck just ends (no
-    give-up, no block)."""
+    clearance from every cell not known free, once per place, never after a last-resort goal, and a peek
+    that gets stuck just ends (no give-up, no block). Off by default."""
     from dataclasses import replace
 
     from safefilter.apps.quadrotor.planner import PlannerConfig
@@ -376,7 +376,7 @@ def test_an_ordinary_goal_that_shrinks_near_the_vehicle_is_peeked_at_once_and_ne
     unseen.grid[(cen[..., 0] > 8.7) & (cen[..., 0] < 10.0) & (cen[..., 1] < 3.0) & (cen[..., 1] > 1.5)] = UNKNOWN
     assert unseen.plan(p) and unseen.peek is None
     moved = heading_for_the_corner()
-    moved.peek, moved.peek_left = corner + [0.0, -3.5], cfg.peek_plans  # the frontier receded 3.5 m since
+    moved.peek, moved.peek_left = corner + [0.0, -3.5], cfg.peek_plans  # started 3.5 m from the frontier now
     assert moved.plan(p) and moved.goal[1] > 14.0 and moved.peek is None
 
 

@@ -30,6 +30,10 @@
   pocket tip from 6 m: the third cave's top fifth was never reached), and
   like them is reached within ``reached_last`` and looked at first when just
   short of it (a narrow bend's frontier: run Q's fix).
+* Peeks (opt-in, ``peek_near`` > 0): an ordinary goal near the vehicle whose
+  cluster shrinks to a pocket tip's size is still approached for a few plans,
+  once per place, without blocks (``Planner._peek``): a passage turning a
+  corner and a tapering pocket look alike from 5 m.
 * Local plan: a smoothing spline through the path; the look-ahead point
   ``lookahead`` m ahead of the vehicle's closest point on it gives
   V_des = (target - p) / t_lookahead, capped at V_MAX (5 m/s, the paper's cap),
@@ -445,15 +449,16 @@ class Planner:
         A frontier shrinks as the vehicle comes near both where a passage turns a corner and where a pocket
         tapers: at a 0.25 m grid the two look the same (the second cave's way north, 8 cells of clearance
         0.79 m, was 4 of 0.5 m one scan later, 5 m short of it; left for a side branch, it lost the top third).
-        A look from close by tells them apart. So an ordinary goal within ``peek_near`` m, in sight with the
-        preferred ``clearance`` from every cell not known free up to 1 m short of it (a passage seen on both
-        sides, not a taper, nor the first cave's 0.96 m gap between two pockets' tips, where a look past lured
-        the vehicle into 300 s of stalls; unknown cells count as walls: the third cave's 0.9 m connector, its
-        walls not yet seen, had map clearance), whose cluster shrinks is still approached, within ``reached_last``, as long as its frontier
-        stays within ``peek_reach`` m of where the peek started, for at most ``peek_plans`` plans; once per
-        place and never chained (a goal that keeps receding into a pocket was the first cave's stall at 21 %).
+        A look from close by tells them apart. So an ordinary goal within ``peek_near`` m whose cluster
+        shrinks is still approached (first, within ``reached_last``) while its frontier stays within
+        ``peek_reach`` m of where the peek started, for at most ``peek_plans`` plans. Only in sight with the
+        preferred ``clearance`` on the map and, up to 1 m short of the goal, from every cell not known free
+        (a passage seen on both sides; not a taper, nor the first cave's 0.96 m gap between two pockets' tips,
+        where a look past lured the vehicle into 300 s of stalls). Once per place and never chained (a goal
+        that keeps receding into a pocket was the first cave's stall at 21 % with rule 2, docs/quadrotor.md).
         A peek that gets stuck just ends (``give_up``): nothing is given up or blocked, so a pocket peeked at
-        is a last-resort cluster again, as before the peek.
+        is a last-resort cluster again, as before the peek. Off by default (``peek_near`` = 0): with 6 m the
+        third cave stalled at 31 % in a 0.9 m connector (not by a peek, but on the path peeks led to).
         """
         c = self.cfg
         if c.peek_near <= 0:
