@@ -474,11 +474,7 @@ class Planner:
         if L <= 1.0:
             return True
         known = ndimage.distance_transform_edt(sub == FREE) * c.res  # distance to the nearest cell not known free
-        n = int(np.ceil((L - 1.0) / (0.5 * c.res))) + 1
-        ij = self.cell(p[:2] + np.linspace(0.0, 1.0 - 1.0 / L, n)[:, None] * (goal - p[:2])) - w0
-        ok = (ij[:, 0] >= 0) & (ij[:, 0] < sub.shape[0]) & (ij[:, 1] >= 0) & (ij[:, 1] < sub.shape[1])
-        cl = known[ij[ok, 0], ij[ok, 1]]
-        return bool(len(cl) == 0 or np.all(cl >= min(c.clearance, cl[0])))
+        return self._in_sight(p[:2], p[:2] + (1.0 - 1.0 / L) * (goal - p[:2]), c.clearance, (known, w0))
 
     def _reject(self, why: str) -> None:
         """Count a reason a plan found no goal (``rejected``: what a run reports when it declares the map explored)."""
@@ -511,13 +507,14 @@ class Planner:
             v *= cap / n
         return np.r_[v, vz]
 
-    def _in_sight(self, a: np.ndarray, b: np.ndarray, least: float | None = None) -> bool:
+    def _in_sight(self, a: np.ndarray, b: np.ndarray, least: float | None = None, grid=None) -> bool:
         """Whether the segment a-b crosses no wall cell and keeps ``least`` (default ``clearance_min``) from the
-        walls (or, from a start closer than that, the start's clearance) on the last plan's clearance grid
-        (True without a grid; the part outside the grid is not checked)."""
-        if self.clear is None:
+        walls (or, from a start closer than that, the start's clearance) on ``grid`` = (clearance grid, its
+        first cell), by default the last plan's (True without a grid; the part outside it is not checked)."""
+        grid = self.clear if grid is None else grid
+        if grid is None:
             return True
-        clear, w0 = self.clear
+        clear, w0 = grid
         n = max(int(np.ceil(np.linalg.norm(b - a) / (0.5 * self.cfg.res))), 1)
         ij = self.cell(a + np.linspace(0.0, 1.0, n + 1)[:, None] * (b - a)) - w0
         ok = (ij[:, 0] >= 0) & (ij[:, 0] < clear.shape[0]) & (ij[:, 1] >= 0) & (ij[:, 1] < clear.shape[1])
