@@ -550,6 +550,17 @@ def test_planner_blocks_the_bottleneck_where_the_vehicle_got_stuck():
     assert not pl.plan(p) and len(pl.blocked) == 1  # the second block at the same place stays
 
 
+def test_speed_factor_is_the_width_ramp_where_the_vehicle_is():
+    """Planner.speed_factor: the v_narrow ramp at the vehicle's part of the path (1.2 m corridor: below 1, above
+    its floor f0), 1 in a room and without a path."""
+    pl = _narrowing_map()
+    p = np.array([3.0, 3.0, 1.5])
+    assert pl.speed_factor(p) == 1.0  # no path yet
+    assert pl.plan(p) and pl.speed_factor(p) == 1.0  # in room A, 2 m from the walls
+    q = np.array([8.0, 3.0 + np.tan(0.3) * 2.0, 1.5])
+    assert pl.plan(q) and pl.cfg.v_narrow[2] <= pl.speed_factor(q) < 0.8  # in the corridor
+
+
 def test_max_wall_ends_the_flight_with_metrics():
     """RunConfig.max_wall (`--max-wall`): past the wall-time limit the flight ends early and still reports."""
     r = run(RunConfig(small=True, max_time=30.0, max_wall=1e-9, filter_rate=100.0), progress=False)
@@ -640,6 +651,11 @@ def test_progress_watch_gives_up_a_stall_and_a_hover_but_not_a_transit():
     w = ProgressWatch()
     fired = [k for k in range(60) if w(float(k), np.array([2.0, 0.0, 1.5]), B)]
     assert fired and 8 <= fired[0] <= 10, fired  # a stall: the timeout
+    crawl = [np.array([2.0 + 0.05 * k, 0.0, 1.5]) for k in range(60)]  # 0.05 m/s: 0.4 m per 8 s
+    w = ProgressWatch()
+    assert any(w(float(k), q, B) for k, q in enumerate(crawl))  # in the open: too slow, given up
+    w = ProgressWatch()
+    assert not any(w(float(k), q, B, 0.4) for k, q in enumerate(crawl))  # where the cap is 0.4: progress
     w = ProgressWatch()
     fired = []
     for k in range(420):  # 1 s checks; the goal flips every 2 s, the vehicle swings between x = 2 and x = 4

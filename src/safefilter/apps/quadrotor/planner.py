@@ -538,6 +538,14 @@ class Planner:
         c0, c1, f0 = self.cfg.v_narrow
         return float(f0 + (1.0 - f0) * np.clip((cmin - c0) / (c1 - c0), 0.0, 1.0))
 
+    def speed_factor(self, p: np.ndarray) -> float:
+        """The speed cap's width factor (``v_narrow``) where the vehicle at p is: over the path within 1 m of p
+        (1 without a path). ``ProgressWatch`` expects progress in proportion."""
+        if self.path is None:
+            return 1.0
+        near = self.path[np.linalg.norm(self.path - p[:2], axis=1) <= 1.0]
+        return self._width_factor(near if len(near) else np.asarray(p, float)[None, :2])
+
     def reached(self, p: np.ndarray) -> bool:
         """Whether p is at the goal (then remembered: a frontier still there later is not chosen again)."""
         if self.goal is None:
@@ -569,8 +577,11 @@ class ProgressWatch:
     """When to give a goal up: after ``timeout`` s without progress towards it, or after ``hover_time`` s
     within ``hover_radius`` m of one spot.
 
-    Progress: a new best straight-line distance to the goal, by ``step`` m, or a new goal (more than ``same``
-    m from the last one; a frontier goal drifts by a cell or two as the map grows). That rule alone got the
+    Progress: a new best straight-line distance to the goal, by ``step`` m times the planner's speed factor
+    where the vehicle is (1 in the open, down to ``v_narrow``'s f0 = 0.25 in a narrow passage, where the
+    filter's soft margin on both sides slows the vehicle: the third cave's vehicle, leaving a 0.85 m
+    connector at 0.05 m/s, gave up the main route's frontier it was heading for and stalled at 30 %), or a
+    new goal (more than ``same`` m from the last one; a frontier goal drifts by a cell or two as the map grows). That rule alone got the
     full cave to 67 % (runs E0-F) and then let the vehicle hover at (129.2, 52.4) m for 13 minutes: it
     restarts with every new goal, and goals > 2 m apart alternated. The hover rule catches that; its 400 s
     are longer than the 3-5 minute stall at the full cave's two-pocket gap, which the timer's give-ups
@@ -588,8 +599,9 @@ class ProgressWatch:
         self.ref = None  # (t, distance, goal) of the last progress
         self.anchor = None  # (t, p) where the vehicle was when it last left a hover_radius disc
 
-    def __call__(self, t: float, p: np.ndarray, goal: np.ndarray | None) -> bool:
-        """True when the current goal should be given up now (the watch then starts over)."""
+    def __call__(self, t: float, p: np.ndarray, goal: np.ndarray | None, slow: float = 1.0) -> bool:
+        """True when the current goal should be given up now (the watch then starts over). ``slow`` in (0, 1]:
+        the planner's speed factor where the vehicle is (``Planner.speed_factor``); progress is ``slow * step``."""
         xy = np.asarray(p, float)[:2]
         if goal is None:
             self.anchor = None
@@ -600,7 +612,7 @@ class ProgressWatch:
             self.reset()
             return True
         d = float(np.linalg.norm(xy - goal))
-        if self.ref is None or d < self.ref[1] - self.step or np.linalg.norm(goal - self.ref[2]) > self.same:
+        if self.ref is None or d < self.ref[1] - slow * self.step or np.linalg.norm(goal - self.ref[2]) > self.same:
             self.ref = (t, d, np.array(goal, float))
         elif t - self.ref[0] > self.timeout:
             self.reset()
