@@ -66,7 +66,7 @@ def fly(a) -> None:
     P.Planner.plan, P.Planner.give_up, P.Planner._plan_window = logged_plan, logged_give_up, logged_window
     cfg = S.RunConfig(small=False, seed=a.seed, max_time=a.time, filter_rate=100.0, map_every=5,
                       checkpoint=str(out / "progress.json"), coverage_every=30.0,
-                      planner=P.PlannerConfig(peek_near=a.peek))
+                      planner=P.PlannerConfig() if a.peek is None else P.PlannerConfig(peek_near=a.peek))
     r = S.run(cfg, progress=True)
     (out / "plans.json").write_text(json.dumps(log))
     print(f"{len(log)} plans and give-ups logged to {out / 'plans.json'}; explored {r.metrics['explored fraction']:.3f}")
@@ -105,7 +105,7 @@ def main() -> None:
     f.add_argument("--time", type=float, default=1000.0)
     f.add_argument("--box", type=float, nargs=4, default=(0.0, 25.0, 325.0, 460.0))
     f.add_argument("--out", default="out/plans")
-    f.add_argument("--peek", type=float, default=0.0, help="PlannerConfig.peek_near (m; 0: no peeks, the default)")
+    f.add_argument("--peek", type=float, default=None, help="PlannerConfig.peek_near (m; default 6; 0: no peeks)")
     r = sub.add_parser("replay")
     r.add_argument("state")
     r.add_argument("--before", default=None)

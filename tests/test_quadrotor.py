@@ -324,12 +324,13 @@ def test_an_ordinary_goal_that_shrinks_near_the_vehicle_is_peeked_at_once_and_ne
     cluster, within peek_near, is still approached (first, within reached_last) while it stays within
     peek_reach of where the peek started, for peek_plans plans at most; only in sight with the preferred
     clearance from every cell not known free, once per place, never after a last-resort goal, and a peek
-    that gets stuck just ends (no give-up, no block). Off by default."""
+    that gets stuck just ends (no give-up, no block). On by default (6 m); peek_near = 0 turns them off."""
     from dataclasses import replace
 
     from safefilter.apps.quadrotor.planner import PlannerConfig
 
-    cfg = replace(PlannerConfig(), tiny_cluster=50, goal_pref=1.0, peek_near=6.0)  # the bend's frontier: last-resort
+    assert PlannerConfig().peek_near == 6.0  # the default
+    cfg = replace(PlannerConfig(), tiny_cluster=50, goal_pref=1.0)  # the bend's frontier: last-resort
     corner_pl = _bend_map(cfg)
     assert corner_pl.plan(np.array([10.0, 3.0, 1.5]))
     corner = corner_pl.goal.copy()  # the bend's frontier (look_near: the vehicle 1.9 m short of it)
@@ -341,7 +342,7 @@ def test_an_ordinary_goal_that_shrinks_near_the_vehicle_is_peeked_at_once_and_ne
         pl.goal, pl.radius = corner.copy(), radius  # the goal chosen when the cluster was larger
         return pl
 
-    off = _bend_map(replace(cfg, peek_near=PlannerConfig().peek_near))  # peeks are off by default
+    off = _bend_map(replace(cfg, peek_near=0.0))  # peeks off
     off.goal, off.radius = corner.copy(), cfg.reached
     assert off.plan(p) and off.goal[1] > 14.0 and off.peek is None
     fresh = _bend_map(cfg)
@@ -569,7 +570,8 @@ def test_max_wall_ends_the_flight_with_metrics():
 
 
 def test_runs_option_selects_runs_and_rejects_unknown_names():
-    """`--runs` picks runs by name (e.g. only the no-performance-filter run) and refuses unknown names."""
+    """`--runs` picks runs by name (e.g. only the no-performance-filter run) and refuses unknown names;
+    `--peek 0` turns peeks off, a negative radius is refused."""
     import pytest
 
     from safefilter.apps.quadrotor.cli import run_labels
@@ -582,6 +584,9 @@ def test_runs_option_selects_runs_and_rejects_unknown_names():
     assert run_labels(parse(["quadrotor", "--fov"])) == {"lidar", "lidar_noperf", "fov"}
     with pytest.raises(SystemExit, match="expected a comma list"):
         run_labels(parse(["quadrotor", "--runs", "lidar,nope"]))
+    assert parse(["quadrotor"]).peek is None and parse(["quadrotor", "--peek", "0"]).peek == 0.0  # 0: no peeks
+    with pytest.raises(SystemExit):
+        parse(["quadrotor", "--peek", "-1"])
 
 
 def test_planner_leaves_the_start_of_a_full_cave_with_the_depth_camera():

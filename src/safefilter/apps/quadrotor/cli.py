@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from ...cli_args import out_dir, positive_float, report
+from ...cli_args import nonnegative_float, out_dir, positive_float, report
 
 
 RUNS = ("lidar", "lidar_noperf", "fov")
@@ -35,7 +35,7 @@ def cmd_quadrotor(args) -> int:
                      filter_rate=args.filter_rate if args.filter_rate else (300.0 if args.small else 100.0),
                      map_every=1 if args.small else 5, checkpoint=str(out / "progress.json"),
                      coverage_every=5.0 if args.small else 30.0, max_wall=args.max_wall,
-                     planner=PlannerConfig(peek_near=args.peek) if args.peek else PlannerConfig())
+                     planner=PlannerConfig() if args.peek is None else PlannerConfig(peek_near=args.peek))
     runs = [("lidar", base), ("lidar_noperf", replace(base, performance=False)), ("fov", replace(base, fov=True))]
     keep = run_labels(args)
     labels = [label for label, _ in runs if label in keep]
@@ -73,8 +73,9 @@ def _configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--figures", action="store_true", help="write PNG figures of each run")
     p.add_argument("--figures-dir", default=None, help="folder of the figures (default: --out)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--peek", type=positive_float, default=None, metavar="M",
-                   help="planner peeks within M m (PlannerConfig.peek_near; default off, docs/quadrotor.md)")
+    p.add_argument("--peek", type=nonnegative_float, default=None, metavar="M",
+                   help="planner peeks within M m (PlannerConfig.peek_near, default 6; 0: no peeks; "
+                        "docs/quadrotor.md)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_quadrotor)
 

@@ -30,7 +30,7 @@
   pocket tip from 6 m: the third cave's top fifth was never reached), and
   like them is reached within ``reached_last`` and looked at first when just
   short of it (a narrow bend's frontier: run Q's fix).
-* Peeks (opt-in, ``peek_near`` > 0): an ordinary goal near the vehicle whose
+* Peeks (``peek_near`` > 0, 6 m by default): an ordinary goal near the vehicle whose
   cluster shrinks to a pocket tip's size is still approached for a few plans,
   once per place, without blocks (``Planner._peek``): a passage turning a
   corner and a tapering pocket look alike from 5 m.
@@ -92,8 +92,8 @@ class PlannerConfig:
     frontier_at_vehicle: bool = False  # depth camera: a cluster touching the vehicle is a goal through its far cells
     small_clusters_last: bool = False  # depth camera: clusters under min_cluster are goals when nothing else is left
     open_beyond: float = 3.0  # rays went on this far (m) past a frontier: open, a goal before the last-resort ones
-    peek_near: float = 0.0  # an ordinary goal this near (m) that shrinks to a pocket tip's size is looked at (a
-    # peek); 0: no peeks (the default: 6 m took the second cave from 66 to 96 % but stalled the third at 31 %)
+    peek_near: float = 6.0  # an ordinary goal this near (m) that shrinks to a pocket tip's size is looked at (a
+    # peek); 0: no peeks (they took the second cave from 66 to 96 %; docs/quadrotor.md)
     peek_reach: float = 3.0  # a peek follows its frontier this far (m) from where it started, no further
     peek_plans: int = 6  # a peek lasts this many plans at most (plan_period 1 s: about 6 s)
 
@@ -457,8 +457,9 @@ class Planner:
         where a look past lured the vehicle into 300 s of stalls). Once per place and never chained (a goal
         that keeps receding into a pocket was the first cave's stall at 21 % with rule 2, docs/quadrotor.md).
         A peek that gets stuck just ends (``give_up``): nothing is given up or blocked, so a pocket peeked at
-        is a last-resort cluster again, as before the peek. Off by default (``peek_near`` = 0): with 6 m the
-        third cave stalled at 31 % in a 0.9 m connector (not by a peek, but on the path peeks led to).
+        is a last-resort cluster again, as before the peek. ``peek_near`` = 0 turns peeks off. (Opt-in at
+        first: the third cave then stalled at 31 % in a 0.9 m connector that peeks led it to, until a slow way
+        out of it no longer counted as a stall, ``ProgressWatch``.)
         """
         c = self.cfg
         if c.peek_near <= 0:
@@ -539,8 +540,9 @@ class Planner:
         return float(f0 + (1.0 - f0) * np.clip((cmin - c0) / (c1 - c0), 0.0, 1.0))
 
     def speed_factor(self, p: np.ndarray) -> float:
-        """The speed cap's width factor (``v_narrow``) where the vehicle at p is: over the path within 1 m of p
-        (1 without a path). ``ProgressWatch`` expects progress in proportion."""
+        """How fast the vehicle at p is expected to progress, relative to the open (``ProgressWatch``): the speed
+        cap's width factor (``v_narrow``) over the path within 1 m of p; 1 without a path. (Kept for every goal:
+        for distant goals only, the first cave lost no time in a taper, but the third stalled at 73 %.)"""
         if self.path is None:
             return 1.0
         near = self.path[np.linalg.norm(self.path - p[:2], axis=1) <= 1.0]
@@ -578,10 +580,11 @@ class ProgressWatch:
     within ``hover_radius`` m of one spot.
 
     Progress: a new best straight-line distance to the goal, by ``step`` m times the planner's speed factor
-    where the vehicle is (1 in the open, down to ``v_narrow``'s f0 = 0.25 in a narrow passage, where the
-    filter's soft margin on both sides slows the vehicle: the third cave's vehicle, leaving a 0.85 m
-    connector at 0.05 m/s, gave up the main route's frontier it was heading for and stalled at 30 %), or a
-    new goal (more than ``same`` m from the last one; a frontier goal drifts by a cell or two as the map grows). That rule alone got the
+    where the vehicle is (``Planner.speed_factor``: 1 in the open, down to ``v_narrow``'s f0 = 0.25 in a
+    narrow passage, where the filter's soft margin on both sides slows the vehicle: the third cave's
+    vehicle, leaving a 0.85 m connector at 0.05 m/s, gave up the main route's frontier it was heading for
+    and stalled at 30 %), or a new goal (more than ``same`` m from the last one; a frontier goal drifts by a
+    cell or two as the map grows). That rule alone got the
     full cave to 67 % (runs E0-F) and then let the vehicle hover at (129.2, 52.4) m for 13 minutes: it
     restarts with every new goal, and goals > 2 m apart alternated. The hover rule catches that; its 400 s
     are longer than the 3-5 minute stall at the full cave's two-pocket gap, which the timer's give-ups
