@@ -649,7 +649,8 @@ def test_progress_watch_gives_up_a_stall_and_a_hover_but_not_a_transit():
     between two goals 6 m apart, each new goal restarting that timer (the full cave's 13-minute hover at
     (129.2, 52.4) m), is given up by the hover rule after 400 s within 2.5 m (not sooner: the stall at the full
     cave's two-pocket gap lasts 3-5 minutes and the timer's give-ups resolve it); a long transit, a receding
-    frontier goal and one drifting by a cell are not."""
+    frontier goal and one drifting by a cell are not. A crawl at 0.05 m/s is a stall in the open and progress
+    where the planner's speed factor is 0.4 (a narrow passage)."""
     from safefilter.apps.quadrotor.planner import ProgressWatch
 
     A, B = np.array([0.0, 0.0]), np.array([6.0, 0.0])

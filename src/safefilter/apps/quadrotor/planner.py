@@ -584,11 +584,10 @@ class ProgressWatch:
     narrow passage, where the filter's soft margin on both sides slows the vehicle: the third cave's
     vehicle, leaving a 0.85 m connector at 0.05 m/s, gave up the main route's frontier it was heading for
     and stalled at 30 %), or a new goal (more than ``same`` m from the last one; a frontier goal drifts by a
-    cell or two as the map grows). That rule alone got the
-    full cave to 67 % (runs E0-F) and then let the vehicle hover at (129.2, 52.4) m for 13 minutes: it
-    restarts with every new goal, and goals > 2 m apart alternated. The hover rule catches that; its 400 s
-    are longer than the 3-5 minute stall at the full cave's two-pocket gap, which the timer's give-ups
-    resolve. Two stricter rules (a best distance kept per goal, by straight line or along the path)
+    cell or two as the map grows). That rule alone (then without the factor) got the full cave to 67 %
+    (runs E0-F) and then let the vehicle hover at (129.2, 52.4) m for 13 minutes: it restarts with every new
+    goal, and goals > 2 m apart alternated. The hover rule catches that; its 400 s are longer than the 3-5
+    minute stall at the full cave's two-pocket gap, which the timer's give-ups resolve. Two stricter rules (a best distance kept per goal, by straight line or along the path)
     stopped the full cave at 25 % and 18 % (docs/quadrotor.md, runs H and K).
     """
 

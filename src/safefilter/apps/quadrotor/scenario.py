@@ -193,7 +193,8 @@ def run(cfg: RunConfig = RunConfig(), progress: bool = True, snapshot_times=()) 
             if snap_times and t >= snap_times[0]:
                 snap_times.pop(0)
                 snaps.append(dict(t=t, p=s.p.copy(), yaw=s.yaw, cloud=cloud.copy(), scan=pts.copy(), hit=hit.copy()))
-        if k % plan_every == 0 and watch(t, s.p, planner.goal, planner.speed_factor(s.p)):  # no progress for 8 s, or hovering: give up
+        # no progress for 8 s (slower in narrow passages), or hovering: give up
+        if k % plan_every == 0 and watch(t, s.p, planner.goal, planner.speed_factor(s.p)):
             planner.give_up(s.p)
             counts["goals given up"] = counts.get("goals given up", 0) + 1
             last_plan = -10 ** 9
